@@ -1,0 +1,288 @@
+"""Typed, validated run configuration.
+
+A run is described by a TOML file with the sections below; every key has a default equal to the
+paper's Table 1 (MODEL.md section 5), so an empty file is the reference case.  Values are SI.
+``Config.load(path, overrides)`` reads the file, applies ``section.key=value`` overrides (TOML
+syntax for the value, bare words taken as strings), checks every key, type and range, and returns
+frozen dataclasses.  Any problem raises :class:`ConfigError` with a message naming the key; the CLI
+turns it into one line on rank 0 and exit code 2.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field, fields
+
+FORMAT_VERSION = 1
+
+
+class ConfigError(ValueError):
+    """Bad input: unknown key, wrong type, out-of-range value, unreadable file."""
+
+
+@dataclass(frozen=True)
+class LatticeConfig:
+    n: int = 50                     #: pores per side (N x N pores, (N+1)^2 grains)
+    grain_radius: float = 1.0e-3    #: a [m]; grain spacing l = 2a
+    thickness: float = 0.0          #: out-of-plane thickness t [m]; 0 means 2a (a monolayer)
+    disorder: float = 0.3           #: lambda in [0, 1): r ~ U[(1-lambda) a/2, (1+lambda) a/2]
+    seed: int = 0                   #: key of the Philox stream of throat apertures
+
+
+@dataclass(frozen=True)
+class FluidsConfig:
+    mu_in: float = 1.0e-2           #: invading-fluid viscosity [Pa s]
+    mu_def: float = 1.0e-3          #: defending-fluid viscosity [Pa s]
+    ift: float = 0.045              #: interfacial tension sigma [N/m]
+
+
+@dataclass(frozen=True)
+class InjectionConfig:
+    rate: float = 1.0e-6            #: volumetric injection rate q [m^3/s]
+
+
+@dataclass(frozen=True)
+class MechanicsConfig:
+    enabled: bool = False           #: couple the Hertzian block-spring model to the flow
+    modulus: float = 5.0e4          #: contact modulus E* [Pa]
+    confining_stress: float = 1.0e3  #: sigma0 [Pa]; sets h0 from F(h0) = sigma0 l t
+    h0: float = 0.0                 #: initial contraction [m]; 0 means "from confining_stress"
+    r_min: float = 0.01             #: aperture floor, as a fraction of a
+    r_max: float = 1.0              #: aperture ceiling, as a fraction of a
+    k_min: float = 1.0e-6           #: floor stiffness of contacts, as a fraction of K(h0)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    max_steps: int = 0              #: stop after this many steps; 0 = no limit
+    end_time: float = 0.0           #: stop when t reaches this [s]; 0 = no limit
+    end_volume: float = 0.0         #: stop when the injected volume q t reaches this [m^3]; 0 = no limit
+    stop_at_percolation: bool = True
+    step_rule: str = "event"        #: "event": one pore fills per step
+    ds_max: float = 1.0             #: cap on the saturation change of any pore in one step
+    dt_max: float = 0.0             #: cap on the time step [s]; 0 = no cap
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    flow_rtol: float = 1.0e-12      #: KSP relative tolerance of the pressure solves
+    flow_atol: float = 1.0e-13      #: KSP absolute tolerance, as a fraction of q (flux units)
+    max_active_set_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    every: int = 0                  #: snapshot every this many steps; 0 = none (final fields always)
+    progress_seconds: float = 5.0   #: seconds between rank-0 progress lines; 0 = silent
+
+
+@dataclass(frozen=True)
+class Config:
+    lattice: LatticeConfig = field(default_factory=LatticeConfig)
+    fluids: FluidsConfig = field(default_factory=FluidsConfig)
+    injection: InjectionConfig = field(default_factory=InjectionConfig)
+    mechanics: MechanicsConfig = field(default_factory=MechanicsConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    # ---------------------------------------------------------------- derived quantities
+    @property
+    def a(self) -> float:
+        """Grain radius a [m]."""
+        return self.lattice.grain_radius
+
+    @property
+    def t(self) -> float:
+        """Out-of-plane thickness t [m]."""
+        return self.lattice.thickness
+
+    @property
+    def pore_volume(self) -> float:
+        """V = (4 - pi) a^2 t [m^3], the void between four touching disks."""
+        return (4.0 - math.pi) * self.a ** 2 * self.t
+
+    @property
+    def capillary_number(self) -> float:
+        """Ca = mu_in q / (sigma N^2 l t): viscous over capillary forces (inf when sigma = 0)."""
+        n, l = self.lattice.n, 2.0 * self.a
+        denom = self.fluids.ift * n * n * l * self.t
+        return math.inf if denom == 0 else self.fluids.mu_in * self.injection.rate / denom
+
+    # ---------------------------------------------------------------- loading
+    @classmethod
+    def from_dict(cls, data: dict) -> "Config":
+        if not isinstance(data, dict):
+            raise ConfigError("configuration must be a table of sections")
+        sections = {f.name: f.type for f in fields(cls)}
+        kwargs = {}
+        for name, table in data.items():
+            if name not in sections:
+                raise ConfigError(f"unknown section [{name}] (known: {', '.join(sections)})")
+            if not isinstance(table, dict):
+                raise ConfigError(f"[{name}] must be a table")
+            kwargs[name] = _build_section(name, _SECTION_TYPES[name], table)
+        cfg = cls(**kwargs)
+        cfg = _resolve(cfg)
+        _validate(cfg)
+        return cfg
+
+    @classmethod
+    def load(cls, path: str | None, overrides: list[str] = ()) -> "Config":
+        """Read ``path`` (None: defaults only) and apply ``section.key=value`` overrides."""
+        data: dict = {}
+        if path is not None:
+            if not os.path.isfile(path):
+                raise ConfigError(f"configuration file not found: {path}")
+            try:
+                with open(path, "rb") as fh:
+                    data = tomllib.load(fh)
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        for item in overrides:
+            _apply_override(data, item)
+        return cls.from_dict(data)
+
+    @classmethod
+    def from_toml(cls, text: str) -> "Config":
+        try:
+            return cls.from_dict(tomllib.loads(text))
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"not valid TOML: {exc}") from None
+
+    def replace(self, **sections) -> "Config":
+        """A copy with whole sections or ``section_key=value`` pairs changed (for tests, scripts)."""
+        data = self.to_dict()
+        for key, value in sections.items():
+            sec, _, k = key.partition("__")
+            if not k:
+                raise ConfigError(f"replace() keys are section__key, got {key}")
+            data.setdefault(sec, {})[k] = value
+        return Config.from_dict(data)
+
+    def to_dict(self) -> dict:
+        return {f.name: dataclasses.asdict(getattr(self, f.name)) for f in fields(self)}
+
+    def to_toml(self) -> str:
+        """The resolved configuration as TOML text (stored in every output file)."""
+        lines = []
+        for sec, table in self.to_dict().items():
+            lines.append(f"[{sec}]")
+            for key, value in table.items():
+                lines.append(f"{key} = {_toml_value(value)}")
+            lines.append("")
+        return "\n".join(lines)
+
+
+_SECTION_TYPES = {
+    "lattice": LatticeConfig, "fluids": FluidsConfig, "injection": InjectionConfig,
+    "mechanics": MechanicsConfig, "run": RunConfig, "solver": SolverConfig, "output": OutputConfig,
+}
+
+
+def _build_section(name, typ, table):
+    known = {f.name: f for f in fields(typ)}
+    values = {}
+    for key, value in table.items():
+        if key not in known:
+            raise ConfigError(f"unknown key {name}.{key} (known: {', '.join(known)})")
+        values[key] = _coerce(f"{name}.{key}", known[key].type, value)
+    return typ(**values)
+
+
+def _coerce(where, typ, value):
+    typ = {"int": int, "float": float, "bool": bool, "str": str}.get(typ, typ)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where} must be finite, got {value!r}")
+        return value
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported type {typ}")  # pragma: no cover
+
+
+def _resolve(cfg: Config) -> Config:
+    """Fill the 'derived' defaults (thickness = 2a) so the stored config is explicit."""
+    lat = cfg.lattice
+    if lat.thickness == 0.0 and lat.grain_radius > 0:
+        cfg = dataclasses.replace(cfg, lattice=dataclasses.replace(lat, thickness=2.0 * lat.grain_radius))
+    return cfg
+
+
+def _validate(cfg: Config) -> None:
+    def need(cond, key, what):
+        if not cond:
+            raise ConfigError(f"{key} {what}, got {_get(cfg, key)!r}")
+
+    need(cfg.lattice.n >= 4, "lattice.n", "must be >= 4")
+    need(cfg.lattice.grain_radius > 0, "lattice.grain_radius", "must be > 0")
+    need(cfg.lattice.thickness > 0, "lattice.thickness", "must be > 0")
+    need(0.0 <= cfg.lattice.disorder < 1.0, "lattice.disorder", "must be in [0, 1)")
+    need(0 <= cfg.lattice.seed < 2 ** 63, "lattice.seed", "must be in [0, 2^63)")
+    need(cfg.fluids.mu_in > 0, "fluids.mu_in", "must be > 0")
+    need(cfg.fluids.mu_def > 0, "fluids.mu_def", "must be > 0")
+    need(cfg.fluids.ift >= 0, "fluids.ift", "must be >= 0")
+    need(cfg.injection.rate > 0, "injection.rate", "must be > 0")
+    need(cfg.mechanics.modulus > 0, "mechanics.modulus", "must be > 0")
+    need(cfg.mechanics.confining_stress >= 0, "mechanics.confining_stress", "must be >= 0")
+    need(cfg.mechanics.h0 >= 0, "mechanics.h0", "must be >= 0")
+    need(0 < cfg.mechanics.r_min < cfg.mechanics.r_max, "mechanics.r_min", "must be in (0, r_max)")
+    need(cfg.mechanics.k_min > 0, "mechanics.k_min", "must be > 0")
+    need(cfg.run.max_steps >= 0, "run.max_steps", "must be >= 0")
+    need(cfg.run.end_time >= 0, "run.end_time", "must be >= 0")
+    need(cfg.run.end_volume >= 0, "run.end_volume", "must be >= 0")
+    need(cfg.run.step_rule in ("event",), "run.step_rule", "must be 'event'")
+    need(0 < cfg.run.ds_max <= 1, "run.ds_max", "must be in (0, 1]")
+    need(cfg.run.dt_max >= 0, "run.dt_max", "must be >= 0")
+    need(0 < cfg.solver.flow_rtol < 1, "solver.flow_rtol", "must be in (0, 1)")
+    need(cfg.solver.flow_atol > 0, "solver.flow_atol", "must be > 0")
+    need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
+    need(cfg.output.every >= 0, "output.every", "must be >= 0")
+    need(cfg.output.progress_seconds >= 0, "output.progress_seconds", "must be >= 0")
+
+
+def _get(cfg, key):
+    sec, k = key.split(".")
+    return getattr(getattr(cfg, sec), k)
+
+
+def _apply_override(data: dict, item: str) -> None:
+    key, sep, raw = item.partition("=")
+    if not sep or "." not in key:
+        raise ConfigError(f"--set expects section.key=value, got {item!r}")
+    sec, _, k = key.strip().partition(".")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()          # a bare word: a string, e.g. step_rule=event
+    table = data.setdefault(sec, {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{sec}] must be a table")
+    table[k] = value
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(value)  # pragma: no cover

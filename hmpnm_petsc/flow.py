@@ -1,0 +1,420 @@
+"""Flow: conductances, interface throats, and the pressure solve with the rate constraint.
+
+MODEL.md section 2.  All per-throat arrays here live on the *padded* owned block (see lattice.py):
+east throats in an array of shape (ny+2, nx+1), entry ``[jj, k]`` joining padded cells ``k`` and
+``k+1`` of row ``jj``; north throats in (ny+1, nx+2), entry ``[k, ii]`` joining rows ``k`` and ``k+1``.
+The "lower" cell of a throat is the west (south) one.  Throats in the halo are computed redundantly
+from ghost values by both ranks that see them, with the same floating-point operations, so every
+rank holds the same value for a shared throat and no reverse scatter is needed.
+
+Pressure problem for a fixed set of open interface throats (the active set): a symmetric
+positive-definite system over all pores, with Dirichlet rows (outlet ring p = 0, trapped pores
+frozen) decoupled by eliminating their columns.  The inlet pores share one pressure, so they are one
+*super-node*: the row of the inlet pore of lowest index carries the mass balance of the whole inlet
+(all throats leaving the inlet block, source q), its unknown is ``P_in``, and the other inlet rows are
+decoupled identities.  This is the constant-rate constraint of MODEL.md 2.3 in one solve per
+active-set iteration instead of the two of the superposition ``Q0 + P_in Q1`` (same solution: both
+solve the same linear problem exactly).  The active set is then updated from the sign of the
+interface driving force until it is stable.
+
+Tolerances: the KSP residual is the unpreconditioned mass-balance residual in m^3/s (rows in flux
+units; Dirichlet rows scaled by a reference conductance), converged to ``flow_rtol`` relative and
+``flow_atol * q`` absolute.  The interface inflows are then rescaled to sum exactly to q, and the
+factor is reported as the series ``flux_rescale`` (it stays within ~1e-10 of 1).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from .config import Config
+from .errors import SolverError, petsc_reason_name
+from .lattice import Lattice
+
+_EV_ASSEMBLY = PETSc.Log.Event("hmpnm.flow.assembly")
+_EV_KSP = PETSc.Log.Event("hmpnm.flow.ksp")
+_DIRS = ((-1, 0), (0, -1), (0, 1), (1, 0))   # (dj, di) of the S, W, E, N neighbours
+
+
+# ---------------------------------------------------------------- pore-scale models (pure functions)
+def effective_viscosity(s_i, s_j, mu_in: float, mu_def: float):
+    """mu_eff = S_bar mu_in + (1 - S_bar) mu_def [Pa s], S_bar the mean saturation of the two pores."""
+    s_bar = 0.5 * (s_i + s_j)
+    return s_bar * mu_in + (1.0 - s_bar) * mu_def
+
+
+def conductance(r, mu_eff, a: float):
+    """Hydraulic conductance g = pi r^4 / (16 a mu_eff) [m^3/(s Pa)] of a tube of radius r, length 2a."""
+    return math.pi * np.asarray(r) ** 4 / (16.0 * a * mu_eff)
+
+
+def entry_pressure(r, sigma: float):
+    """Capillary entry pressure Pc = 2 sigma / r [Pa] (Young-Laplace, wettability ignored); inf at r = 0."""
+    r = np.asarray(r, dtype=float)
+    with np.errstate(divide="ignore"):
+        return np.where(r > 0, 2.0 * sigma / np.where(r > 0, r, 1.0), np.inf)
+
+
+# ---------------------------------------------------------------- throat classification
+@dataclass
+class Throats:
+    """Per-step throat data on the padded block; ``e`` arrays (ny+2, nx+1), ``n`` arrays (ny+1, nx+2).
+
+    ``orient`` is +1 for an interface throat whose lower cell is full, -1 if the upper cell is full,
+    0 otherwise; ``g_on`` is the conductance of throats that conduct whatever the active set (not
+    touching a trapped pore, not an interface); interface throats conduct ``g`` when open.
+    """
+    g_e: np.ndarray
+    g_n: np.ndarray
+    pc_e: np.ndarray
+    pc_n: np.ndarray
+    orient_e: np.ndarray
+    orient_n: np.ndarray
+    g_on_e: np.ndarray
+    g_on_n: np.ndarray
+
+
+def classify_throats(cfg: Config, s: np.ndarray, trapped: np.ndarray, r_e: np.ndarray,
+                     r_n: np.ndarray) -> Throats:
+    """Conductances and classes of the throats of the padded block.
+
+    ``s``, ``trapped`` are padded pore arrays; ``r_e``, ``r_n`` padded arrays of the east and north
+    throat radius of each cell (0 where the throat does not exist).
+    """
+    fl = cfg.fluids
+    full = s >= 1.0
+
+    def one(lo, hi, r):
+        exists = r > 0
+        g = np.where(exists, conductance(r, effective_viscosity(s[lo], s[hi], fl.mu_in, fl.mu_def), cfg.a), 0.0)
+        pc = entry_pressure(r, fl.ift)
+        blocked = trapped[lo] | trapped[hi]
+        orient = np.zeros(r.shape, dtype=np.int8)
+        orient[exists & full[lo] & ~full[hi] & ~blocked] = 1
+        orient[exists & full[hi] & ~full[lo] & ~blocked] = -1
+        g_on = np.where(~blocked & (orient == 0), g, 0.0)
+        return g, pc, orient, g_on
+
+    lo_e, hi_e = (slice(None), slice(0, -1)), (slice(None), slice(1, None))
+    lo_n, hi_n = (slice(0, -1), slice(None)), (slice(1, None), slice(None))
+    g_e, pc_e, or_e, on_e = one(lo_e, hi_e, r_e[:, :-1])
+    g_n, pc_n, or_n, on_n = one(lo_n, hi_n, r_n[:-1, :])
+    return Throats(g_e, g_n, pc_e, pc_n, or_e, or_n, on_e, on_n)
+
+
+@dataclass
+class FlowResult:
+    """Outcome of one pressure solve.  ``p`` is padded [Pa]; ``inflow`` the owned invading inflow
+    I_j [m^3/s] into each non-full pore (zero elsewhere), rescaled to sum to q."""
+    p: np.ndarray
+    p_in: float
+    inflow: np.ndarray
+    open_e: np.ndarray
+    open_n: np.ndarray
+    ksp_iterations: int
+    active_set_iterations: int
+    flux_rescale: float
+    cycled: bool
+
+
+class PressureSolver:
+    """One KSP (options prefix ``flow_``) on a fixed matrix pattern, reused every step.
+
+    The pattern holds every lattice neighbour whatever its state, so values change but the pattern
+    never does: GAMG can reuse its interpolation and no reallocation happens.
+    """
+
+    def __init__(self, lat: Lattice, cfg: Config):
+        self.lat, self.cfg = lat, cfg
+        n, ny, nx = lat.n, lat.ny, lat.nx
+        self._setup_inlet()
+        idx = np.where(lat.inlet, self.rep_petsc, lat.petsc_index)   # inlet neighbours -> super-node
+        width = max(5, 1 + len(self.ext_nb_petsc))
+        cols = np.full((ny, nx, width), -1, dtype=np.int64)
+        cols[..., :5] = np.stack([idx[0:ny, 1:-1], idx[1:-1, 0:nx], lat.petsc_index[1:-1, 1:-1],
+                                  idx[1:-1, 2:], idx[2:, 1:-1]], axis=-1)
+        inlet_own = lat.owned(lat.inlet)
+        cols[inlet_own, :] = -1
+        cols[inlet_own, 2] = lat.owned(lat.petsc_index)[inlet_own]
+        if self.rep_local is not None:           # super-node row: [itself, every external neighbour]
+            cols[self.rep_local][:] = -1
+            cols[self.rep_local][0] = self.rep_petsc
+            cols[self.rep_local][1:1 + len(self.ext_nb_petsc)] = self.ext_nb_petsc
+        cols = cols.reshape(ny * nx, width)
+        key = np.where(cols < 0, np.iinfo(np.int64).max, cols)
+        self._perm = np.argsort(key, axis=1, kind="stable")
+        sorted_cols = np.take_along_axis(cols, self._perm, axis=1)
+        self._mask = sorted_cols >= 0
+        self._width = width
+        self._indptr = np.concatenate([[0], np.cumsum(self._mask.sum(axis=1))]).astype(PETSc.IntType)
+        self._indices = sorted_cols[self._mask].astype(PETSc.IntType)
+        nloc, nglob = ny * nx, n * n
+        self.mat = PETSc.Mat().create(comm=lat.comm)
+        self.mat.setSizes(((nloc, nglob), (nloc, nglob)))
+        # mpiaij even on one rank: hypre on seqaij corrupts the heap on re-setup (DESIGN.md pitfalls).
+        self.mat.setType(PETSc.Mat.Type.MPIAIJ)
+        self.mat.setPreallocationCSR((self._indptr, self._indices))
+        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        self.mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        self.mat.setOption(PETSc.Mat.Option.SPD, True)
+
+        # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
+        self.g_ref = float(conductance(0.5 * cfg.a, cfg.fluids.mu_def, cfg.a))
+        q = cfg.injection.rate
+        self.ksp = PETSc.KSP().create(comm=lat.comm)
+        self.ksp.setOptionsPrefix("flow_")
+        self.ksp.setType(PETSc.KSP.Type.CG)
+        self.ksp.getPC().setType(PETSc.PC.Type.GAMG)
+        self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        self.ksp.setTolerances(rtol=cfg.solver.flow_rtol, atol=cfg.solver.flow_atol * q, max_it=10000)
+        self.ksp.setInitialGuessNonzero(True)
+        self.ksp.setOperators(self.mat)
+        # GAMG reuses its interpolation while the pattern is fixed; its Chebyshev smoother then keeps
+        # eigenvalue estimates of an older matrix and went indefinite on a 2-rank reference run
+        # (DIVERGED_INDEFINITE_PC at step 1062).  SOR smoothing is symmetric positive definite for any
+        # SPD matrix, so it is the default; command-line options still take precedence.
+        opts = PETSc.Options()
+        for key, value in (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor")):
+            if not opts.hasName(key):
+                opts.setValue(key, value)
+        self.ksp.setFromOptions()
+        self.b = self.mat.createVecLeft()
+        self.x = lat.pore_vec()
+        self.step = 0
+
+    def _setup_inlet(self):
+        """The super-node: representative inlet pore and the throats leaving the inlet block."""
+        lat = self.lat
+        ci, cj = _inlet_block(lat.n)
+        i0, j0 = min(ci), min(cj)
+        self.rep_petsc = int(lat._petsc_index(np.array([i0]), np.array([j0]))[0])
+        self.rep_local = None
+        if lat.xs <= i0 < lat.xe and lat.ys <= j0 < lat.ye:
+            self.rep_local = (j0 - lat.ys, i0 - lat.xs)
+        # Every throat from an inlet pore to a non-inlet pore, in a global order (inlet pore, S W E N).
+        ext = []
+        for j in sorted(cj):
+            for i in sorted(ci):
+                for d, (dj, di) in enumerate(_DIRS):
+                    if (i + di) not in ci or (j + dj) not in cj:
+                        ext.append((i, j, d))
+        self.ext = ext
+        self.ext_nb_petsc = np.array([lat._petsc_index(np.array([i + _DIRS[d][1]]), np.array([j + _DIRS[d][0]]))[0]
+                                      for i, j, d in ext], dtype=np.int64)
+        # Where each external throat sits in this rank's padded throat arrays (owned inlet cells only).
+        own = np.array([lat.xs <= i < lat.xe and lat.ys <= j < lat.ye for i, j, d in ext], dtype=bool)
+        jj = np.array([j - lat.ys + 1 for i, j, d in ext])
+        ii = np.array([i - lat.xs + 1 for i, j, d in ext])
+        dd = np.array([d for i, j, d in ext])
+        self._ext_own = own
+        self._ext = (jj[own], ii[own], dd[own])
+
+    def _ext_values(self, ge, gn, cs_e, cs_n, dirichlet):
+        """Conductance, capillary source (at the inlet side) and Dirichlet flag of each external
+        throat, summed over ranks (each entry comes from exactly one rank, so the sum is exact)."""
+        jj, ii, dd = self._ext
+        m = len(self.ext)
+        g = np.zeros(m)
+        cap = np.zeros(m)
+        dnb = np.zeros(m)
+        gv = np.zeros(len(jj))
+        cv = np.zeros(len(jj))
+        for d, (row, col, arr, carr, sign) in enumerate((
+                (jj - 1, ii, gn, cs_n, -1.0), (jj, ii - 1, ge, cs_e, -1.0),
+                (jj, ii, ge, cs_e, 1.0), (jj, ii, gn, cs_n, 1.0))):
+            sel = dd == d
+            gv[sel] = arr[row[sel], col[sel]]
+            cv[sel] = sign * carr[row[sel], col[sel]] if np.ndim(carr) else 0.0
+        nb_j = jj + np.array([dj for dj, di in _DIRS])[dd] if len(jj) else jj
+        nb_i = ii + np.array([di for dj, di in _DIRS])[dd] if len(ii) else ii
+        g[self._ext_own] = gv
+        cap[self._ext_own] = cv
+        dnb[self._ext_own] = dirichlet[nb_j, nb_i] if len(jj) else []
+        packed = np.concatenate([g, cap, dnb])
+        out = np.empty_like(packed)
+        self.lat.mpi.Allreduce(packed, out)
+        return out[:m], out[m:2 * m], out[2 * m:] > 0.5
+
+    # ------------------------------------------------------------ one linear solve
+    def _assemble(self, th: Throats, open_e, open_n, dirichlet, value0):
+        lat = self.lat
+        ny, nx = lat.ny, lat.nx
+        ge = th.g_on_e + np.where(open_e, th.g_e, 0.0)
+        gn = th.g_on_n + np.where(open_n, th.g_n, 0.0)
+        gw_, ge_ = ge[1:-1, 0:nx], ge[1:-1, 1:nx + 1]
+        gs_, gn_ = gn[0:ny, 1:-1], gn[1:ny + 1, 1:-1]
+        d_own = lat.owned(dirichlet)
+        d_nb = [dirichlet[0:ny, 1:-1], dirichlet[1:-1, 0:nx], dirichlet[1:-1, 2:], dirichlet[2:, 1:-1]]
+        g_nb = [gs_, gw_, ge_, gn_]
+        inlet_own = lat.owned(lat.inlet)
+        vals = np.zeros((ny, nx, self._width))
+        vals[..., 2] = np.where(d_own | inlet_own, self.g_ref, gs_ + gw_ + ge_ + gn_)
+        for k, g, dn in zip((0, 1, 3, 4), g_nb, d_nb):
+            vals[..., k] = np.where(d_own | dn | inlet_own, 0.0, -g)
+
+        # Capillary sources of open interface throats: b_full += g Pc, b_nonfull -= g Pc.
+        cs_e = np.where(open_e, th.g_e * np.where(np.isfinite(th.pc_e), th.pc_e, 0.0) * th.orient_e, 0.0)
+        cs_n = np.where(open_n, th.g_n * np.where(np.isfinite(th.pc_n), th.pc_n, 0.0) * th.orient_n, 0.0)
+        cap = cs_e[1:-1, 1:nx + 1] - cs_e[1:-1, 0:nx] + cs_n[1:ny + 1, 1:-1] - cs_n[0:ny, 1:-1]
+        b = np.where(d_own, self.g_ref * lat.owned(value0), np.where(inlet_own, 0.0, cap))
+
+        g_x, cap_x, dir_x = self._ext_values(ge, gn, cs_e, cs_n, dirichlet)
+        if self.rep_local is not None:
+            row = vals[self.rep_local]
+            row[:] = 0.0
+            row[0] = g_x.sum()
+            row[1:1 + len(g_x)] = np.where(dir_x, 0.0, -g_x)
+            b[self.rep_local] = self.cfg.injection.rate + cap_x.sum()
+        vals = vals.reshape(ny * nx, self._width)
+        vals = np.take_along_axis(vals, self._perm, axis=1)[self._mask]
+        self.mat.setValuesCSR(self._indptr, self._indices, vals)
+        self.mat.assemble()
+        self.b.getArray()[:] = b.ravel()
+        self.b.assemble()
+        return cs_e, cs_n
+
+    def _ksp_solve(self):
+        _EV_KSP.begin()
+        self.ksp.solve(self.b, self.x)
+        _EV_KSP.end()
+        reason = self.ksp.getConvergedReason()
+        if reason < 0:
+            raise SolverError("flow KSP", self.step, petsc_reason_name(PETSc.KSP.ConvergedReason, reason),
+                              f"{self.ksp.getIterationNumber()} iterations, "
+                              f"residual {self.ksp.getResidualNorm():.3e}")
+        return self.ksp.getIterationNumber()
+
+    # ------------------------------------------------------------ the step's pressure problem
+    def solve(self, step: int, s, trapped, frozen_p, r_e, r_n, p_guess) -> FlowResult:
+        """Pressure, P_in and interface inflows for the padded state arrays of this step.
+
+        ``frozen_p`` (padded) holds the pressure of trapped pores; ``p_guess`` (padded) the previous
+        pressure, used to guess the open interface throats.
+        """
+        self.step = step
+        lat, cfg = self.lat, self.cfg
+        q = cfg.injection.rate
+        _EV_ASSEMBLY.begin()
+        th = classify_throats(cfg, s, trapped, r_e, r_n)
+        _EV_ASSEMBLY.end()
+        dirichlet = lat.outlet | trapped
+        value0 = np.where(trapped, frozen_p, 0.0)
+
+        def driving(p):
+            de = th.orient_e * (p[:, :-1] - p[:, 1:]) - th.pc_e
+            dn = th.orient_n * (p[:-1, :] - p[1:, :]) - th.pc_n
+            return np.where(th.orient_e != 0, de, -np.inf), np.where(th.orient_n != 0, dn, -np.inf)
+
+        de, dn = driving(p_guess)
+        open_e, open_n = de > 0, dn > 0
+        history = []
+        ksp_its, cycled = 0, False
+        for it in range(1, cfg.solver.max_active_set_iterations + 1):
+            if not lat.any(self._owned_any(open_e, open_n)):
+                open_e, open_n = self._open_weakest(th)
+            _EV_ASSEMBLY.begin()
+            self._assemble(th, open_e, open_n, dirichlet, value0)
+            _EV_ASSEMBLY.end()
+            ksp_its += self._ksp_solve()
+            p_in = self._pin(dirichlet, value0)
+            p = lat.padded(lat.da_pore, self.x)
+            de, dn = driving(p)
+            new_e, new_n = de > 0, dn > 0
+            if cycled:
+                break
+            cur = self._owned_bits(new_e, new_n)
+            same = self._owned_bits(open_e, open_n)
+            eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]))
+            if eq[0]:
+                break
+            history.append(same)
+            if eq[1:].any():
+                # Cycle: solve once more with the union of the sets in the cycle (MODEL.md 2.3).
+                first = int(np.argmax(eq[1:]))
+                cycled = True
+                open_e, open_n = self._union(new_e, new_n, history[first:], th)
+                continue
+            open_e, open_n = new_e, new_n
+        else:
+            raise SolverError("flow active set", step, "DIVERGED_ITS",
+                              f"no stable set of open interface throats after {it} iterations")
+
+        # Interface inflows into non-full pores at the converged set (one-sided: max(0, .)).
+        fe = np.where(open_e, th.g_e * np.maximum(de, 0.0), 0.0)
+        fn = np.where(open_n, th.g_n * np.maximum(dn, 0.0), 0.0)
+        ny, nx = lat.ny, lat.nx
+        inflow = (np.where(th.orient_e[1:-1, 0:nx] == 1, fe[1:-1, 0:nx], 0.0)
+                  + np.where(th.orient_e[1:-1, 1:nx + 1] == -1, fe[1:-1, 1:nx + 1], 0.0)
+                  + np.where(th.orient_n[0:ny, 1:-1] == 1, fn[0:ny, 1:-1], 0.0)
+                  + np.where(th.orient_n[1:ny + 1, 1:-1] == -1, fn[1:ny + 1, 1:-1], 0.0))
+        total = lat.sum(inflow.sum())
+        if not total > 0:
+            raise SolverError("flow active set", step, "no invading inflow", f"total {total:.3e}")
+        rescale = q / total
+        return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_e=open_e, open_n=open_n,
+                          ksp_iterations=ksp_its, active_set_iterations=it, flux_rescale=rescale,
+                          cycled=cycled)
+
+    # ------------------------------------------------------------ helpers
+    def _owned_bits(self, oe, on):
+        ny, nx = self.lat.ny, self.lat.nx
+        return np.concatenate([oe[1:-1, 1:nx + 1].ravel(), on[1:ny + 1, 1:-1].ravel()])
+
+    def _owned_any(self, oe, on):
+        return self._owned_bits(oe, on).any()
+
+    def _union(self, oe, on, sets, th):
+        ny, nx = self.lat.ny, self.lat.nx
+        bits = self._owned_bits(oe, on)
+        for h in sets:
+            bits = bits | h
+        # The halo copies must agree with their owners: rebuild them by a ghost exchange of the bits.
+        ne = nx * ny
+        return self._exchange_open(bits[:ne].reshape(ny, nx), bits[ne:].reshape(ny, nx), th)
+
+    def _exchange_open(self, own_e, own_n, th):
+        lat = self.lat
+        vec = lat.throat_vec(own_e.astype(float), own_n.astype(float))
+        pad = lat.padded(lat.da_throat, vec) > 0.5
+        oe = pad[:, :-1, 0] & (th.orient_e != 0)
+        on = pad[:-1, :, 1] & (th.orient_n != 0)
+        vec.destroy()
+        return oe, on
+
+    def _open_weakest(self, th):
+        """Open the untrapped interface throat of lowest entry pressure (no open throat: every full
+        pore sits at P_in, every non-full one at 0, so the first to open is the one of lowest Pc)."""
+        lat, ny, nx = self.lat, self.lat.ny, self.lat.nx
+        pc = np.concatenate([np.where(th.orient_e != 0, th.pc_e, np.inf)[1:-1, 1:nx + 1].ravel(),
+                             np.where(th.orient_n != 0, th.pc_n, np.inf)[1:ny + 1, 1:-1].ravel()])
+        ids = np.concatenate([lat.throat_id_e[1:-1, 1:-1].ravel(), lat.throat_id_n[1:-1, 1:-1].ravel()])
+        k = int(np.argmin(pc)) if pc.size else 0
+        best, tid = lat.minloc(pc[k] if pc.size else np.inf, ids[k] if pc.size else -1)
+        if not np.isfinite(best):
+            raise SolverError("flow active set", self.step, "no untrapped interface throat",
+                              "the invading cluster is sealed off from the outlet")
+        oe = (lat.throat_id_e[:, :-1] == tid) & (th.orient_e != 0)
+        on = (lat.throat_id_n[:-1, :] == tid) & (th.orient_n != 0)
+        return oe, on
+
+    def _pin(self, dirichlet, value0) -> float:
+        """P_in from the super-node; set inlet and Dirichlet pores to their exact values (the KSP
+        solves the decoupled rows only to tolerance).  Returns P_in on every rank."""
+        lat = self.lat
+        x = self.x.getArray()
+        p_in = x[np.ravel_multi_index(self.rep_local, (lat.ny, lat.nx))] if self.rep_local is not None else 0.0
+        p_in = lat.sum(p_in)
+        d = lat.owned(dirichlet).ravel()
+        x[d] = lat.owned(value0).ravel()[d]
+        x[lat.owned(lat.inlet).ravel()] = p_in
+        self.x.assemble()
+        return p_in
+
+
+def _inlet_block(n):
+    from .lattice import inlet_indices
+    ci, cj = inlet_indices(n)
+    return [int(v) for v in ci], [int(v) for v in cj]

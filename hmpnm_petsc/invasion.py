@@ -1,0 +1,110 @@
+"""Invasion: saturation update, time step, trapping and percolation (MODEL.md 2.4-2.6).
+
+Everything works on owned numpy blocks plus global reductions; the only exchange is the ghost
+layer of the reachability flags in :func:`find_trapped`.
+"""
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .lattice import Lattice
+
+_EV_TRAP = PETSc.Log.Event("hmpnm.trapping")
+
+
+def fill_times(s, inflow, pore_volume: float):
+    """Time [s] each pore needs to fill at its current inflow: (1 - S) V / I; inf where I <= 0."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(inflow > 0, (1.0 - s) * pore_volume / np.where(inflow > 0, inflow, 1.0), np.inf)
+
+
+def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float = 0.0):
+    """The event step: ``dt = min_j (1 - S_j) V / I_j`` over owned non-full pores, capped so that
+    ``max dS <= ds_max`` and ``dt <= dt_max`` (0: no cap).
+
+    Returns ``(dt, filled)``: the step [s] and the natural index of the pore that fills in it
+    (ties broken by the lower index), or -1 when a cap made the step shorter than the next fill.
+    """
+    tf = fill_times(s, inflow, lat.pore_volume)
+    k = int(np.argmin(tf)) if tf.size else 0
+    local_t = float(tf.ravel()[k]) if tf.size else np.inf
+    local_i = int(lat.owned(lat.natural_index).ravel()[k]) if tf.size else -1
+    dt, filled = lat.minloc(local_t, local_i)
+    if not np.isfinite(dt):
+        return dt, -1
+    cap = np.inf
+    if ds_max < 1.0:
+        rate = lat.max((inflow / lat.pore_volume).max() if inflow.size else 0.0)
+        if rate > 0:
+            cap = ds_max / rate
+    if dt_max > 0:
+        cap = min(cap, dt_max)
+    if cap < dt:
+        return cap, -1
+    return dt, filled
+
+
+def advance_saturation(lat: Lattice, s, inflow, dt: float, filled: int) -> None:
+    """S_j += I_j dt / V in place; the filling pore is set to exactly 1 (its S + I dt / V is 1 up
+    to round-off); no pore exceeds 1."""
+    s += inflow * dt / lat.pore_volume
+    if filled >= 0:
+        s[lat.owned(lat.natural_index) == filled] = 1.0
+    np.minimum(s, 1.0, out=s)
+
+
+def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
+    """Owned mask of non-full pores with no path of non-full pores to the outlet ring.
+
+    Connected components of the owned non-full pores are labelled locally (scipy); a component is
+    reached if it holds an outlet pore or touches a reached ghost neighbour.  Reach flags are
+    exchanged through the ghost layer until no rank changes, so the result is the same on any
+    number of ranks.  ``full`` is the owned full mask.
+    """
+    _EV_TRAP.begin()
+    ny, nx = lat.ny, lat.nx
+    wet = ~full                                     # non-full pores carry defending fluid
+    idx = np.arange(ny * nx).reshape(ny, nx)
+    he = wet[:, :-1] & wet[:, 1:]
+    ve = wet[:-1, :] & wet[1:, :]
+    rows = np.concatenate([idx[:, :-1][he], idx[:-1, :][ve]])
+    cols = np.concatenate([idx[:, 1:][he], idx[1:, :][ve]])
+    graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(ny * nx, ny * nx))
+    ncomp, labels = connected_components(graph, directed=False)
+    labels = labels.reshape(ny, nx)
+    reached_comp = np.zeros(ncomp, dtype=bool)
+    reached_comp[labels[wet & lat.owned(lat.outlet)]] = True
+
+    # Wet ghost neighbours are needed once; reach flags are exchanged until they settle.
+    wet_vec = lat.pore_vec(wet)
+    wet_pad = lat.padded(lat.da_pore, wet_vec) > 0.5
+    flag = lat.pore_vec()
+    sides = [(wet_pad[0:ny, 1:-1], (slice(0, ny), slice(1, nx + 1))),     # south halo
+             (wet_pad[2:, 1:-1], (slice(2, ny + 2), slice(1, nx + 1))),    # north
+             (wet_pad[1:-1, 0:nx], (slice(1, ny + 1), slice(0, nx))),      # west
+             (wet_pad[1:-1, 2:], (slice(1, ny + 1), slice(2, nx + 2)))]    # east
+    while True:
+        reached = wet & reached_comp[labels]
+        lat.pores(flag)[:] = reached
+        flag.assemble()
+        pad = lat.padded(lat.da_pore, flag) > 0.5
+        touch = np.zeros((ny, nx), dtype=bool)
+        for nb_wet, sl in sides:
+            touch |= nb_wet & pad[sl]
+        new = np.unique(labels[wet & touch])
+        new = new[~reached_comp[new]]
+        reached_comp[new] = True
+        if not lat.any(new.size > 0):
+            break
+    wet_vec.destroy()
+    flag.destroy()
+    _EV_TRAP.end()
+    return wet & ~(wet & reached_comp[labels])
+
+
+def percolated(lat: Lattice, full: np.ndarray) -> bool:
+    """Breakthrough: some outlet-ring pore is full (MODEL.md 2.6)."""
+    return lat.any((full & lat.owned(lat.outlet)).any())

@@ -1,0 +1,240 @@
+"""The distributed lattice: PETSc DMDAs, ownership, index maps and the disorder draw.
+
+Geometry (MODEL.md section 1): N x N pores ``P(i,j)`` centred at ``((i+1/2) 2a, (j+1/2) 2a)``,
+(N+1) x (N+1) grain centres (nodes) ``G(i,j)`` at ``(2a i, 2a j)``.  Every pore owns the data of its
+*east* throat ``P(i,j)-P(i+1,j)`` (the x-throat) and its *north* throat ``P(i,j)-P(i,j+1)`` (the
+y-throat); these ride as the two dof of a companion DMDA with the same decomposition.  The node DMDA
+has ownership ranges matched to the pores: a rank owning pore columns ``[xs, xe)`` owns node columns
+``[xs, xe)``, plus column N on the last rank.
+
+Owned blocks are handled as numpy arrays indexed ``[j, i]`` (y first, x fastest), which is the DMDA
+memory layout.  Many per-step computations need one layer of neighbours; :meth:`Lattice.padded`
+returns the owned block with a one-cell halo on every side, filled from the ghost region where the
+neighbour is inside the lattice and with ``fill`` outside it.  Halo cells outside the lattice therefore
+never need special cases: their throats have zero aperture and zero conductance.
+"""
+from __future__ import annotations
+
+import numpy as np
+from petsc4py import PETSc
+
+from .config import Config
+
+EAST, NORTH = 0, 1
+
+
+def philox_uniform(seed: int, start: int, count: int) -> np.ndarray:
+    """Uniform [0,1) numbers ``start .. start+count-1`` of the Philox stream keyed by ``seed``.
+
+    Equal to ``numpy.random.Generator(numpy.random.Philox(key=seed)).random(start + count)[start:]``
+    without generating the prefix: Philox-4x64 yields four 64-bit words per counter value and
+    ``Generator.random`` consumes one word per double, so we advance the counter by ``start // 4``
+    and drop ``start % 4`` values.
+    """
+    bitgen = np.random.Philox(key=seed)
+    bitgen.advance(start // 4)
+    skip = start % 4
+    return np.random.Generator(bitgen).random(skip + count)[skip:]
+
+
+def draw_apertures(n: int, a: float, disorder: float, seed: int, rows_x, rows_y, cols_x, cols_y):
+    """Initial throat radii r [m] for the owned part of the x- and y-throat grids.
+
+    Throat k (global numbering of MODEL.md section 1) gets ``r_k = a/2 (1 + lambda (2 u_k - 1))``
+    with ``u_k`` the k-th number of :func:`philox_uniform`.  x-throats occupy k in [0, N(N-1)),
+    y-throats k in [N(N-1), 2N(N-1)).  The owned x-throat block is rows ``rows_x`` by columns
+    ``cols_x`` of the (N, N-1) grid; the y block likewise of the (N-1, N) grid.  The loop runs over
+    owned *rows* once at start-up, never per step.
+    """
+    def block(rows, cols, offset, width):
+        out = np.empty((len(rows), len(cols)))
+        if len(cols) == 0:
+            return out
+        for r, j in enumerate(rows):
+            out[r] = philox_uniform(seed, offset + cols[0] + width * j, len(cols))
+        return 0.5 * a * (1.0 + disorder * (2.0 * out - 1.0))
+
+    rx = block(rows_x, cols_x, 0, n - 1)
+    ry = block(rows_y, cols_y, n * (n - 1), n)
+    return rx, ry
+
+
+class Lattice:
+    """Pores, throats and nodes of an N x N lattice distributed over ``comm``.
+
+    Attributes (owned block of pores): ``xs, xe, ys, ye`` (global index ranges), ``nx, ny``;
+    ``da_pore`` (dof 1), ``da_throat`` (dof 2: east, north), ``da_node`` (dof 2: u_x, u_y).
+    Static masks and indices are kept as padded arrays (halo 1, see module doc).
+    """
+
+    def __init__(self, cfg: Config, comm=None):
+        comm = comm or PETSc.COMM_WORLD
+        self.cfg = cfg
+        self.comm = comm
+        self.mpi = comm.tompi4py()
+        n = self.n = cfg.lattice.n
+        self.a = cfg.a
+        self.t = cfg.t
+        self.l = 2.0 * cfg.a
+        self.pore_volume = cfg.pore_volume
+
+        self.da_pore = PETSc.DMDA().create(dim=2, sizes=(n, n), dof=1, stencil_width=1,
+                                           stencil_type=PETSc.DMDA.StencilType.BOX, comm=comm)
+        self.da_throat = self.da_pore.duplicate(dof=2)
+        lx, ly = (np.asarray(r, dtype=int) for r in self.da_pore.getOwnershipRanges())
+        self.proc_x, self.proc_y = len(lx), len(ly)
+        nlx, nly = lx.copy(), ly.copy()
+        nlx[-1] += 1
+        nly[-1] += 1
+        self.da_node = PETSc.DMDA().create(dim=2, sizes=(n + 1, n + 1), dof=2, stencil_width=1,
+                                           stencil_type=PETSc.DMDA.StencilType.BOX,
+                                           ownership_ranges=(tuple(nlx), tuple(nly)), comm=comm)
+        (self.xs, self.xe), (self.ys, self.ye) = self.da_pore.getRanges()
+        self.nx, self.ny = self.xe - self.xs, self.ye - self.ys
+        (self.nxs, self.nxe), (self.nys, self.nye) = self.da_node.getRanges()
+        assert self.nxs == self.xs and self.nys == self.ys, "node and pore ownership must match"
+
+        # PETSc global index of every pore, from the ownership table (ranks ordered x fastest).
+        self._x_starts = np.concatenate([[0], np.cumsum(lx)])
+        self._y_starts = np.concatenate([[0], np.cumsum(ly)])
+        sizes = np.outer(ly, lx).ravel()
+        self._rank_offset = np.concatenate([[0], np.cumsum(sizes)])
+        self._lx, self._ly = lx, ly
+
+        # Padded global coordinates of the owned block plus halo.
+        self.pi = np.arange(self.xs - 1, self.xe + 1)          # global i of padded columns
+        self.pj = np.arange(self.ys - 1, self.ye + 1)          # global j of padded rows
+        I, J = np.meshgrid(self.pi, self.pj)
+        self.inside = (I >= 0) & (I < n) & (J >= 0) & (J < n)
+        self.I, self.J = I, J
+        self.petsc_index = np.where(self.inside, self._petsc_index(np.clip(I, 0, n - 1),
+                                                                   np.clip(J, 0, n - 1)), -1)
+        self.natural_index = np.where(self.inside, I + n * J, -1)
+        self.outlet = self.inside & ((I == 0) | (J == 0) | (I == n - 1) | (J == n - 1))
+        self.inlet = self.inside & _inlet_mask(n, I, J)
+        # Global throat ids of the east (x) and north (y) throat of every padded cell; -1 = none.
+        self.throat_id_e = np.where(self.inside & (I < n - 1), I + (n - 1) * J, -1)
+        self.throat_id_n = np.where(self.inside & (J < n - 1), n * (n - 1) + I + n * J, -1)
+        self.n_inlet = int(self.mpi.allreduce(int(self.owned(self.inlet).sum())))
+
+        # Local vectors reused for ghost exchanges, one per DM.
+        self._lvec = {id(self.da_pore): self.da_pore.createLocalVec(),
+                      id(self.da_throat): self.da_throat.createLocalVec(),
+                      id(self.da_node): self.da_node.createLocalVec()}
+
+    # ---------------------------------------------------------------- index helpers
+    def _petsc_index(self, i, j):
+        px = np.searchsorted(self._x_starts, i, side="right") - 1
+        py = np.searchsorted(self._y_starts, j, side="right") - 1
+        rank = px + self.proc_x * py
+        return self._rank_offset[rank] + (i - self._x_starts[px]) + self._lx[px] * (j - self._y_starts[py])
+
+    def owned(self, padded: np.ndarray) -> np.ndarray:
+        """The owned block (a view) of a padded array."""
+        return padded[1:-1, 1:-1]
+
+    def center(self) -> tuple[float, float]:
+        """Lattice centre [m] (the inlet is the block of pores around it)."""
+        return self.n * self.a, self.n * self.a
+
+    # ---------------------------------------------------------------- vectors
+    def pore_vec(self, owned: np.ndarray | None = None) -> PETSc.Vec:
+        vec = self.da_pore.createGlobalVec()
+        if owned is not None:
+            vec.getArray()[:] = np.asarray(owned, dtype=float).ravel()
+            vec.assemble()
+        return vec
+
+    def throat_vec(self, east: np.ndarray, north: np.ndarray) -> PETSc.Vec:
+        vec = self.da_throat.createGlobalVec()
+        arr = vec.getArray().reshape(self.ny, self.nx, 2)
+        arr[..., EAST] = east
+        arr[..., NORTH] = north
+        vec.assemble()
+        return vec
+
+    @staticmethod
+    def view(vec: PETSc.Vec, ny: int, nx: int, dof: int = 1) -> np.ndarray:
+        """Writable numpy view of the owned block of a global DMDA vector, indexed [j, i(, dof)]."""
+        arr = vec.getArray()
+        return arr.reshape(ny, nx) if dof == 1 else arr.reshape(ny, nx, dof)
+
+    def pores(self, vec: PETSc.Vec) -> np.ndarray:
+        return self.view(vec, self.ny, self.nx)
+
+    def throats(self, vec: PETSc.Vec) -> np.ndarray:
+        return self.view(vec, self.ny, self.nx, 2)
+
+    def padded(self, da: PETSc.DMDA, gvec: PETSc.Vec, fill: float = 0.0) -> np.ndarray:
+        """Owned block plus a one-cell halo (ghost values inside the lattice, ``fill`` outside)."""
+        lvec = self._lvec[id(da)]
+        da.globalToLocal(gvec, lvec)
+        dof = da.getDof()
+        (gxs, gys), (gnx, gny) = da.getGhostCorners()
+        (xs, xe), (ys, ye) = da.getRanges()
+        local = lvec.getArray(readonly=True).reshape(gny, gnx, dof)
+        out = np.full((ye - ys + 2, xe - xs + 2, dof), fill, dtype=float)
+        oy, ox = gys - (ys - 1), gxs - (xs - 1)
+        out[oy:oy + gny, ox:ox + gnx] = local
+        return out[..., 0] if dof == 1 else out
+
+    # ---------------------------------------------------------------- disorder
+    def initial_apertures(self) -> tuple[np.ndarray, np.ndarray]:
+        """Owned (ny, nx) arrays of the east and north throat radii [m]; 0 where no throat exists."""
+        n, cfg = self.n, self.cfg.lattice
+        rows = np.arange(self.ys, self.ye)
+        cols_x = np.arange(self.xs, min(self.xe, n - 1))
+        rows_y = np.arange(self.ys, min(self.ye, n - 1))
+        cols = np.arange(self.xs, self.xe)
+        rx, ry = draw_apertures(n, self.a, cfg.disorder, cfg.seed, rows, rows_y, cols_x, cols)
+        east = np.zeros((self.ny, self.nx))
+        north = np.zeros((self.ny, self.nx))
+        east[:, :len(cols_x)] = rx
+        north[:len(rows_y), :] = ry
+        return east, north
+
+    # ---------------------------------------------------------------- reductions
+    def sum(self, value) -> float:
+        return self.mpi.allreduce(float(value))
+
+    def isum(self, value) -> int:
+        return self.mpi.allreduce(int(value))
+
+    def max(self, value) -> float:
+        return self.mpi.allreduce(float(value), op=_MPI().MAX)
+
+    def min(self, value) -> float:
+        return self.mpi.allreduce(float(value), op=_MPI().MIN)
+
+    def any(self, flag) -> bool:
+        return bool(self.mpi.allreduce(bool(flag), op=_MPI().LOR))
+
+    def all_of(self, flags: np.ndarray) -> np.ndarray:
+        """Element-wise logical AND of a boolean array of the same length on every rank."""
+        out = np.empty(len(flags), dtype=np.int32)
+        self.mpi.Allreduce(np.ascontiguousarray(flags, dtype=np.int32), out, op=_MPI().MIN)
+        return out.astype(bool)
+
+    def minloc(self, value: float, index: int) -> tuple[float, int]:
+        """Global minimum of ``(value, index)`` pairs, ties broken by the lower index."""
+        pairs = self.mpi.allgather((float(value), int(index)))
+        return min(pairs)
+
+
+def inlet_indices(n: int):
+    """The i (and j) values of the inlet block (MODEL.md section 1)."""
+    if n % 2 == 0:
+        c = [n // 2 - 1, n // 2]
+    else:
+        c = [n // 2, n // 2 + 1]
+    return np.array(c), np.array(c)
+
+
+def _inlet_mask(n, I, J):
+    ci, cj = inlet_indices(n)
+    return np.isin(I, ci) & np.isin(J, cj)
+
+
+def _MPI():
+    from mpi4py import MPI
+    return MPI

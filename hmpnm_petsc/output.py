@@ -1,0 +1,142 @@
+"""HDF5 output: time series and field snapshots in natural (global) order.
+
+Layout (docs/file-format.md): file attributes ``format_version, config, percolated, n_ranks``;
+``/series/<name>`` one row per completed step; ``/fields/<group>/<name>`` arrays indexed ``[j, i]``.
+Under mpirun with an MPI-enabled h5py every rank writes its own block of each field (driver
+``mpio``); no rank holds a global field.  On one process the file is written serially.  When h5py
+lacks MPI but several ranks run, blocks are gathered to rank 0 (a fallback, announced once).
+"""
+from __future__ import annotations
+
+import os
+
+import h5py
+import numpy as np
+from petsc4py import PETSc
+
+from .config import FORMAT_VERSION
+from .simulation import INT_SERIES, SERIES
+
+_EV_OUTPUT = PETSc.Log.Event("hmpnm.output")
+
+
+def field_blocks(sim) -> dict:
+    """Owned blocks of the output fields: name -> (global shape, row range, col range, array)."""
+    lat, st = sim.lat, sim.state
+    n = lat.n
+    rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
+    out = {"saturation": ((n, n), rows, cols, lat.pores(st.s).copy()),
+           "pressure": ((n, n), rows, cols, lat.pores(st.p).copy())}
+    return out
+
+
+def aperture_blocks(lat, rvec, suffix="") -> dict:
+    """The x-throat (N, N-1) and y-throat (N-1, N) aperture grids of a throat vector."""
+    n = lat.n
+    r = lat.throats(rvec)
+    cx = (lat.xs, min(lat.xe, n - 1))
+    ry = (lat.ys, min(lat.ye, n - 1))
+    return {"aperture_x" + suffix: ((n, n - 1), (lat.ys, lat.ye), cx, r[:, :cx[1] - cx[0], 0].copy()),
+            "aperture_y" + suffix: ((n - 1, n), ry, (lat.xs, lat.xe), r[:ry[1] - ry[0], :, 1].copy())}
+
+
+class Writer:
+    """Owns ``DIR/run.h5`` for the duration of a run (all methods are collective)."""
+
+    def __init__(self, directory: str, sim_cfg, lat, mode: str = "w"):
+        self.lat, self.comm = lat, lat.mpi
+        self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
+        if self.rank == 0:
+            os.makedirs(directory, exist_ok=True)
+        self.comm.Barrier()
+        self.path = os.path.join(directory, "run.h5")
+        self.parallel = self.size > 1 and h5py.get_config().mpi
+        self.gather = self.size > 1 and not self.parallel
+        if self.gather and self.rank == 0:
+            PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")
+        if self.parallel:
+            self.h5 = h5py.File(self.path, mode, driver="mpio", comm=self.comm)
+        elif self.rank == 0:
+            self.h5 = h5py.File(self.path, mode)
+        else:
+            self.h5 = None
+        self._pending: list[dict] = []
+        self._written = 0
+        if mode == "w":
+            self._attrs(format_version=np.int64(FORMAT_VERSION), config=sim_cfg.to_toml(),
+                        percolated=False, n_ranks=np.int64(self.size))
+            for name in SERIES:
+                dtype = np.int64 if name in INT_SERIES else np.float64
+                self._call("create_dataset", f"series/{name}", shape=(0,), maxshape=(None,),
+                           chunks=(1024,), dtype=dtype)
+
+    # ------------------------------------------------------------ primitives
+    def _call(self, method, *args, **kw):
+        if self.h5 is not None:
+            getattr(self.h5, method)(*args, **kw)
+
+    def _attrs(self, **attrs):
+        if self.h5 is not None:
+            for k, v in attrs.items():
+                self.h5.attrs[k] = v
+
+    def write_blocks(self, group: str, blocks: dict) -> None:
+        _EV_OUTPUT.begin()
+        for name, (shape, (r0, r1), (c0, c1), data) in blocks.items():
+            path = f"fields/{group}/{name}"
+            if self.gather:
+                parts = self.comm.gather(((r0, r1), (c0, c1), data), root=0)
+                if self.rank == 0:
+                    full = np.zeros(shape + data.shape[2:])
+                    for (a0, a1), (b0, b1), d in parts:
+                        full[a0:a1, b0:b1] = d
+                    self.h5.create_dataset(path, data=full)
+                continue
+            if path in self.h5:           # collective on every rank in mpio mode
+                del self.h5[path]
+            ds = self.h5.create_dataset(path, shape=shape + data.shape[2:], dtype=np.float64)
+            if r1 > r0 and c1 > c0:
+                ds[r0:r1, c0:c1] = data
+        _EV_OUTPUT.end()
+
+    # ------------------------------------------------------------ run-level API
+    def initial(self, sim) -> None:
+        self.write_blocks("initial", aperture_blocks(sim.lat, sim.state.r0))
+
+    def snapshot(self, group: str, sim) -> None:
+        blocks = field_blocks(sim)
+        blocks.update(aperture_blocks(sim.lat, sim.state.r))
+        self.write_blocks(group, blocks)
+        self.flush()
+
+    def append_series(self, row: dict) -> None:
+        self._pending.append(row)
+        if len(self._pending) >= 256:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        _EV_OUTPUT.begin()
+        n0, n1 = self._written, self._written + len(self._pending)
+        for name in SERIES:
+            if self.h5 is None:
+                continue
+            ds = self.h5[f"series/{name}"]
+            ds.resize((n1,))
+            if self.rank == 0:
+                ds[n0:n1] = np.array([r[name] for r in self._pending], dtype=ds.dtype)
+        self._written = n1
+        self._pending.clear()
+        if self.h5 is not None:
+            self.h5.flush()
+        _EV_OUTPUT.end()
+
+    def close(self, sim=None) -> None:
+        if sim is not None:
+            self.snapshot("final", sim)
+            self._attrs(percolated=bool(sim.state.percolated))
+        self.flush()
+        if self.h5 is not None:
+            self.h5.close()
+            self.h5 = None

@@ -1,0 +1,177 @@
+"""The coupled step loop: owns the state, calls flow, invasion (and mechanics) in order.
+
+One step (MODEL.md section 4): classify throats and solve the pressure with the rate constraint,
+take the event time step and update saturations, detect trapping, check percolation, then let the
+mechanics (when enabled) move the grains and update the apertures for the next step.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+from petsc4py import PETSc
+
+from .config import Config
+from .flow import PressureSolver
+from .invasion import advance_saturation, event_time_step, find_trapped, percolated
+from .lattice import EAST, NORTH, Lattice
+
+_STAGE_STEP = None
+
+INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations")
+FLOAT_SERIES = ("time", "p_in", "invaded_volume", "saturation", "front_radius", "flux_rescale",
+                "wall_time")
+SERIES = INT_SERIES + FLOAT_SERIES
+
+
+@dataclass
+class State:
+    """Everything that evolves.  Fields are PETSc Vecs on the lattice's DMs (owned blocks in global
+    PETSc order); scalars are replicated on every rank."""
+    s: PETSc.Vec            #: saturation S of the invading fluid, per pore
+    trapped: PETSc.Vec      #: 1.0 for trapped pores
+    p: PETSc.Vec            #: pressure [Pa] of the last solve; trapped pores keep their frozen value
+    r: PETSc.Vec            #: throat radii [m] (dof east, north)
+    r0: PETSc.Vec           #: initial throat radii [m]
+    step: int = 0
+    time: float = 0.0
+    p_in: float = 0.0
+    percolated: bool = False
+
+    @classmethod
+    def initial(cls, lat: Lattice) -> "State":
+        s = lat.pore_vec(lat.owned(lat.inlet).astype(float))
+        east, north = lat.initial_apertures()
+        return cls(s=s, trapped=lat.pore_vec(), p=lat.pore_vec(), r=lat.throat_vec(east, north),
+                   r0=lat.throat_vec(east, north))
+
+
+class Simulation:
+    """Runs the step loop of one configuration on one lattice, writing through ``writer``."""
+
+    def __init__(self, cfg: Config, lat: Lattice, writer=None, state: State | None = None):
+        self.cfg, self.lat, self.writer = cfg, lat, writer
+        self.state = state or State.initial(lat)
+        self.flow = PressureSolver(lat, cfg)
+        self.mechanics = None
+        self.series: dict[str, list] = {k: [] for k in SERIES}
+        self._t0 = _time.perf_counter()
+        self._last_print = (self._t0, 0, 0.0)
+        self.last_flow = None
+
+    # ------------------------------------------------------------ measures
+    def n_full(self) -> int:
+        return self.lat.isum((self.lat.pores(self.state.s) >= 1.0).sum())
+
+    def invaded_volume(self) -> float:
+        """sum_j S_j V [m^3], inlet included."""
+        return self.lat.sum(self.lat.pores(self.state.s).sum()) * self.lat.pore_volume
+
+    def front_radius(self) -> float:
+        """Largest distance [m] from the lattice centre to the centre of a full pore."""
+        lat = self.lat
+        full = lat.pores(self.state.s) >= 1.0
+        x = (lat.owned(lat.I) + 0.5) * lat.l - lat.center()[0]
+        y = (lat.owned(lat.J) + 0.5) * lat.l - lat.center()[1]
+        d = np.hypot(x, y)[full]
+        return lat.max(d.max() if d.size else 0.0)
+
+    # ------------------------------------------------------------ one step
+    def step(self) -> None:
+        lat, st, cfg = self.lat, self.state, self.cfg
+        k = st.step + 1
+        s_pad = lat.padded(lat.da_pore, st.s)
+        trapped_pad = lat.padded(lat.da_pore, st.trapped) > 0.5
+        p_pad = lat.padded(lat.da_pore, st.p)
+        r_pad = lat.padded(lat.da_throat, st.r)
+        res = self.flow.solve(k, s_pad, trapped_pad, p_pad, r_pad[..., EAST], r_pad[..., NORTH], p_pad)
+        self.last_flow = res
+
+        s = lat.pores(st.s)
+        dt, filled = event_time_step(lat, s, res.inflow, cfg.run.ds_max, cfg.run.dt_max)
+        dt, filled = self._cap_to_end(dt, filled)
+        advance_saturation(lat, s, res.inflow, dt, filled)
+        st.s.assemble()
+        lat.pores(st.p)[:] = lat.owned(res.p)
+        st.p.assemble()
+        full = s >= 1.0
+        if filled >= 0:
+            lat.pores(st.trapped)[:] = find_trapped(lat, full)
+            st.trapped.assemble()
+        st.time += dt
+        st.step = k
+        st.p_in = res.p_in
+        st.percolated = percolated(lat, full)
+        if self.mechanics is not None:
+            self.mechanics.update(st)
+        self._record(res)
+
+    def _cap_to_end(self, dt, filled):
+        run, q, t = self.cfg.run, self.cfg.injection.rate, self.state.time
+        limits = []
+        if run.end_time > 0:
+            limits.append(run.end_time - t)
+        if run.end_volume > 0:
+            limits.append(run.end_volume / q - t)
+        for lim in limits:
+            if lim < dt:
+                dt, filled = max(lim, 0.0), -1
+        return dt, filled
+
+    def _record(self, res) -> None:
+        st, lat = self.state, self.lat
+        row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=self.invaded_volume(),
+                   saturation=self.invaded_volume() / (lat.n * lat.n * lat.pore_volume),
+                   n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
+                   flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
+                   front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
+                   wall_time=_time.perf_counter() - self._t0)
+        for key in SERIES:
+            self.series[key].append(row[key])
+        if self.writer is not None:
+            self.writer.append_series(row)
+
+    # ------------------------------------------------------------ the loop
+    def finished(self) -> bool:
+        run, st = self.cfg.run, self.state
+        if run.stop_at_percolation and st.percolated:
+            return True
+        if run.max_steps and st.step >= run.max_steps:
+            return True
+        eps = 1e-12
+        if run.end_time and st.time >= run.end_time * (1 - eps):
+            return True
+        if run.end_volume and st.time * self.cfg.injection.rate >= run.end_volume * (1 - eps):
+            return True
+        return False
+
+    def run(self) -> State:
+        every = self.cfg.output.every
+        while not self.finished():
+            self.step()
+            if self.writer is not None and every and self.state.step % every == 0:
+                self.writer.snapshot(f"step_{self.state.step}", self)
+            self._progress()
+        self._progress(force=True)
+        return self.state
+
+    def _progress(self, force: bool = False) -> None:
+        period = self.cfg.output.progress_seconds
+        if period <= 0 or not self.series["step"]:
+            return
+        now = _time.perf_counter()
+        t_last, step_last, r_last = self._last_print
+        if not force and now - t_last < period:
+            return
+        st = self.state
+        radius = self.series["front_radius"][-1]
+        rate = (st.step - step_last) / max(now - t_last, 1e-12)
+        r_perc = (self.lat.n - 1) * self.lat.a
+        speed = (radius - r_last) / max(now - t_last, 1e-12)
+        eta = (r_perc - radius) / speed if speed > 0 else math.inf
+        PETSc.Sys.Print(f"step {st.step:7d}  t {st.time:10.4e} s  P_in {st.p_in:10.4e} Pa  "
+                        f"S {self.series['saturation'][-1]:6.4f}  front {radius / self.lat.a:6.1f} a  "
+                        f"{rate:7.1f} steps/s  ETA {eta:7.0f} s" + ("  percolated" if st.percolated else ""))
+        self._last_print = (now, st.step, radius)
