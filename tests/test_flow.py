@@ -1,0 +1,103 @@
+"""Flow core: radial Darcy solution, symmetry, volume balance, active set, viscous trend."""
+import math
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from hmpnm_petsc.config import Config
+from hmpnm_petsc.flow import conductance, entry_pressure, effective_viscosity
+from hmpnm_petsc.lattice import Lattice, inlet_indices
+from hmpnm_petsc.simulation import Simulation
+
+from conftest import small_case
+
+HOMOGENEOUS = ["lattice.disorder=0.0", "fluids.ift=0.0", "fluids.mu_in=1e-3", "fluids.mu_def=1e-3"]
+
+
+def radial_reference(n, a, mu, q):
+    """P_in and pressure field of single-phase flow on the lattice, by a plain scipy solve of the
+    graph Laplacian (inlet block at 1, outlet ring at 0, then scaled to rate q)."""
+    g = math.pi * (a / 2) ** 4 / (16 * a * mu)
+    idx = np.arange(n * n).reshape(n, n)              # [j, i] -> i + n j
+    rows = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
+    cols = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
+    w = np.full(rows.size, g)
+    A = sp.coo_matrix((w, (rows, cols)), shape=(n * n, n * n))
+    A = A + A.T
+    L = sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A
+    J, I = np.divmod(np.arange(n * n), n)
+    ci, cj = inlet_indices(n)
+    inlet = np.isin(I, ci) & np.isin(J, cj)
+    outlet = (I == 0) | (J == 0) | (I == n - 1) | (J == n - 1)
+    free = ~inlet & ~outlet
+    L = L.tocsr()
+    p = np.zeros(n * n)
+    p[inlet] = 1.0
+    p[free] = spla.spsolve(L[free][:, free].tocsc(), -L[free][:, inlet] @ p[inlet])
+    q1 = (L @ p)[inlet].sum()                          # outflow of the inlet block at unit pressure
+    return q / q1, (q / q1) * p.reshape(n, n)
+
+
+def test_pore_scale_models():
+    a, mu = 1e-3, 1e-3
+    assert conductance(a / 2, mu, a) == pytest.approx(math.pi * (a / 2) ** 4 / (16 * a * mu), rel=1e-15)
+    assert entry_pressure(np.array([5e-4]), 0.045)[0] == pytest.approx(180.0)
+    assert np.isinf(entry_pressure(np.array([0.0]), 0.045)[0])
+    assert effective_viscosity(1.0, 0.0, 1e-2, 1e-3) == pytest.approx(5.5e-3)
+
+
+@pytest.mark.parametrize("n", [12, 15])
+def test_first_step_is_radial_darcy(n):
+    cfg = Config.load(None, [f"lattice.n={n}", *HOMOGENEOUS])
+    lat = Lattice(cfg)
+    sim = Simulation(cfg, lat)
+    sim.step()
+    p_ref_in, p_ref = radial_reference(n, cfg.a, 1e-3, cfg.injection.rate)
+    assert sim.state.p_in == pytest.approx(p_ref_in, rel=1e-6)
+    p = lat.pores(sim.state.p)
+    np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-6 * p_ref_in)
+    if n % 2 == 0:     # the inlet block is centred: the field is symmetric under 90 degree rotation
+        np.testing.assert_allclose(p, np.rot90(p), rtol=0, atol=1e-9 * p_ref_in)
+        np.testing.assert_allclose(p, p.T, rtol=0, atol=1e-9 * p_ref_in)
+
+
+@pytest.mark.parametrize("np_", [2, 3])
+def test_radial_darcy_under_mpi(tmp_path, np_):
+    n = 16
+    series, fields, attrs = small_case(tmp_path, "rad", [f"lattice.n={n}", "run.max_steps=1",
+                                                         "output.every=1", *HOMOGENEOUS], np_=np_)
+    p_ref_in, p_ref = radial_reference(n, 1e-3, 1e-3, 1e-6)
+    assert attrs["n_ranks"] == np_
+    assert series["p_in"][0] == pytest.approx(p_ref_in, rel=1e-6)
+    p = fields["step_1"]["pressure"]
+    np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-6 * p_ref_in)
+    np.testing.assert_allclose(p, np.rot90(p), rtol=0, atol=1e-9 * p_ref_in)
+
+
+def test_volume_balance_every_step(tmp_path):
+    series, fields, attrs = small_case(tmp_path, "vb", ["lattice.n=20"])
+    cfg = Config.from_toml(attrs["config"])
+    V, q = cfg.pore_volume, cfg.injection.rate
+    expected = 4 * V + q * series["time"]
+    np.testing.assert_allclose(series["invaded_volume"], expected, rtol=1e-9, atol=0)
+    assert fields["final"]["saturation"].sum() * V == pytest.approx(series["invaded_volume"][-1], rel=1e-12)
+    np.testing.assert_allclose(series["flux_rescale"], 1.0, atol=1e-8)
+    # one pore fills per event step, so n_full climbs by one each step
+    np.testing.assert_array_equal(np.diff(series["n_full"]), 1)
+    assert attrs["percolated"] and series["step"][-1] == len(series["step"])
+    sat = fields["final"]["saturation"]
+    ring = np.concatenate([sat[0], sat[-1], sat[:, 0], sat[:, -1]])
+    assert (ring == 1.0).sum() == 1                   # stopped at the first full outlet pore
+    assert ((sat >= 0) & (sat <= 1)).all()
+
+
+def test_viscous_fingering_vs_stable_displacement(tmp_path):
+    """MODEL.md section 5 trend 3: M = 0.01 fingers (low saturation at percolation), M = 10 does not."""
+    sat = {}
+    for mu in (1e-5, 1e-2):
+        sat[mu] = np.mean([small_case(tmp_path, f"m{mu}_{seed}", ["lattice.n=24", f"lattice.seed={seed}",
+                                                                  f"fluids.mu_in={mu}"])[0]["saturation"][-1]
+                           for seed in (1, 2, 3)])
+    assert sat[1e-5] < 0.6 * sat[1e-2], sat

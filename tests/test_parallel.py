@@ -1,0 +1,71 @@
+"""Parallel correctness: the same answer on 1, 2 and 3 ranks (3 gives an uneven decomposition)."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli, run_mpi_script, small_case
+
+CASE = ["lattice.n=24", "lattice.seed=5"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("par")
+    return {k: small_case(tmp, f"r{k}", CASE, np_=k) for k in (1, 2, 3)}
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_series_agree_across_ranks(runs, k):
+    s1, f1, a1 = runs[1]
+    sk, fk, ak = runs[k]
+    assert ak["n_ranks"] == k and a1["n_ranks"] == 1
+    assert len(sk["step"]) == len(s1["step"]) and bool(ak["percolated"]) and bool(a1["percolated"])
+    np.testing.assert_array_equal(sk["step"], s1["step"])
+    for key in ("p_in", "time", "invaded_volume", "saturation"):
+        np.testing.assert_allclose(sk[key], s1[key], rtol=1e-8, atol=0, err_msg=key)
+    for key in ("n_full", "n_trapped"):
+        np.testing.assert_array_equal(sk[key], s1[key], err_msg=key)
+    np.testing.assert_array_equal(fk["final"]["saturation"] == 1.0, f1["final"]["saturation"] == 1.0)
+    np.testing.assert_allclose(fk["final"]["pressure"], f1["final"]["pressure"], rtol=0,
+                               atol=1e-8 * s1["p_in"].max())
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_apertures_independent_of_ranks_and_reproducible(runs, k):
+    s1, f1, _ = runs[1]
+    sk, fk, _ = runs[k]
+    for name in ("aperture_x", "aperture_y"):
+        np.testing.assert_array_equal(fk["initial"][name], f1["initial"][name])
+    # Anyone can regenerate the network with one line of numpy (docs/model.md).
+    n, a, lam, seed = 24, 1e-3, 0.3, 5
+    u = np.random.Generator(np.random.Philox(key=seed)).random(2 * n * (n - 1))
+    r = 0.5 * a * (1 + lam * (2 * u - 1))
+    np.testing.assert_array_equal(f1["initial"]["aperture_x"], r[:n * (n - 1)].reshape(n, n - 1))
+    np.testing.assert_array_equal(f1["initial"]["aperture_y"], r[n * (n - 1):].reshape(n - 1, n))
+
+
+@pytest.mark.parametrize("np_", [1, 3])
+def test_enclosed_cluster_is_trapped(np_):
+    out = json.loads(run_mpi_script("trapping_case.py", [], np_).stdout.strip().splitlines()[-1])
+    assert out["n_trapped"] == 4 and out["wrong"] == 0 and out["trapped_series"] == 4
+    assert out["frozen_ok"] and out["finite"] and out["p_in"] > 0
+    assert out["inflow_total"] == pytest.approx(out["q"], rel=1e-12)
+
+
+def test_trapped_p_in_same_on_1_and_3_ranks():
+    a = json.loads(run_mpi_script("trapping_case.py", [], 1).stdout.strip().splitlines()[-1])
+    b = json.loads(run_mpi_script("trapping_case.py", [], 3).stdout.strip().splitlines()[-1])
+    assert b["p_in"] == pytest.approx(a["p_in"], rel=1e-9)
+
+
+@pytest.mark.parametrize("np_", [1, 2])
+def test_solver_failure_exits_3_and_keeps_output(tmp_path, np_):
+    out = tmp_path / "fail"
+    proc = run_cli(["run", "runs/reference.toml", "--output", str(out), "--set", "lattice.n=12",
+                    "--set", "output.progress_seconds=0", "-flow_ksp_max_it", "1"], np_=np_, check=False)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert proc.stderr.count("flow KSP failed at step 1: DIVERGED_MAX_IT") == 1, proc.stderr
+    import h5py
+    with h5py.File(out / "run.h5", "r") as h5:          # closed properly: readable, nothing percolated
+        assert not h5.attrs["percolated"] and len(h5["series/step"]) == 0
