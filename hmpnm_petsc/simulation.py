@@ -18,7 +18,7 @@ from .flow import PressureSolver
 from .invasion import advance_saturation, event_time_step, find_trapped, percolated
 from .lattice import EAST, NORTH, Lattice
 
-_STAGE_STEP = None
+_EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
 
 INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations")
 FLOAT_SERIES = ("time", "p_in", "invaded_volume", "saturation", "front_radius", "flux_rescale",
@@ -89,6 +89,7 @@ class Simulation:
         res = self.flow.solve(k, s_pad, trapped_pad, p_pad, r_pad[..., EAST], r_pad[..., NORTH], p_pad)
         self.last_flow = res
 
+        _EV_INVASION.begin()
         s = lat.pores(st.s)
         dt, filled = event_time_step(lat, s, res.inflow, cfg.run.ds_max, cfg.run.dt_max)
         dt, filled = self._cap_to_end(dt, filled)
@@ -97,6 +98,7 @@ class Simulation:
         lat.pores(st.p)[:] = lat.owned(res.p)
         st.p.assemble()
         full = s >= 1.0
+        _EV_INVASION.end()
         if filled >= 0:
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
