@@ -51,7 +51,8 @@ class MechanicsConfig:
     h0: float = 0.0                 #: initial contraction [m]; 0 means "from confining_stress"
     r_min: float = 0.01             #: aperture floor, as a fraction of a
     r_max: float = 1.0              #: aperture ceiling, as a fraction of a
-    k_min: float = 1.0e-6           #: floor stiffness of contacts, as a fraction of K(h0)
+    k_min: float = 1.0e-6           #: floor stiffness of open contacts, as a fraction of K(h0)
+    max_aperture_step: float = 0.01  #: while contacts are open, |dr| <= this * r per step; 0 = no limit
 
 
 @dataclass(frozen=True)
@@ -243,6 +244,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.mechanics.h0 >= 0, "mechanics.h0", "must be >= 0")
     need(0 < cfg.mechanics.r_min < cfg.mechanics.r_max, "mechanics.r_min", "must be in (0, r_max)")
     need(cfg.mechanics.k_min > 0, "mechanics.k_min", "must be > 0")
+    need(cfg.mechanics.max_aperture_step >= 0, "mechanics.max_aperture_step", "must be >= 0")
     need(cfg.run.max_steps >= 0, "run.max_steps", "must be >= 0")
     need(cfg.run.end_time >= 0, "run.end_time", "must be >= 0")
     need(cfg.run.end_volume >= 0, "run.end_volume", "must be >= 0")

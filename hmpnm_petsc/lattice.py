@@ -94,12 +94,9 @@ class Lattice:
         (self.nxs, self.nxe), (self.nys, self.nye) = self.da_node.getRanges()
         assert self.nxs == self.xs and self.nys == self.ys, "node and pore ownership must match"
 
-        # PETSc global index of every pore, from the ownership table (ranks ordered x fastest).
-        self._x_starts = np.concatenate([[0], np.cumsum(lx)])
-        self._y_starts = np.concatenate([[0], np.cumsum(ly)])
-        sizes = np.outer(ly, lx).ravel()
-        self._rank_offset = np.concatenate([[0], np.cumsum(sizes)])
-        self._lx, self._ly = lx, ly
+        # PETSc global index of every pore and node, from the ownership tables (ranks x fastest).
+        self._pore_map = _OwnershipMap(lx, ly)
+        self._node_map = _OwnershipMap(nlx, nly)
 
         # Padded global coordinates of the owned block plus halo.
         self.pi = np.arange(self.xs - 1, self.xe + 1)          # global i of padded columns
@@ -115,6 +112,14 @@ class Lattice:
         # Global throat ids of the east (x) and north (y) throat of every padded cell; -1 = none.
         self.throat_id_e = np.where(self.inside & (I < n - 1), I + (n - 1) * J, -1)
         self.throat_id_n = np.where(self.inside & (J < n - 1), n * (n - 1) + I + n * J, -1)
+        # Nodes: padded block of the owned nodes, with their PETSc index (per node, times 2 + dof).
+        self.nnx, self.nny = self.nxe - self.nxs, self.nye - self.nys
+        NI, NJ = np.meshgrid(np.arange(self.nxs - 1, self.nxe + 1), np.arange(self.nys - 1, self.nye + 1))
+        self.node_inside = (NI >= 0) & (NI <= n) & (NJ >= 0) & (NJ <= n)
+        self.NI, self.NJ = NI, NJ
+        self.node_petsc_index = np.where(self.node_inside,
+                                         self._node_map(np.clip(NI, 0, n), np.clip(NJ, 0, n)), -1)
+        self.node_fixed = self.node_inside & ((NI == 0) | (NJ == 0) | (NI == n) | (NJ == n))
         self.n_inlet = int(self.mpi.allreduce(int(self.owned(self.inlet).sum())))
 
         # Local vectors reused for ghost exchanges, one per DM.
@@ -124,10 +129,8 @@ class Lattice:
 
     # ---------------------------------------------------------------- index helpers
     def _petsc_index(self, i, j):
-        px = np.searchsorted(self._x_starts, i, side="right") - 1
-        py = np.searchsorted(self._y_starts, j, side="right") - 1
-        rank = px + self.proc_x * py
-        return self._rank_offset[rank] + (i - self._x_starts[px]) + self._lx[px] * (j - self._y_starts[py])
+        """PETSc global index of pores (i, j) (arrays of global indices inside the lattice)."""
+        return self._pore_map(i, j)
 
     def owned(self, padded: np.ndarray) -> np.ndarray:
         """The owned block (a view) of a padded array."""
@@ -219,6 +222,22 @@ class Lattice:
         """Global minimum of ``(value, index)`` pairs, ties broken by the lower index."""
         pairs = self.mpi.allgather((float(value), int(index)))
         return min(pairs)
+
+
+class _OwnershipMap:
+    """Global (i, j) -> PETSc global index for a DMDA with ownership sizes lx, ly."""
+
+    def __init__(self, lx, ly):
+        self.lx, self.px = np.asarray(lx), len(lx)
+        self.x_starts = np.concatenate([[0], np.cumsum(lx)])
+        self.y_starts = np.concatenate([[0], np.cumsum(ly)])
+        self.offset = np.concatenate([[0], np.cumsum(np.outer(ly, lx).ravel())])
+
+    def __call__(self, i, j):
+        px = np.searchsorted(self.x_starts, i, side="right") - 1
+        py = np.searchsorted(self.y_starts, j, side="right") - 1
+        rank = px + self.px * py
+        return self.offset[rank] + (i - self.x_starts[px]) + self.lx[px] * (j - self.y_starts[py])
 
 
 def inlet_indices(n: int):

@@ -27,6 +27,17 @@ def field_blocks(sim) -> dict:
     rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
     out = {"saturation": ((n, n), rows, cols, lat.pores(st.s).copy()),
            "pressure": ((n, n), rows, cols, lat.pores(st.p).copy())}
+    nrows, ncols = (lat.nys, lat.nye), (lat.nxs, lat.nxe)
+    out["displacement"] = ((n + 1, n + 1), nrows, ncols, st.u.getArray().reshape(lat.nny, lat.nnx, 2).copy())
+    sx = (lat.nxs, min(lat.nxe, n))
+    sy = (lat.nys, min(lat.nye, n))
+    if sim.mechanics is not None:
+        hx, hy = sim.mechanics.spring_fields(st.u)
+    else:
+        hx = np.zeros((lat.nny, sx[1] - sx[0]))
+        hy = np.zeros((sy[1] - sy[0], lat.nnx))
+    out["contraction_x"] = ((n + 1, n), nrows, sx, hx)
+    out["contraction_y"] = ((n, n + 1), sy, ncols, hy)
     return out
 
 

@@ -20,9 +20,10 @@ from .lattice import EAST, NORTH, Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
 
-INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations")
+INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations",
+              "n_open_contacts", "mech_iterations", "mech_ksp_iterations")
 FLOAT_SERIES = ("time", "p_in", "invaded_volume", "saturation", "front_radius", "flux_rescale",
-                "wall_time")
+                "max_displacement", "mean_aperture_change", "max_aperture_change", "wall_time")
 SERIES = INT_SERIES + FLOAT_SERIES
 
 
@@ -35,6 +36,7 @@ class State:
     p: PETSc.Vec            #: pressure [Pa] of the last solve; trapped pores keep their frozen value
     r: PETSc.Vec            #: throat radii [m] (dof east, north)
     r0: PETSc.Vec           #: initial throat radii [m]
+    u: PETSc.Vec            #: grain displacements [m] (node DMDA, dof u_x, u_y)
     step: int = 0
     time: float = 0.0
     p_in: float = 0.0
@@ -44,8 +46,10 @@ class State:
     def initial(cls, lat: Lattice) -> "State":
         s = lat.pore_vec(lat.owned(lat.inlet).astype(float))
         east, north = lat.initial_apertures()
+        u = lat.da_node.createGlobalVec()
+        u.set(0.0)
         return cls(s=s, trapped=lat.pore_vec(), p=lat.pore_vec(), r=lat.throat_vec(east, north),
-                   r0=lat.throat_vec(east, north))
+                   r0=lat.throat_vec(east, north), u=u)
 
 
 class Simulation:
@@ -56,6 +60,10 @@ class Simulation:
         self.state = state or State.initial(lat)
         self.flow = PressureSolver(lat, cfg)
         self.mechanics = None
+        if cfg.mechanics.enabled:
+            from .mechanics import MechanicsSolver
+            self.mechanics = MechanicsSolver(lat, cfg)
+        self.n_open = 0
         self.series: dict[str, list] = {k: [] for k in SERIES}
         self._t0 = _time.perf_counter()
         self._last_print = (self._t0, 0, 0.0)
@@ -107,8 +115,37 @@ class Simulation:
         st.p_in = res.p_in
         st.percolated = percolated(lat, full)
         if self.mechanics is not None:
-            self.mechanics.update(st)
+            self._deform(k)
         self._record(res)
+
+    def _deform(self, k: int) -> None:
+        """Mechanics with this step's pressure, then the apertures the next step will see."""
+        lat, st, mech = self.lat, self.state, self.mechanics
+        mech.solve(k, st.p, st.u)
+        r_e, r_n = mech.throat_apertures(lat.throats(st.r0))
+        self.n_open = mech.n_open()
+        limit = self.cfg.mechanics.max_aperture_step
+        r = lat.throats(st.r)
+        if limit > 0 and self.n_open > 0:
+            # Open contacts make the one-pass coupling chatter (MODEL.md 3.3): let each aperture move
+            # by at most `limit` of itself per step, so it follows the mechanics over a few steps.
+            r_e = r[..., EAST] + np.clip(r_e - r[..., EAST], -limit * r[..., EAST], limit * r[..., EAST])
+            r_n = r[..., NORTH] + np.clip(r_n - r[..., NORTH], -limit * r[..., NORTH], limit * r[..., NORTH])
+        r[..., EAST] = r_e
+        r[..., NORTH] = r_n
+        st.r.assemble()
+
+    def deformation_measures(self) -> dict:
+        """max |u| [m], signed mean and largest absolute aperture change [m] against the initial."""
+        lat, st = self.lat, self.state
+        u = st.u.getArray().reshape(-1, 2)
+        umax = lat.max(np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0)
+        r, r0 = lat.throats(st.r), lat.throats(st.r0)
+        exists = r0 > 0
+        dr = np.where(exists, r - r0, 0.0)
+        n_throats = 2 * lat.n * (lat.n - 1)
+        return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / n_throats,
+                    max_aperture_change=lat.max(np.abs(dr).max() if dr.size else 0.0))
 
     def _cap_to_end(self, dt, filled):
         run, q, t = self.cfg.run, self.cfg.injection.rate, self.state.time
@@ -129,6 +166,10 @@ class Simulation:
                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
                    front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
+                   n_open_contacts=self.n_open,
+                   mech_iterations=self.mechanics.iterations if self.mechanics else 0,
+                   mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
+                   **self.deformation_measures(),
                    wall_time=_time.perf_counter() - self._t0)
         for key in SERIES:
             self.series[key].append(row[key])

@@ -1,0 +1,254 @@
+"""Mechanics: Hertzian block-spring model of the grains, SNES solve, aperture update (MODEL.md 3).
+
+Grains sit on the (N+1) x (N+1) node DMDA (dof 2: u_x, u_y [m]); the outer ring of nodes is fixed.
+Springs are the grain contacts: horizontal ``hx(i,j)`` joins ``G(i,j)-G(i+1,j)``, vertical ``hy(i,j)``
+joins ``G(i,j)-G(i,j+1)``; a contraction ``h`` [m] is the total overlap (h0 included, > 0 in
+compression).  With axial springs the x and y displacements decouple into independent chains, but
+they are solved together as one SNES on the node DMDA so that any rank layout works unchanged.
+
+Residual given to SNES: ``G(u) = -R(u)`` with ``R`` the net force on each interior node (springs plus
+pore pressure), so that the Jacobian is the SPD tangent stiffness.  Fixed nodes have rows
+``K(h0) u = 0`` with their columns eliminated.
+
+Contact loss: a contact with ``h <= 0`` is open.  It carries the force ``k_floor h`` (a tension
+spring of stiffness ``k_floor = mechanics.k_min * K(h0)``), so the problem stays well posed; closed
+contacts follow pure Hertz (the floor acts on open contacts only).  A chain segment cut loose by two
+open contacts, with a net load on it, moves by ``load / k_floor``: that is reported as an error.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from petsc4py import PETSc
+
+from .config import Config
+from .errors import SolverError, petsc_reason_name
+from .lattice import EAST, NORTH, Lattice
+
+_EV_RES = PETSc.Log.Event("hmpnm.mech.residual")
+_EV_JAC = PETSc.Log.Event("hmpnm.mech.jacobian")
+_EV_SNES = PETSc.Log.Event("hmpnm.mech.snes")
+
+
+# ---------------------------------------------------------------- contact law (pure functions)
+def hertz_force(h, modulus: float, a: float):
+    """Hertz force F(h) = (4/3) E* sqrt(a/2) h^(3/2) [N] between equal spheres of radius a; 0 for h <= 0."""
+    hp = np.maximum(h, 0.0)
+    return (4.0 / 3.0) * modulus * math.sqrt(a / 2.0) * hp * np.sqrt(hp)
+
+
+def hertz_stiffness(h, modulus: float, a: float):
+    """Tangent stiffness K(h) = dF/dh = 2 E* sqrt(a h / 2) [N/m]; 0 for h <= 0."""
+    return 2.0 * modulus * np.sqrt(a * np.maximum(h, 0.0) / 2.0)
+
+
+def initial_contraction(confining_stress: float, modulus: float, a: float, l: float, t: float) -> float:
+    """h0 [m] from F(h0) = sigma0 l t (isotropic confinement on the lattice faces)."""
+    force = confining_stress * l * t
+    return (force / ((4.0 / 3.0) * modulus * math.sqrt(a / 2.0))) ** (2.0 / 3.0)
+
+
+def contact_force(h, modulus: float, a: float, k_floor: float):
+    """Regularised contact force [N]: pure Hertz for h > 0, ``k_floor h`` (tension) for open contacts."""
+    return np.where(h > 0, hertz_force(h, modulus, a), k_floor * h)
+
+
+def contact_stiffness(h, modulus: float, a: float, k_floor: float):
+    """dF/dh of :func:`contact_force` [N/m]."""
+    return np.where(h > 0, hertz_stiffness(h, modulus, a), k_floor)
+
+
+def aperture(h, r_init, h0: float, l: float):
+    """Throat radius [m] at contraction h of the spring it crosses (MODEL.md 3.4, Eq. 3 integrated):
+    ``r = r_init + (sqrt(l^2 + (l - h)^2) - sqrt(l^2 + (l - h0)^2)) / 2``."""
+    return r_init + 0.5 * (np.sqrt(l * l + (l - h) ** 2) - math.sqrt(l * l + (l - h0) ** 2))
+
+
+def pore_forces(p_pad: np.ndarray, nny: int, nnx: int, a: float, t: float):
+    """Pore-pressure force (f_x, f_y) [N] on each owned node, MODEL.md 3.2.
+
+    ``p_pad`` is the padded pore pressure block (halo 1, zero outside the lattice); node (i, j) of the
+    owned node block touches pores (i-1, j-1), (i, j-1), (i-1, j), (i, j).
+    """
+    P = p_pad[:nny + 1, :nnx + 1]
+    ll, lr, ul, ur = P[:-1, :-1], P[:-1, 1:], P[1:, :-1], P[1:, 1:]
+    return a * t * ((ll + ul) - (lr + ur)), a * t * ((ll + lr) - (ul + ur))
+
+
+class MechanicsSolver:
+    """One SNES (options prefix ``mech_``) for the node displacements, warm-started every step."""
+
+    def __init__(self, lat: Lattice, cfg: Config):
+        self.lat, self.cfg = lat, cfg
+        m = cfg.mechanics
+        self.E, self.a, self.l, self.t = m.modulus, cfg.a, lat.l, cfg.t
+        self.h0 = m.h0 if m.h0 > 0 else initial_contraction(m.confining_stress, m.modulus, cfg.a, lat.l, cfg.t)
+        if not self.h0 > 0:
+            raise SolverError("mechanics setup", 0, "h0 = 0", "set mechanics.confining_stress > 0 or mechanics.h0")
+        self.k0 = float(hertz_stiffness(self.h0, self.E, self.a))
+        self.k_floor = m.k_min * self.k0
+        self.r_lo, self.r_hi = m.r_min * cfg.a, m.r_max * cfg.a
+        self.f0 = float(hertz_force(self.h0, self.E, self.a))
+
+        nny, nnx = lat.nny, lat.nnx
+        idx = lat.node_petsc_index
+        own = (slice(1, nny + 1), slice(1, nnx + 1))
+        fixed = lat.owned(lat.node_fixed)
+        # CSR pattern: u_x couples along x (W, C, E), u_y along y (S, C, N); fixed rows: diagonal only.
+        cx = np.stack([idx[1:-1, 0:nnx], idx[own], idx[1:-1, 2:]], axis=-1) * 2
+        cy = np.stack([idx[0:nny, 1:-1], idx[own], idx[2:, 1:-1]], axis=-1) * 2 + 1
+        cx[idx[1:-1, 0:nnx] < 0, 0] = -1
+        cx[idx[1:-1, 2:] < 0, 2] = -1
+        cy[idx[0:nny, 1:-1] < 0, 0] = -1
+        cy[idx[2:, 1:-1] < 0, 2] = -1
+        for c in (cx, cy):
+            c[fixed, 0] = -1
+            c[fixed, 2] = -1
+        cols = np.stack([cx, cy], axis=2).reshape(-1, 3)          # rows in DMDA order: node, dof
+        self._mask = cols >= 0
+        self._indptr = np.concatenate([[0], np.cumsum(self._mask.sum(axis=1))]).astype(PETSc.IntType)
+        self._indices = cols[self._mask].astype(PETSc.IntType)
+        nloc, nglob = 2 * nny * nnx, 2 * (lat.n + 1) ** 2
+        self.J = PETSc.Mat().create(comm=lat.comm)
+        self.J.setSizes(((nloc, nglob), (nloc, nglob)))
+        self.J.setType(PETSc.Mat.Type.MPIAIJ)
+        self.J.setPreallocationCSR((self._indptr, self._indices))
+        self.J.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        self.J.setOption(PETSc.Mat.Option.SPD, True)
+
+        self.u = None                     # the state's displacement Vec, set by solve()
+        self.F = lat.da_node.createGlobalVec()
+        self._p_pad = None
+        self.snes = PETSc.SNES().create(comm=lat.comm)
+        self.snes.setOptionsPrefix("mech_")
+        self.snes.setType(PETSc.SNES.Type.NEWTONLS)
+        self.snes.setFunction(self._form_function, self.F)
+        self.snes.setJacobian(self._form_jacobian, self.J)
+        # Residuals are forces [N]: converge to 1e-10 of the confining contact force.
+        self.snes.setTolerances(rtol=1e-12, atol=1e-10 * self.f0, stol=1e-14, max_it=100)
+        ksp = self.snes.getKSP()
+        ksp.setType(PETSc.KSP.Type.CG)
+        ksp.getPC().setType(PETSc.PC.Type.GAMG)
+        ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)
+        opts = PETSc.Options()
+        for key, value in (("mech_mg_levels_ksp_type", "richardson"), ("mech_mg_levels_pc_type", "sor")):
+            if not opts.hasName(key):
+                opts.setValue(key, value)
+        self.snes.setFromOptions()
+        self.step = 0
+        self.iterations = 0
+        self.ksp_iterations = 0
+
+    # ------------------------------------------------------------ contractions from displacements
+    def _u_pad(self, X):
+        return self.lat.padded(self.lat.da_node, X)
+
+    def contractions(self, U):
+        """(hx_right, hx_left, hy_up, hy_down) of every owned node from the padded displacement."""
+        nny, nnx = self.lat.nny, self.lat.nnx
+        ux, uy = U[..., 0], U[..., 1]
+        c = ux[1:-1, 1:-1]
+        hx_right = self.h0 - (ux[1:-1, 2:] - c)
+        hx_left = self.h0 - (c - ux[1:-1, 0:nnx])
+        c = uy[1:-1, 1:-1]
+        hy_up = self.h0 - (uy[2:, 1:-1] - c)
+        hy_down = self.h0 - (c - uy[0:nny, 1:-1])
+        return hx_right, hx_left, hy_up, hy_down
+
+    def _form_function(self, snes, X, F):
+        _EV_RES.begin()
+        lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
+        U = self._u_pad(X)
+        hr, hl, hu, hd = self.contractions(U)
+        fx, fy = pore_forces(self._p_pad, lat.nny, lat.nnx, a, self.t)
+        rx = contact_force(hl, E, a, kf) - contact_force(hr, E, a, kf) + fx
+        ry = contact_force(hd, E, a, kf) - contact_force(hu, E, a, kf) + fy
+        fixed = lat.owned(lat.node_fixed)
+        own_u = U[1:-1, 1:-1]
+        out = F.getArray().reshape(lat.nny, lat.nnx, 2)
+        out[..., 0] = np.where(fixed, self.k0 * own_u[..., 0], -rx)
+        out[..., 1] = np.where(fixed, self.k0 * own_u[..., 1], -ry)
+        F.assemble()
+        _EV_RES.end()
+
+    def _form_jacobian(self, snes, X, J, P):
+        _EV_JAC.begin()
+        lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
+        U = self._u_pad(X)
+        hr, hl, hu, hd = self.contractions(U)
+        kr, kl = contact_stiffness(hr, E, a, kf), contact_stiffness(hl, E, a, kf)
+        ku, kd = contact_stiffness(hu, E, a, kf), contact_stiffness(hd, E, a, kf)
+        fixed = lat.owned(lat.node_fixed)
+        nfix = lat.node_fixed
+        nny, nnx = lat.nny, lat.nnx
+        west_fixed, east_fixed = nfix[1:-1, 0:nnx], nfix[1:-1, 2:]
+        south_fixed, north_fixed = nfix[0:nny, 1:-1], nfix[2:, 1:-1]
+        vx = np.stack([np.where(fixed | west_fixed, 0.0, -kl), np.where(fixed, self.k0, kl + kr),
+                       np.where(fixed | east_fixed, 0.0, -kr)], axis=-1)
+        vy = np.stack([np.where(fixed | south_fixed, 0.0, -kd), np.where(fixed, self.k0, kd + ku),
+                       np.where(fixed | north_fixed, 0.0, -ku)], axis=-1)
+        vals = np.stack([vx, vy], axis=2).reshape(-1, 3)[self._mask]
+        P.setValuesCSR(self._indptr, self._indices, vals)
+        P.assemble()
+        if J != P:
+            J.assemble()
+        _EV_JAC.end()
+        return True
+
+    # ------------------------------------------------------------ one step
+    def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec) -> None:
+        """Equilibrium under the pore pressure ``p`` (pore Vec) [Pa]; ``u`` (node Vec) [m] is the
+        warm start and receives the solution."""
+        self.step = step
+        self.u = u
+        lat = self.lat
+        self._p_pad = lat.padded(lat.da_pore, p)
+        _EV_SNES.begin()
+        self.snes.solve(None, self.u)
+        _EV_SNES.end()
+        reason = self.snes.getConvergedReason()
+        its = self.snes.getIterationNumber()
+        self.iterations = its
+        self.ksp_iterations = self.snes.getLinearSolveIterations()
+        if reason < 0:
+            raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
+                              f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
+        umax = lat.max(np.abs(self.u.getArray()).max() if self.u.getLocalSize() else 0.0)
+        if not np.isfinite(umax) or umax > 0.5 * self.l:
+            raise SolverError("mechanics SNES", step, "floating chain segment",
+                              f"max |u| = {umax:.3e} m > l/2: a segment between two open contacts carries "
+                              f"a net load (k_floor = {self.k_floor:.3e} N/m)")
+
+    # ------------------------------------------------------------ derived fields
+    def spring_fields(self, u: PETSc.Vec | None = None):
+        """Owned blocks of contraction_x (springs G(i,j)-G(i+1,j), i < N) and contraction_y (j < N)."""
+        lat = self.lat
+        U = self._u_pad(self.u if u is None else u)
+        hr, _, hu, _ = self.contractions(U)
+        nx_s = min(lat.nxe, lat.n) - lat.nxs
+        ny_s = min(lat.nye, lat.n) - lat.nys
+        return hr[:, :nx_s], hu[:ny_s, :]
+
+    def n_open(self) -> int:
+        hx, hy = self.spring_fields()
+        return self.lat.isum((hx <= 0).sum() + (hy <= 0).sum())
+
+    def throat_apertures(self, r0: np.ndarray):
+        """New (east, north) radii [m] of the owned throats from the current displacement.
+
+        The x-throat P(i,j)-P(i+1,j) crosses the vertical spring hy(i+1, j); the y-throat
+        P(i,j)-P(i,j+1) the horizontal spring hx(i, j+1).  Clipped to [r_min, r_max].
+        """
+        lat = self.lat
+        ny, nx = lat.ny, lat.nx
+        U = self._u_pad(self.u)
+        ux, uy = U[..., 0], U[..., 1]
+        # padded node index of node (i, j) is (j - ys + 1, i - xs + 1)
+        hy_e = self.h0 - (uy[2:ny + 2, 2:nx + 2] - uy[1:ny + 1, 2:nx + 2])      # spring (i+1, j)-(i+1, j+1)
+        hx_n = self.h0 - (ux[2:ny + 2, 2:nx + 2] - ux[2:ny + 2, 1:nx + 1])      # spring (i, j+1)-(i+1, j+1)
+        r_e = np.clip(aperture(hy_e, r0[..., EAST], self.h0, self.l), self.r_lo, self.r_hi)
+        r_n = np.clip(aperture(hx_n, r0[..., NORTH], self.h0, self.l), self.r_lo, self.r_hi)
+        exists_e = r0[..., EAST] > 0
+        exists_n = r0[..., NORTH] > 0
+        return np.where(exists_e, r_e, 0.0), np.where(exists_n, r_n, 0.0)
