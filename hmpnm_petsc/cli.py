@@ -84,7 +84,7 @@ def _run(args, comm) -> int:
     try:
         sim.run()
     except SolverError as exc:
-        writer.close(sim if sim.state.step else None)
+        writer.close()          # series and snapshots so far; no half-finished step as "final"
         return _fail(comm, str(exc), EXIT_SOLVER)
     writer.close(sim)
     st, ser = sim.state, sim.series

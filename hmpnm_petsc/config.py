@@ -45,7 +45,7 @@ class InjectionConfig:
 
 @dataclass(frozen=True)
 class MechanicsConfig:
-    enabled: bool = False           #: couple the Hertzian block-spring model to the flow
+    enabled: bool = True            #: couple the Hertzian block-spring model to the flow
     modulus: float = 5.0e4          #: contact modulus E* [Pa]
     confining_stress: float = 1.0e3  #: sigma0 [Pa]; sets h0 from F(h0) = sigma0 l t
     h0: float = 0.0                 #: initial contraction [m]; 0 means "from confining_stress"

@@ -77,7 +77,7 @@ def test_radial_darcy_under_mpi(tmp_path, np_):
 
 
 def test_volume_balance_every_step(tmp_path):
-    series, fields, attrs = small_case(tmp_path, "vb", ["lattice.n=20"])
+    series, fields, attrs = small_case(tmp_path, "vb", ["lattice.n=20"])     # coupled (default)
     cfg = Config.from_toml(attrs["config"])
     V, q = cfg.pore_volume, cfg.injection.rate
     expected = 4 * V + q * series["time"]
@@ -98,6 +98,7 @@ def test_viscous_fingering_vs_stable_displacement(tmp_path):
     sat = {}
     for mu in (1e-5, 1e-2):
         sat[mu] = np.mean([small_case(tmp_path, f"m{mu}_{seed}", ["lattice.n=24", f"lattice.seed={seed}",
-                                                                  f"fluids.mu_in={mu}"])[0]["saturation"][-1]
+                                                                  f"fluids.mu_in={mu}",
+                                                                  "mechanics.enabled=false"])[0]["saturation"][-1]
                            for seed in (1, 2, 3)])
     assert sat[1e-5] < 0.6 * sat[1e-2], sat

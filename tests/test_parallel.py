@@ -6,7 +6,7 @@ import pytest
 
 from conftest import run_cli, run_mpi_script, small_case
 
-CASE = ["lattice.n=24", "lattice.seed=5"]
+CASE = ["lattice.n=24", "lattice.seed=5", "mechanics.enabled=false"]   # rigid lattice
 
 
 @pytest.fixture(scope="module")

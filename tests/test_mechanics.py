@@ -1,0 +1,116 @@
+"""Mechanics: contact law, Jacobian, 1D chain, uniform pressure, coupling limits."""
+import math
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+from scipy.optimize import brentq
+
+from hmpnm_petsc.config import Config
+from hmpnm_petsc.lattice import Lattice
+from hmpnm_petsc.mechanics import (MechanicsSolver, aperture, hertz_force, hertz_stiffness,
+                                   initial_contraction)
+
+
+def make(n=10, sets=()):
+    cfg = Config.load(None, [f"lattice.n={n}", "mechanics.enabled=true", *sets])
+    lat = Lattice(cfg)
+    return cfg, lat, MechanicsSolver(lat, cfg)
+
+
+def test_contact_law_and_h0():
+    E, a = 5e4, 1e-3
+    h0 = initial_contraction(1e3, E, a, 2e-3, 2e-3)
+    assert h0 == pytest.approx(1.9e-4, rel=0.02)                    # MODEL.md 3.1: 0.19 mm
+    assert initial_contraction(1e3, 5e6, a, 2e-3, 2e-3) == pytest.approx(9e-6, rel=0.03)
+    assert hertz_force(h0, E, a) == pytest.approx(1e3 * 2e-3 * 2e-3, rel=1e-12)
+    h = np.linspace(1e-6, 1e-4, 7)
+    fd = (hertz_force(h + 1e-10, E, a) - hertz_force(h - 1e-10, E, a)) / 2e-10
+    np.testing.assert_allclose(hertz_stiffness(h, E, a), fd, rtol=1e-6)
+    assert hertz_force(-1e-5, E, a) == 0 and hertz_stiffness(-1e-5, E, a) == 0
+
+
+def test_aperture_integrates_eq3():
+    l, h0, r0 = 2e-3, 1.9e-4, 5e-4
+    h = np.linspace(0.0, 4e-4, 9)
+    eps = 1e-9
+    dr_dh = (aperture(h + eps, r0, h0, l) - aperture(h - eps, r0, h0, l)) / (2 * eps)
+    e = h / l
+    np.testing.assert_allclose(dr_dh, -(1 - e) / (2 * np.sqrt(1 + (1 - e) ** 2)), rtol=1e-6)
+    assert aperture(h0, r0, h0, l) == r0
+
+
+def _eval(mech, lat, u):
+    F = lat.da_node.createGlobalVec()
+    mech._form_function(None, u, F)
+    return F.getArray().copy()
+
+
+def test_jacobian_matches_finite_differences():
+    cfg, lat, mech = make(8)
+    rng = np.random.default_rng(0)
+    p = lat.pore_vec(rng.uniform(0, 500, (lat.ny, lat.nx)))
+    mech._p_pad = lat.padded(lat.da_pore, p)
+    u = lat.da_node.createGlobalVec()
+    arr = u.getArray().reshape(lat.nny, lat.nnx, 2)
+    arr[:] = rng.uniform(-0.2, 0.2, arr.shape) * mech.h0
+    arr[lat.owned(lat.node_fixed)] = 0.0
+    u.assemble()
+    mech._form_jacobian(None, u, mech.J, mech.J)
+    v = u.duplicate()
+    varr = v.getArray().reshape(lat.nny, lat.nnx, 2)
+    varr[:] = rng.standard_normal(varr.shape)
+    varr[lat.owned(lat.node_fixed)] = 0.0
+    v.assemble()
+    Jv = mech.J.createVecLeft()
+    mech.J.mult(v, Jv)
+    eps = 1e-6 * mech.h0
+    up, um = u.duplicate(), u.duplicate()
+    u.copy(up); up.axpy(eps, v)
+    u.copy(um); um.axpy(-eps, v)
+    fd = (_eval(mech, lat, up) - _eval(mech, lat, um)) / (2 * eps)
+    err = np.abs(Jv.getArray() - fd).max() / np.abs(fd).max()
+    assert err < 1e-6, err
+    # symmetric positive definite (the reason SNES gets -R)
+    A = mech.J.convert("dense").getDenseArray()
+    np.testing.assert_array_equal(A, A.T)
+    assert np.linalg.eigvalsh(A).min() > 0
+
+
+def _solve_with(mech, lat, p_glob):
+    own = p_glob[lat.ys:lat.ye, lat.xs:lat.xe]
+    u = lat.da_node.createGlobalVec()
+    u.set(0.0)
+    mech.solve(1, lat.pore_vec(own), u)
+    return u.getArray().reshape(lat.nny, lat.nnx, 2).copy()
+
+
+def test_loaded_row_matches_1d_chain():
+    n = 10
+    cfg, lat, mech = make(n)
+    j0 = 4
+    p = np.zeros((n, n))
+    p[j0] = 300.0 * (1 + 0.5 * np.sin(np.arange(n)))              # one loaded pore row [j, i]
+    u = _solve_with(mech, lat, p)
+    a, t, E, h0 = cfg.a, cfg.t, cfg.mechanics.modulus, mech.h0
+    # Independent chain: nodes 0..N of row j0, loads f_i = a t (p(i-1) - p(i)), ends fixed.
+    pp = np.concatenate([[0.0], p[j0], [0.0]])
+    f = a * t * (pp[:-1] - pp[1:])[1:n]                             # nodes 1..N-1
+    c = np.concatenate([[0.0], np.cumsum(f)])                       # F(h_i) = T + c_i, i = 0..N-1
+    coef = (4 / 3) * E * math.sqrt(a / 2)
+    h_of = lambda T: ((T + c) / coef) ** (2 / 3)
+    T = brentq(lambda T: h_of(T).sum() - n * h0, -c.min() + 1e-18, 10 * hertz_force(h0, E, a) + abs(c).sum())
+    ux_ref = np.concatenate([[0.0], np.cumsum(h0 - h_of(T))])       # u_x of nodes 0..N
+    for row in (j0, j0 + 1):                                        # both node rows of the pore row
+        np.testing.assert_allclose(u[row, :, 0], ux_ref, rtol=0, atol=1e-9 * h0)
+    assert np.abs(ux_ref).max() > 1e-3 * h0                         # the load does something
+    # rows of nodes away from the loaded pores do not move in x
+    assert np.abs(u[j0 + 3, :, 0]).max() == 0.0
+
+
+def test_uniform_pressure_moves_no_interior_node():
+    n = 10
+    cfg, lat, mech = make(n)
+    u = _solve_with(mech, lat, np.full((n, n), 700.0))
+    interior = ~lat.owned(lat.node_fixed)
+    assert np.abs(u[interior]).max() < 1e-12 * mech.h0
