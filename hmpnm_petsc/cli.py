@@ -92,6 +92,10 @@ def _run(args, comm) -> int:
         f"hmpnm: {st.step} steps, {'percolated' if st.percolated else 'stopped'} at t = {st.time:.6g} s, "
         f"final P_in = {st.p_in:.6g} Pa, saturation = {ser['saturation'][-1]:.4f}, "
         f"wall time {ser['wall_time'][-1]:.2f} s")
+    PETSc.Sys.Print(
+        f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
+        f"{sum(ser['active_set_iterations'])} solves; mechanics SNES {sum(ser['mech_iterations'])} Newton / "
+        f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts {max(ser['n_open_contacts'], default=0)}")
     return EXIT_OK
 
 

@@ -19,8 +19,9 @@ interface driving force until it is stable.
 
 Tolerances: the KSP residual is the unpreconditioned mass-balance residual in m^3/s (rows in flux
 units; Dirichlet rows scaled by a reference conductance), converged to ``flow_rtol`` relative and
-``flow_atol * q`` absolute.  The interface inflows are then rescaled to sum exactly to q, and the
-factor is reported as the series ``flux_rescale`` (it stays within ~1e-10 of 1).
+``flow_atol * q`` absolute.  The interface inflows are then rescaled to sum exactly to q (minus the
+invading fluid produced through full outlet pores, after breakthrough), and the factor is reported as
+the series ``flux_rescale`` (it stays within ~1e-10 of 1).
 """
 from __future__ import annotations
 
@@ -118,6 +119,7 @@ class FlowResult:
     active_set_iterations: int
     flux_rescale: float
     cycled: bool
+    production: float = 0.0       #: invading outflow through full outlet pores [m^3/s]
 
 
 class PressureSolver:
@@ -350,13 +352,31 @@ class PressureSolver:
                   + np.where(th.orient_e[1:-1, 1:nx + 1] == -1, fe[1:-1, 1:nx + 1], 0.0)
                   + np.where(th.orient_n[0:ny, 1:-1] == 1, fn[0:ny, 1:-1], 0.0)
                   + np.where(th.orient_n[1:ny + 1, 1:-1] == -1, fn[1:ny + 1, 1:-1], 0.0))
+        produced = self._production(th, p, s >= 1.0)
         total = lat.sum(inflow.sum())
         if not total > 0:
             raise SolverError("flow active set", step, "no invading inflow", f"total {total:.3e}")
-        rescale = q / total
+        rescale = (q - produced) / total
         return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_e=open_e, open_n=open_n,
                           ksp_iterations=ksp_its, active_set_iterations=it, flux_rescale=rescale,
-                          cycled=cycled)
+                          cycled=cycled, production=produced)
+
+    def _production(self, th, p, full):
+        """Invading fluid leaving through full outlet pores [m^3/s] (only after breakthrough, when a
+        run goes on past percolation): flux of full-full throats into a full outlet pore."""
+        lat, ny, nx = self.lat, self.lat.ny, self.lat.nx
+        out = lat.outlet & full
+        if not lat.any(out.any()):
+            return 0.0
+        qe = th.g_on_e * (p[:, :-1] - p[:, 1:])          # lower -> upper cell
+        qn = th.g_on_n * (p[:-1, :] - p[1:, :])
+        fe = full[:, :-1] & full[:, 1:]
+        fn = full[:-1, :] & full[1:, :]
+        sink_e = np.where(out[:, 1:] & ~out[:, :-1], qe, 0.0) - np.where(out[:, :-1] & ~out[:, 1:], qe, 0.0)
+        sink_n = np.where(out[1:, :] & ~out[:-1, :], qn, 0.0) - np.where(out[:-1, :] & ~out[1:, :], qn, 0.0)
+        local = (np.where(fe, sink_e, 0.0)[1:-1, 1:nx + 1].sum()
+                 + np.where(fn, sink_n, 0.0)[1:ny + 1, 1:-1].sum())
+        return lat.sum(local)
 
     # ------------------------------------------------------------ helpers
     def _owned_bits(self, oe, on):

@@ -22,7 +22,8 @@ _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
 
 INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations",
               "n_open_contacts", "mech_iterations", "mech_ksp_iterations")
-FLOAT_SERIES = ("time", "p_in", "invaded_volume", "saturation", "front_radius", "flux_rescale",
+FLOAT_SERIES = ("time", "p_in", "invaded_volume", "produced_volume", "saturation", "front_radius",
+                "flux_rescale",
                 "max_displacement", "mean_aperture_change", "max_aperture_change", "wall_time")
 SERIES = INT_SERIES + FLOAT_SERIES
 
@@ -41,6 +42,7 @@ class State:
     time: float = 0.0
     p_in: float = 0.0
     percolated: bool = False
+    produced_volume: float = 0.0   #: invading fluid that left through full outlet pores [m^3]
 
     @classmethod
     def initial(cls, lat: Lattice) -> "State":
@@ -111,6 +113,7 @@ class Simulation:
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
         st.time += dt
+        st.produced_volume += res.production * dt
         st.step = k
         st.p_in = res.p_in
         st.percolated = percolated(lat, full)
@@ -162,6 +165,7 @@ class Simulation:
     def _record(self, res) -> None:
         st, lat = self.state, self.lat
         row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=self.invaded_volume(),
+                   produced_volume=st.produced_volume,
                    saturation=self.invaded_volume() / (lat.n * lat.n * lat.pore_volume),
                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,

@@ -93,6 +93,20 @@ def test_volume_balance_every_step(tmp_path):
     assert ((sat >= 0) & (sat <= 1)).all()
 
 
+def test_volume_balance_past_breakthrough(tmp_path):
+    """After percolation, invading fluid leaves through the full outlet pore: the balance becomes
+    invaded = 4 V + q t - produced, and the inflow rescaling stays at 1."""
+    series, _, attrs = small_case(tmp_path, "pb", ["lattice.n=12", "run.stop_at_percolation=false",
+                                                   "run.max_steps=90", "mechanics.enabled=false"])
+    cfg = Config.from_toml(attrs["config"])
+    V, q = cfg.pore_volume, cfg.injection.rate
+    after = series["produced_volume"] > 0
+    assert after.sum() > 5 and attrs["percolated"]
+    np.testing.assert_allclose(series["invaded_volume"], 4 * V + q * series["time"] - series["produced_volume"],
+                               rtol=1e-9, atol=0)
+    np.testing.assert_allclose(series["flux_rescale"], 1.0, atol=1e-8)
+
+
 def test_viscous_fingering_vs_stable_displacement(tmp_path):
     """MODEL.md section 5 trend 3: M = 0.01 fingers (low saturation at percolation), M = 10 does not."""
     sat = {}
