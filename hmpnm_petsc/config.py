@@ -62,6 +62,7 @@ class RunConfig:
     end_volume: float = 0.0         #: stop when the injected volume q t reaches this [m^3]; 0 = no limit
     stop_at_percolation: bool = True
     step_rule: str = "event"        #: "event": one pore fills per step
+    walltime: str = ""              #: "HH:MM:SS": checkpoint and exit (code 4) before this wall time
     ds_max: float = 1.0             #: cap on the saturation change of any pore in one step
     dt_max: float = 0.0             #: cap on the time step [s]; 0 = no cap
 
@@ -71,6 +72,14 @@ class SolverConfig:
     flow_rtol: float = 1.0e-12      #: KSP relative tolerance of the pressure solves
     flow_atol: float = 1.0e-13      #: KSP absolute tolerance, as a fraction of q (flux units)
     max_active_set_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    every_steps: int = 0            #: checkpoint every this many steps; 0 = not by steps
+    every_seconds: float = 1800.0   #: checkpoint every this many wall-clock seconds; 0 = not by time
+    keep: int = 2                   #: number of checkpoints kept (older ones are deleted)
+    at_end: bool = True             #: checkpoint when the run ends, so a restart knows it finished
 
 
 @dataclass(frozen=True)
@@ -87,6 +96,7 @@ class Config:
     mechanics: MechanicsConfig = field(default_factory=MechanicsConfig)
     run: RunConfig = field(default_factory=RunConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     # ---------------------------------------------------------------- derived quantities
@@ -147,6 +157,17 @@ class Config:
         return cls.from_dict(data)
 
     @classmethod
+    def load_text(cls, text: str, overrides: list[str] = ()) -> "Config":
+        """Like :meth:`load`, from TOML text (e.g. the configuration stored in a checkpoint)."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"not valid TOML: {exc}") from None
+        for item in overrides:
+            _apply_override(data, item)
+        return cls.from_dict(data)
+
+    @classmethod
     def from_toml(cls, text: str) -> "Config":
         try:
             return cls.from_dict(tomllib.loads(text))
@@ -179,8 +200,26 @@ class Config:
 
 _SECTION_TYPES = {
     "lattice": LatticeConfig, "fluids": FluidsConfig, "injection": InjectionConfig,
-    "mechanics": MechanicsConfig, "run": RunConfig, "solver": SolverConfig, "output": OutputConfig,
+    "mechanics": MechanicsConfig, "run": RunConfig, "solver": SolverConfig,
+    "checkpoint": CheckpointConfig, "output": OutputConfig,
 }
+
+
+def parse_walltime(text: str) -> float:
+    """Seconds of an "HH:MM:SS" (or "MM:SS", "SS") wall-time limit; 0 for ""."""
+    if not text:
+        return 0.0
+    parts = text.split(":")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ConfigError(f"walltime must be HH:MM:SS, got {text!r}") from None
+    if len(values) > 3 or any(v < 0 for v in values):
+        raise ConfigError(f"walltime must be HH:MM:SS, got {text!r}")
+    seconds = 0.0
+    for v in values:
+        seconds = 60.0 * seconds + v
+    return seconds
 
 
 def _build_section(name, typ, table):
@@ -250,6 +289,13 @@ def _validate(cfg: Config) -> None:
     need(cfg.run.end_volume >= 0, "run.end_volume", "must be >= 0")
     need(cfg.run.step_rule in ("event",), "run.step_rule", "must be 'event'")
     need(0 < cfg.run.ds_max <= 1, "run.ds_max", "must be in (0, 1]")
+    try:
+        parse_walltime(cfg.run.walltime)
+    except ConfigError as exc:
+        raise ConfigError(f"run.{exc}") from None
+    need(cfg.checkpoint.every_steps >= 0, "checkpoint.every_steps", "must be >= 0")
+    need(cfg.checkpoint.every_seconds >= 0, "checkpoint.every_seconds", "must be >= 0")
+    need(cfg.checkpoint.keep >= 1, "checkpoint.keep", "must be >= 1")
     need(cfg.run.dt_max >= 0, "run.dt_max", "must be >= 0")
     need(0 < cfg.solver.flow_rtol < 1, "solver.flow_rtol", "must be in (0, 1)")
     need(cfg.solver.flow_atol > 0, "solver.flow_atol", "must be > 0")

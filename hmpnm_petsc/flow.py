@@ -165,15 +165,22 @@ class PressureSolver:
 
         # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
         self.g_ref = float(conductance(0.5 * cfg.a, cfg.fluids.mu_def, cfg.a))
-        q = cfg.injection.rate
-        self.ksp = PETSc.KSP().create(comm=lat.comm)
-        self.ksp.setOptionsPrefix("flow_")
-        self.ksp.setType(PETSc.KSP.Type.CG)
-        self.ksp.getPC().setType(PETSc.PC.Type.GAMG)
-        self.ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-        self.ksp.setTolerances(rtol=cfg.solver.flow_rtol, atol=cfg.solver.flow_atol * q, max_it=10000)
-        self.ksp.setInitialGuessNonzero(True)
-        self.ksp.setOperators(self.mat)
+        self.ksp = self._make_ksp()
+        self.b = self.mat.createVecLeft()
+        self.x = lat.pore_vec()
+        self.step = 0
+
+    def _make_ksp(self) -> PETSc.KSP:
+        cfg = self.cfg
+        ksp = PETSc.KSP().create(comm=self.lat.comm)
+        ksp.setOptionsPrefix("flow_")
+        ksp.setType(PETSc.KSP.Type.CG)
+        ksp.getPC().setType(PETSc.PC.Type.GAMG)
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+        ksp.setTolerances(rtol=cfg.solver.flow_rtol, atol=cfg.solver.flow_atol * cfg.injection.rate,
+                          max_it=10000)
+        ksp.setInitialGuessNonzero(True)
+        ksp.setOperators(self.mat)
         # GAMG reuses its interpolation while the pattern is fixed; its Chebyshev smoother then keeps
         # eigenvalue estimates of an older matrix and went indefinite on a 2-rank reference run
         # (DIVERGED_INDEFINITE_PC at step 1062).  SOR smoothing is symmetric positive definite for any
@@ -182,10 +189,14 @@ class PressureSolver:
         for key, value in (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor")):
             if not opts.hasName(key):
                 opts.setValue(key, value)
-        self.ksp.setFromOptions()
-        self.b = self.mat.createVecLeft()
-        self.x = lat.pore_vec()
-        self.step = 0
+        ksp.setFromOptions()
+        return ksp
+
+    def reset_preconditioner(self) -> None:
+        """Start over with a new KSP: GAMG otherwise keeps interpolation built from earlier
+        matrices, which a restarted run cannot reproduce."""
+        self.ksp.destroy()
+        self.ksp = self._make_ksp()
 
     def _setup_inlet(self):
         """The super-node: representative inlet pore and the throats leaving the inlet block."""

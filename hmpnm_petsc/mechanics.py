@@ -129,16 +129,22 @@ class MechanicsSolver:
         self.snes.setTolerances(rtol=1e-12, atol=1e-10 * self.f0, stol=1e-14, max_it=100)
         ksp = self.snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
-        ksp.getPC().setType(PETSc.PC.Type.GAMG)
+        # The tangent stiffness of axial springs is a set of tridiagonal chains: block Jacobi with an
+        # exact LU per rank solves it in one iteration on one rank and in ~10 CG iterations when the
+        # chains are cut by the decomposition; GAMG needed ~12 per Newton step and cost 6x more at
+        # N = 400 (scripts/bench_flow.py).  Command-line options still take precedence.
+        ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)
         opts = PETSc.Options()
-        for key, value in (("mech_mg_levels_ksp_type", "richardson"), ("mech_mg_levels_pc_type", "sor")):
-            if not opts.hasName(key):
-                opts.setValue(key, value)
+        if not opts.hasName("mech_sub_pc_type"):
+            opts.setValue("mech_sub_pc_type", "lu")
         self.snes.setFromOptions()
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
+
+    def reset_preconditioner(self) -> None:
+        self.snes.getKSP().reset()
 
     # ------------------------------------------------------------ contractions from displacements
     def _u_pad(self, X):

@@ -51,28 +51,72 @@ def aperture_blocks(lat, rvec, suffix="") -> dict:
             "aperture_y" + suffix: ((n - 1, n), ry, (lat.xs, lat.xe), r[:ry[1] - ry[0], :, 1].copy())}
 
 
+def open_h5(path: str, mode: str, comm):
+    """Open an HDF5 file for collective use: mpio driver when several ranks run and h5py has MPI,
+    else on rank 0 only (other ranks get None).  Returns (handle, gather) where gather says that
+    blocks must be sent to rank 0."""
+    size, rank = comm.Get_size(), comm.Get_rank()
+    parallel = size > 1 and h5py.get_config().mpi
+    if parallel:
+        return h5py.File(path, mode, driver="mpio", comm=comm), False
+    return (h5py.File(path, mode) if rank == 0 else None), size > 1
+
+
+def write_blocks(h5, comm, gather: bool, prefix: str, blocks: dict) -> None:
+    """Write owned blocks ``name -> (global shape, row range, col range, array)`` as datasets
+    ``prefix/name`` (collective).  In mpio mode each rank writes its own hyperslab."""
+    rank = comm.Get_rank()
+    for name, (shape, (r0, r1), (c0, c1), data) in blocks.items():
+        path = f"{prefix}/{name}"
+        if gather:
+            parts = comm.gather(((r0, r1), (c0, c1), data), root=0)
+            if rank == 0:
+                full = np.zeros(shape + data.shape[2:])
+                for (a0, a1), (b0, b1), d in parts:
+                    full[a0:a1, b0:b1] = d
+                if path in h5:
+                    del h5[path]
+                h5.create_dataset(path, data=full)
+            continue
+        if path in h5:           # collective on every rank in mpio mode
+            del h5[path]
+        ds = h5.create_dataset(path, shape=shape + data.shape[2:], dtype=np.float64)
+        if r1 > r0 and c1 > c0:
+            ds[r0:r1, c0:c1] = data
+
+
+def read_blocks(path: str, prefix: str, blocks: dict) -> dict:
+    """Read owned blocks ``name -> (row range, col range)`` of ``prefix/name`` (every rank reads its
+    own hyperslab with plain h5py; no collective call)."""
+    out = {}
+    with h5py.File(path, "r") as h5:
+        for name, ((r0, r1), (c0, c1)) in blocks.items():
+            out[name] = h5[f"{prefix}/{name}"][r0:r1, c0:c1]
+    return out
+
+
 class Writer:
     """Owns ``DIR/run.h5`` for the duration of a run (all methods are collective)."""
 
-    def __init__(self, directory: str, sim_cfg, lat, mode: str = "w"):
+    def __init__(self, directory: str, sim_cfg, lat, resume_step: int | None = None):
+        """Create ``directory/run.h5``, or with ``resume_step`` reopen it to continue a restarted run:
+        series rows and snapshots after that step (written before the job stopped) are dropped."""
         self.lat, self.comm = lat, lat.mpi
         self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
+        self.directory = directory
         if self.rank == 0:
             os.makedirs(directory, exist_ok=True)
         self.comm.Barrier()
         self.path = os.path.join(directory, "run.h5")
-        self.parallel = self.size > 1 and h5py.get_config().mpi
-        self.gather = self.size > 1 and not self.parallel
+        mode = "w" if resume_step is None or not os.path.isfile(self.path) else "a"
+        self.h5, self.gather = open_h5(self.path, mode, self.comm)
         if self.gather and self.rank == 0:
             PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")
-        if self.parallel:
-            self.h5 = h5py.File(self.path, mode, driver="mpio", comm=self.comm)
-        elif self.rank == 0:
-            self.h5 = h5py.File(self.path, mode)
-        else:
-            self.h5 = None
         self._pending: list[dict] = []
         self._written = 0
+        if mode == "a":
+            self._truncate(resume_step)
+            self._attrs(n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml())
         if mode == "w":
             self._attrs(format_version=np.int64(FORMAT_VERSION), config=sim_cfg.to_toml(),
                         percolated=False, n_ranks=np.int64(self.size))
@@ -93,22 +137,33 @@ class Writer:
 
     def write_blocks(self, group: str, blocks: dict) -> None:
         _EV_OUTPUT.begin()
-        for name, (shape, (r0, r1), (c0, c1), data) in blocks.items():
-            path = f"fields/{group}/{name}"
-            if self.gather:
-                parts = self.comm.gather(((r0, r1), (c0, c1), data), root=0)
-                if self.rank == 0:
-                    full = np.zeros(shape + data.shape[2:])
-                    for (a0, a1), (b0, b1), d in parts:
-                        full[a0:a1, b0:b1] = d
-                    self.h5.create_dataset(path, data=full)
-                continue
-            if path in self.h5:           # collective on every rank in mpio mode
-                del self.h5[path]
-            ds = self.h5.create_dataset(path, shape=shape + data.shape[2:], dtype=np.float64)
-            if r1 > r0 and c1 > c0:
-                ds[r0:r1, c0:c1] = data
+        write_blocks(self.h5, self.comm, self.gather, f"fields/{group}", blocks)
         _EV_OUTPUT.end()
+
+    def _truncate(self, step: int) -> None:
+        names = self.comm.bcast(sorted(self.h5["fields"]) if self.h5 is not None and "fields" in self.h5
+                                else [], root=0)
+        for g in names:
+            if g == "final" or (g.startswith("step_") and int(g[5:]) > step):
+                if self.h5 is not None:
+                    del self.h5[f"fields/{g}"]
+
+    def restore_series(self, series: dict) -> None:
+        """Make ``/series`` hold exactly ``series`` (a restarted run's history, from its checkpoint)."""
+        n = len(series["step"])
+        for name in SERIES:
+            if self.h5 is None:
+                continue
+            if f"series/{name}" not in self.h5:
+                dtype = np.int64 if name in INT_SERIES else np.float64
+                self.h5.create_dataset(f"series/{name}", shape=(0,), maxshape=(None,), chunks=(1024,),
+                                       dtype=dtype)
+            ds = self.h5[f"series/{name}"]
+            ds.resize((n,))
+            if self.rank == 0 and n:
+                ds[:] = np.asarray(series[name], dtype=ds.dtype)
+        self._written = n
+        self._pending.clear()
 
     # ------------------------------------------------------------ run-level API
     def initial(self, sim) -> None:

@@ -57,7 +57,8 @@ class State:
 class Simulation:
     """Runs the step loop of one configuration on one lattice, writing through ``writer``."""
 
-    def __init__(self, cfg: Config, lat: Lattice, writer=None, state: State | None = None):
+    def __init__(self, cfg: Config, lat: Lattice, writer=None, state: State | None = None,
+                 series: dict | None = None, wall_offset: float = 0.0):
         self.cfg, self.lat, self.writer = cfg, lat, writer
         self.state = state or State.initial(lat)
         self.flow = PressureSolver(lat, cfg)
@@ -66,9 +67,10 @@ class Simulation:
             from .mechanics import MechanicsSolver
             self.mechanics = MechanicsSolver(lat, cfg)
         self.n_open = 0
-        self.series: dict[str, list] = {k: [] for k in SERIES}
-        self._t0 = _time.perf_counter()
-        self._last_print = (self._t0, 0, 0.0)
+        self.series: dict[str, list] = {k: list((series or {}).get(k, [])) for k in SERIES}
+        self._t0 = _time.perf_counter() - wall_offset
+        radius = self.series["front_radius"][-1] if self.series["front_radius"] else 0.0
+        self._last_print = (_time.perf_counter(), self.state.step, radius)
         self.last_flow = None
 
     # ------------------------------------------------------------ measures
@@ -174,11 +176,21 @@ class Simulation:
                    mech_iterations=self.mechanics.iterations if self.mechanics else 0,
                    mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
                    **self.deformation_measures(),
-                   wall_time=_time.perf_counter() - self._t0)
+                   wall_time=self.wall_time())
         for key in SERIES:
             self.series[key].append(row[key])
         if self.writer is not None:
             self.writer.append_series(row)
+
+    def wall_time(self) -> float:
+        """Seconds since the run started (restarts included), agreed by all ranks."""
+        return self.lat.max(_time.perf_counter() - self._t0)
+
+    def reset_preconditioners(self) -> None:
+        """Forget reused preconditioner data (at checkpoints, so that restarts continue exactly)."""
+        self.flow.reset_preconditioner()
+        if self.mechanics is not None:
+            self.mechanics.reset_preconditioner()
 
     # ------------------------------------------------------------ the loop
     def finished(self) -> bool:
@@ -194,15 +206,20 @@ class Simulation:
             return True
         return False
 
-    def run(self) -> State:
+    def run(self, after_step=None) -> bool:
+        """Step until finished; ``after_step(sim)`` may return True to stop early (checkpoint,
+        signal, wall time).  Returns True when the run finished, False when it was stopped."""
         every = self.cfg.output.every
         while not self.finished():
             self.step()
             if self.writer is not None and every and self.state.step % every == 0:
                 self.writer.snapshot(f"step_{self.state.step}", self)
             self._progress()
+            if after_step is not None and after_step(self):
+                self._progress(force=True)
+                return False
         self._progress(force=True)
-        return self.state
+        return True
 
     def _progress(self, force: bool = False) -> None:
         period = self.cfg.output.progress_seconds
