@@ -36,6 +36,10 @@ def field_blocks(sim) -> dict:
     else:
         hx = np.zeros((lat.nny, sx[1] - sx[0]))
         hy = np.zeros((sy[1] - sy[0], lat.nnx))
+    # (u_x, u_y, 0): ParaView's "Warp By Vector" wants three components (run.xdmf points here).
+    u3 = np.zeros((lat.nny, lat.nnx, 3))
+    u3[..., :2] = out["displacement"][3]
+    out["displacement_xyz"] = ((n + 1, n + 1), nrows, ncols, u3)
     out["contraction_x"] = ((n + 1, n), nrows, sx, hx)
     out["contraction_y"] = ((n, n + 1), sy, ncols, hy)
     return out
@@ -114,6 +118,7 @@ class Writer:
             PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")
         self._pending: list[dict] = []
         self._written = 0
+        self._snaps: list[tuple[str, float]] = []     # (group, time) of the step_<k> snapshots
         if mode == "a":
             self._truncate(resume_step)
             self._attrs(n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml())
@@ -151,6 +156,10 @@ class Writer:
     def restore_series(self, series: dict) -> None:
         """Make ``/series`` hold exactly ``series`` (a restarted run's history, from its checkpoint)."""
         n = len(series["step"])
+        if self.rank == 0 and self.h5 is not None and "fields" in self.h5:
+            times = dict(zip(series["step"], series["time"]))
+            kept = sorted((int(g[5:]) for g in self.h5["fields"] if g.startswith("step_")))
+            self._snaps = [(f"step_{k}", float(times[k])) for k in kept if k in times]
         for name in SERIES:
             if self.h5 is None:
                 continue
@@ -174,6 +183,44 @@ class Writer:
         blocks.update(aperture_blocks(sim.lat, sim.state.r))
         self.write_blocks(group, blocks)
         self.flush()
+        if group.startswith("step_"):
+            self._snaps = [(g, t) for g, t in self._snaps if g != group] + [(group, sim.state.time)]
+        self._write_xdmf(sim, final=group == "final")
+
+    def _write_xdmf(self, sim, final: bool) -> None:
+        """``run.xdmf`` beside ``run.h5``: every snapshot as a step of a temporal collection of 2D
+        structured grids (pores = cells with saturation and pressure; nodes with displacement)."""
+        if self.rank != 0:
+            return
+        snaps = list(self._snaps)
+        if final and not (snaps and snaps[-1][1] == sim.state.time):
+            snaps.append(("final", sim.state.time))
+        n, l = sim.lat.n, sim.lat.l
+        h5name = os.path.basename(self.path)
+
+        def item(group, name, dims):
+            return (f'<DataItem Dimensions="{dims}" NumberType="Float" Precision="8" Format="HDF">'
+                    f'{h5name}:/fields/{group}/{name}</DataItem>')
+        grids = []
+        for group, t in snaps:
+            grids.append(f'''   <Grid Name="{group}" GridType="Uniform">
+    <Time Value="{t!r}"/>
+    <Topology TopologyType="2DCoRectMesh" Dimensions="{n + 1} {n + 1}"/>
+    <Geometry GeometryType="ORIGIN_DXDY">
+     <DataItem Dimensions="2" NumberType="Float" Format="XML">0 0</DataItem>
+     <DataItem Dimensions="2" NumberType="Float" Format="XML">{l!r} {l!r}</DataItem>
+    </Geometry>
+    <Attribute Name="saturation" AttributeType="Scalar" Center="Cell">{item(group, "saturation", f"{n} {n}")}</Attribute>
+    <Attribute Name="pressure" AttributeType="Scalar" Center="Cell">{item(group, "pressure", f"{n} {n}")}</Attribute>
+    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(group, "displacement_xyz", f"{n + 1} {n + 1} 3")}</Attribute>
+   </Grid>''')
+        text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n <Domain>\n'
+                '  <Grid Name="hmpnm" GridType="Collection" CollectionType="Temporal">\n'
+                + "\n".join(grids) + "\n  </Grid>\n </Domain>\n</Xdmf>\n")
+        tmp = os.path.join(self.directory, "run.xdmf.tmp")
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, os.path.join(self.directory, "run.xdmf"))
 
     def append_series(self, row: dict) -> None:
         self._pending.append(row)
