@@ -61,7 +61,8 @@ class RunConfig:
     end_time: float = 0.0           #: stop when t reaches this [s]; 0 = no limit
     end_volume: float = 0.0         #: stop when the injected volume q t reaches this [m^3]; 0 = no limit
     stop_at_percolation: bool = True
-    step_rule: str = "event"        #: "event": one pore fills per step
+    step_rule: str = "event"        #: "event": one pore fills per step; "batched": many (MODEL.md 2.4)
+    batch_fraction: float = 0.1     #: batched step: dt = fill time of the pore at this rank among the filling
     walltime: str = ""              #: "HH:MM:SS": checkpoint and exit (code 4) before this wall time
     ds_max: float = 1.0             #: cap on the saturation change of any pore in one step
     dt_max: float = 0.0             #: cap on the time step [s]; 0 = no cap
@@ -287,7 +288,8 @@ def _validate(cfg: Config) -> None:
     need(cfg.run.max_steps >= 0, "run.max_steps", "must be >= 0")
     need(cfg.run.end_time >= 0, "run.end_time", "must be >= 0")
     need(cfg.run.end_volume >= 0, "run.end_volume", "must be >= 0")
-    need(cfg.run.step_rule in ("event",), "run.step_rule", "must be 'event'")
+    need(cfg.run.step_rule in ("event", "batched"), "run.step_rule", "must be 'event' or 'batched'")
+    need(0 <= cfg.run.batch_fraction <= 1, "run.batch_fraction", "must be in [0, 1]")
     need(0 < cfg.run.ds_max <= 1, "run.ds_max", "must be in (0, 1]")
     try:
         parse_walltime(cfg.run.walltime)

@@ -47,6 +47,35 @@ def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float 
     return dt, filled
 
 
+def batched_threshold(lat: Lattice, s, inflow, theta: float) -> float:
+    """The batched step's fill-time threshold [s]: the fill time of the pore at relative rank
+    ``theta`` (0 = the first to fill, 1 = the last) among all pores that are filling.
+
+    The fill times of the filling pores (the invasion front, not a global field) are gathered on
+    every rank and sorted, so the choice is the same on any number of ranks.
+    """
+    tf = fill_times(s, inflow, lat.pore_volume)
+    local = np.sort(tf[np.isfinite(tf)])
+    everything = np.sort(np.concatenate(lat.mpi.allgather(local)))
+    if everything.size == 0:
+        return np.inf
+    return float(everything[int(np.floor(theta * (everything.size - 1)))])
+
+
+def fill_batch(lat: Lattice, s, inflow, threshold: float) -> tuple[float, int]:
+    """Fill every pore whose fill time is <= ``threshold``; the others gain ``I_j threshold / V``.
+    Returns (invading volume placed [m^3], number of pores filled), both global.  Mass is exact: the
+    caller advances time by the placed volume over the inflow rate."""
+    V = lat.pore_volume
+    tf = fill_times(s, inflow, V)
+    fills = tf <= threshold
+    before = s.sum()
+    s += np.where(fills, 0.0, inflow * threshold / V)
+    s[fills] = 1.0
+    np.minimum(s, 1.0, out=s)
+    return lat.sum((s.sum() - before) * V), lat.isum(fills.sum())
+
+
 def advance_saturation(lat: Lattice, s, inflow, dt: float, filled: int) -> None:
     """S_j += I_j dt / V in place; the filling pore is set to exactly 1 (its S + I dt / V is 1 up
     to round-off); no pore exceeds 1."""

@@ -15,7 +15,8 @@ from petsc4py import PETSc
 
 from .config import Config
 from .flow import PressureSolver
-from .invasion import advance_saturation, event_time_step, find_trapped, percolated
+from .invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
+                       percolated)
 from .lattice import EAST, NORTH, Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -103,19 +104,15 @@ class Simulation:
 
         _EV_INVASION.begin()
         s = lat.pores(st.s)
-        dt, filled = event_time_step(lat, s, res.inflow, cfg.run.ds_max, cfg.run.dt_max)
-        dt, filled = self._cap_to_end(dt, filled)
-        advance_saturation(lat, s, res.inflow, dt, filled)
+        any_filled = self._advance(s, res)
         st.s.assemble()
         lat.pores(st.p)[:] = lat.owned(res.p)
         st.p.assemble()
         full = s >= 1.0
         _EV_INVASION.end()
-        if filled >= 0:
+        if any_filled:
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
-        st.time += dt
-        st.produced_volume += res.production * dt
         st.step = k
         st.p_in = res.p_in
         st.percolated = percolated(lat, full)
@@ -151,6 +148,26 @@ class Simulation:
         n_throats = 2 * lat.n * (lat.n - 1)
         return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / n_throats,
                     max_aperture_change=lat.max(np.abs(dr).max() if dr.size else 0.0))
+
+    def _advance(self, s, res) -> bool:
+        """Time step and saturation update (MODEL.md 2.4); advances the clock.  True if a pore filled."""
+        lat, st, run = self.lat, self.state, self.cfg.run
+        dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max)
+        dt, filled = self._cap_to_end(dt, filled)
+        if run.step_rule == "batched" and filled >= 0:
+            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction)
+            dt_cap, _ = self._cap_to_end(threshold, 0)
+            if dt_cap == threshold:
+                placed, n_filled = fill_batch(lat, s, res.inflow, threshold)
+                # The inflows sum to q - Q_prod: the time that places exactly this volume.
+                dt = placed / (self.cfg.injection.rate - res.production)
+                st.time += dt
+                st.produced_volume += res.production * dt
+                return n_filled > 0
+        advance_saturation(lat, s, res.inflow, dt, filled)
+        st.time += dt
+        st.produced_volume += res.production * dt
+        return filled >= 0
 
     def _cap_to_end(self, dt, filled):
         run, q, t = self.cfg.run, self.cfg.injection.rate, self.state.time

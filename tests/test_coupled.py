@@ -111,3 +111,25 @@ def test_snes_failure_exits_3_after_flushing_output(tmp_path, np_):
     import h5py
     with h5py.File(out / "run.h5", "r") as h5:
         assert not h5.attrs["percolated"] and "fields/initial/aperture_x" in h5
+
+
+def test_batched_step_keeps_mass_and_saturation_at_percolation(reference_pair, tmp_path):
+    """MODEL.md 2.4: the batched step places many pores per step; the volume balance stays exact and
+    the saturation at percolation of the reference case moves by less than 2 % against the event step."""
+    (event, _, attrs), _ = reference_pair
+    batched, _, battrs = small_case(tmp_path, "batched", ["run.step_rule=batched"], np_=2)
+    cfg = Config.from_toml(battrs["config"])
+    V, q = cfg.pore_volume, cfg.injection.rate
+    np.testing.assert_allclose(batched["invaded_volume"], 4 * V + q * batched["time"], rtol=1e-9, atol=0)
+    assert len(batched["step"]) < 0.3 * len(event["step"])
+    assert batched["saturation"][-1] == pytest.approx(event["saturation"][-1], rel=0.02)
+    assert np.diff(batched["n_full"]).max() > 1
+
+
+def test_batched_step_rank_invariant(tmp_path):
+    case = ["lattice.n=24", "lattice.seed=2", "run.step_rule=batched", "run.batch_fraction=0.3"]
+    a, _, _ = small_case(tmp_path, "b1", case, np_=1)
+    b, _, _ = small_case(tmp_path, "b3", case, np_=3)
+    np.testing.assert_array_equal(a["n_full"], b["n_full"])
+    np.testing.assert_allclose(b["p_in"], a["p_in"], rtol=1e-7)
+    np.testing.assert_allclose(b["time"], a["time"], rtol=1e-7)
