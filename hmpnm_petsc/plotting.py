@@ -1,0 +1,350 @@
+"""Figures and summary of one finished run, read from ``DIR/run.h5`` (docs/file-format.md).
+
+Serial and free of PETSc/MPI: everything here uses h5py, numpy and matplotlib only, so
+``hmpnm plot`` and ``hmpnm info`` (and scripts that call :func:`summary`) work without petsc4py.
+Figures are drawn on :class:`matplotlib.figure.Figure` objects (no pyplot, no global backend), so
+importing this module never changes the matplotlib backend of the caller; ``hmpnm plot`` selects
+Agg itself.
+
+Pure helpers: :func:`summary`, :func:`format_summary`, :func:`deformed_nodes`,
+:func:`default_magnification`, :func:`relative_aperture_change`, :func:`snapshot_groups`.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+
+import numpy as np
+
+FORMAT_VERSION = 1          # the run.h5 layout this module reads (hmpnm_petsc.config.FORMAT_VERSION)
+DPI = 100
+PNG_NAMES = ("saturation.png", "aperture_change.png", "p_in.png")
+
+
+class RunFileError(ValueError):
+    """The run directory or file is missing, unreadable, of another format or lacks a group."""
+
+
+# ------------------------------------------------------------------------------------- reading
+def run_file(path) -> str:
+    """``DIR/run.h5`` for a run directory, or ``path`` itself when it is a file."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        path = os.path.join(path, "run.h5")
+    if not os.path.exists(path):
+        if os.path.basename(path) == "run.h5" and os.path.isdir(os.path.dirname(path) or "."):
+            raise RunFileError(f"no run file at {path}")
+        raise RunFileError(f"no such run directory or file: {path}")
+    if not os.path.isfile(path):
+        raise RunFileError(f"not a file: {path}")
+    return path
+
+
+def _open(path):
+    import h5py
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as exc:
+        raise RunFileError(f"{path}: not a readable HDF5 file ({exc})") from None
+    version = h5.attrs.get("format_version")
+    if version is None or int(version) != FORMAT_VERSION or "series" not in h5 or "config" not in h5.attrs:
+        h5.close()
+        raise RunFileError(f"{path}: not an hmpnm run file of format version {FORMAT_VERSION} "
+                           f"(format_version = {version})")
+    return h5
+
+
+def _config(h5) -> dict:
+    text = h5.attrs["config"]
+    if isinstance(text, bytes):
+        text = text.decode("utf-8")
+    return tomllib.loads(text)
+
+
+def snapshot_groups(h5) -> list[str]:
+    """Field groups with a full snapshot: ``step_<k>`` in step order, then ``final`` if present."""
+    names = list(h5["fields"]) if "fields" in h5 else []
+    steps = sorted((n for n in names if n.startswith("step_") and n[5:].isdigit()), key=lambda n: int(n[5:]))
+    return steps + (["final"] if "final" in names else [])
+
+
+def _last(series, name):
+    return float(series[name][-1]) if len(series[name]) else None
+
+
+def _max(series, name):
+    return float(np.max(series[name][:])) if len(series[name]) else None
+
+
+def summary(path) -> dict:
+    """Summary of the run in ``path`` (a run directory or its ``run.h5``).
+
+    Keys (SI units; ``None`` where a run has no completed step):
+      ``steps`` completed steps; ``percolated`` bool; ``time`` time of the last row [s] (the
+      percolation time when ``percolated``); ``percolation_time`` the same, or None if not
+      percolated; ``saturation`` last row of ``series/saturation`` (at percolation when percolated);
+      ``injected_volume`` q * time [m^3]; ``p_in_final``, ``p_in_max`` [Pa]; ``max_displacement``
+      max of ``series/max_displacement`` [m]; ``max_aperture_change`` max of
+      ``series/max_aperture_change`` [m]; ``max_open_contacts`` max of ``series/n_open_contacts``;
+      ``wall_time`` last row of ``series/wall_time`` [s]; ``n_ranks``; ``n`` pores per side;
+      ``config`` the resolved configuration as a dict (``tomllib.loads`` of the ``config`` attribute);
+      ``path`` the file read.
+    """
+    path = run_file(path)
+    with _open(path) as h5:
+        cfg = _config(h5)
+        s = h5["series"]
+        steps = len(s["step"])
+        percolated = bool(h5.attrs["percolated"])
+        t = _last(s, "time")
+        q = float(cfg["injection"]["rate"])
+        opened = s["n_open_contacts"][:]
+        return {
+            "steps": steps,
+            "percolated": percolated,
+            "time": t,
+            "percolation_time": t if percolated else None,
+            "saturation": _last(s, "saturation"),
+            "injected_volume": None if t is None else q * t,
+            "p_in_final": _last(s, "p_in"),
+            "p_in_max": _max(s, "p_in"),
+            "max_displacement": _max(s, "max_displacement"),
+            "max_aperture_change": _max(s, "max_aperture_change"),
+            "max_open_contacts": int(opened.max()) if len(opened) else None,
+            "wall_time": _last(s, "wall_time"),
+            "n_ranks": int(h5.attrs["n_ranks"]),
+            "n": int(cfg["lattice"]["n"]),
+            "config": cfg,
+            "path": path,
+        }
+
+
+def _num(value, fmt):
+    return "-" if value is None else format(value, fmt)
+
+
+def format_summary(s: dict) -> str:
+    """The table ``hmpnm info`` prints, from a :func:`summary` dict."""
+    cfg = s["config"]
+    lat, fl, mech = cfg["lattice"], cfg["fluids"], cfg["mechanics"]
+    if s["percolated"]:
+        ptime = _num(s["time"], ".6g")
+    else:
+        ptime = f"- (not percolated; last row at {_num(s['time'], '.6g')} s)"
+    rows = [
+        ("run file", s["path"]),
+        ("N", f"{s['n']} x {s['n']} pores, a = {lat['grain_radius']:.6g} m"),
+        ("mechanics", "on" if mech["enabled"] else "off (rigid lattice)"),
+        ("E* [Pa]", f"{mech['modulus']:.6g}"),
+        ("mu_in [Pa s]", f"{fl['mu_in']:.6g}"),
+        ("mu_def [Pa s]", f"{fl['mu_def']:.6g}"),
+        ("ift [N/m]", f"{fl['ift']:.6g}"),
+        ("q [m^3/s]", f"{cfg['injection']['rate']:.6g}"),
+        ("steps", s["steps"]),
+        ("percolated", "yes" if s["percolated"] else "no"),
+        ("percolation time [s]", ptime),
+        ("injected volume [m^3]", _num(s["injected_volume"], ".6g")),
+        ("saturation at " + ("percolation" if s["percolated"] else "end"), _num(s["saturation"], ".4f")),
+        ("final P_in [Pa]", _num(s["p_in_final"], ".6g")),
+        ("max P_in [Pa]", _num(s["p_in_max"], ".6g")),
+        ("max displacement [m]", _num(s["max_displacement"], ".4g")),
+        ("max aperture change [m]", _num(s["max_aperture_change"], ".4g")),
+        ("max open contacts", _num(s["max_open_contacts"], "d")),
+        ("wall time [s]", _num(s["wall_time"], ".2f")),
+        ("ranks", s["n_ranks"]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+# ------------------------------------------------------------------------------- pure helpers
+def deformed_nodes(disp, a: float, magnify: float):
+    """Node positions ``(X, Y)`` [m], each (N+1, N+1) indexed ``[j, i]``: X = 2a i + M u_x,
+    Y = 2a j + M u_y, for ``disp`` of shape (N+1, N+1, 2) with last axis (u_x, u_y)."""
+    disp = np.asarray(disp, dtype=float)
+    if disp.ndim != 3 or disp.shape[2] != 2 or disp.shape[0] != disp.shape[1]:
+        raise ValueError(f"displacement must have shape (N+1, N+1, 2), got {disp.shape}")
+    n1 = disp.shape[0]
+    l = 2.0 * a
+    X = np.broadcast_to(l * np.arange(n1)[None, :], (n1, n1)) + magnify * disp[:, :, 0]
+    Y = np.broadcast_to(l * np.arange(n1)[:, None], (n1, n1)) + magnify * disp[:, :, 1]
+    return X, Y
+
+
+def default_magnification(disp, a: float, fraction: float = 0.3) -> float:
+    """A round factor M (1, 2, 2.5 or 5 times a power of ten) that makes the largest displacement
+    about ``fraction`` grain spacings (2a); 1 when nothing moved."""
+    disp = np.asarray(disp, dtype=float)
+    umax = float(np.max(np.hypot(disp[..., 0], disp[..., 1]))) if disp.size else 0.0
+    if not umax > 0.0 or not math.isfinite(umax):
+        return 1.0
+    raw = fraction * 2.0 * a / umax
+    decade = 10.0 ** math.floor(math.log10(raw))
+    nice = [m * decade for m in (1.0, 2.0, 2.5, 5.0, 10.0)]
+    return min(nice, key=lambda m: abs(math.log(m / raw)))
+
+
+def relative_aperture_change(r, r0):
+    """(r - r0) / r0, elementwise."""
+    r, r0 = np.asarray(r, dtype=float), np.asarray(r0, dtype=float)
+    return (r - r0) / r0
+
+
+# ------------------------------------------------------------------------------------- figures
+def _figure(figsize):
+    from matplotlib.figure import Figure
+    return Figure(figsize=figsize, dpi=DPI, layout="constrained")
+
+
+def _group_state(h5, group):
+    """Step, time and lattice saturation of a snapshot group (from the series)."""
+    s = h5["series"]
+    steps = s["step"][:]
+    if not len(steps):
+        return None, None, None
+    if group == "final":
+        row = len(steps) - 1
+    else:
+        hit = np.nonzero(steps == int(group[5:]))[0]
+        if not len(hit):
+            return int(group[5:]), None, None
+        row = int(hit[0])
+    return int(steps[row]), float(s["time"][row]), float(s["saturation"][row])
+
+
+def _title_state(step, t, sat):
+    if step is None:
+        return ""
+    out = f"step {step}"
+    if t is not None:
+        out += f", t = {t:.4g} s, S = {sat:.3f}"
+    return out
+
+
+def plot_saturation(S, disp, a, magnify, path, title=""):
+    """Saturation map (pores as cells, mm) with the deformed grain lattice over it."""
+    from matplotlib.collections import EllipseCollection, LineCollection
+    n = S.shape[0]
+    mm = 1e3
+    L = 2.0 * a * n * mm
+    fig = _figure((6, 5))
+    ax = fig.add_subplot()
+    from matplotlib.colors import ListedColormap
+    import matplotlib
+    cmap = ListedColormap(matplotlib.colormaps["Blues"](np.linspace(0.0, 0.75, 256)))  # lines stay visible
+    im = ax.imshow(S, origin="lower", extent=(0, L, 0, L), cmap=cmap, vmin=0.0, vmax=1.0,
+                   interpolation="nearest")
+    X, Y = deformed_nodes(disp, a, magnify)
+    X, Y = X * mm, Y * mm
+    rows = [np.column_stack([X[j], Y[j]]) for j in range(n + 1)]
+    cols = [np.column_stack([X[:, i], Y[:, i]]) for i in range(n + 1)]
+    lw = 0.8 if n <= 20 else 0.5 if n <= 60 else 0.25
+    ax.add_collection(LineCollection(rows + cols, colors="0.25", linewidths=lw))
+    if n <= 20:     # grain outlines (radius a) at the magnified positions
+        ax.add_collection(EllipseCollection(
+            widths=2 * a * mm, heights=2 * a * mm, angles=0.0, units="xy",
+            offsets=np.column_stack([X.ravel(), Y.ravel()]), offset_transform=ax.transData,
+            facecolors="none", edgecolors="0.45", linewidths=0.4))
+    pad = max(0.04 * L, 1.1 * a * mm) if n <= 20 else 0.04 * L
+    ax.set_xlim(-pad, L + pad)
+    ax.set_ylim(-pad, L + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, shrink=0.8, label="saturation S")
+    fig.savefig(path, dpi=DPI)
+
+
+def plot_aperture_change(rx, ry, rx0, ry0, a, path, title=""):
+    """(r - r0)/r0 of the x- and y-throats, two panels, diverging colour map centred at 0."""
+    n = rx.shape[0]
+    mm = 1e3
+    L = 2.0 * a * n * mm
+    dx = 100.0 * relative_aperture_change(rx, rx0)
+    dy = 100.0 * relative_aperture_change(ry, ry0)
+    vmax = max(float(np.max(np.abs(dx), initial=0.0)), float(np.max(np.abs(dy), initial=0.0)))
+    vmax = vmax if vmax > 0 else 1.0
+    fig = _figure((8, 4))
+    axes = fig.subplots(1, 2, sharex=True, sharey=True)
+    # x-throat (i, j) sits at (2a (i+1), 2a (j+1/2)); y-throat (i, j) at (2a (i+1/2), 2a (j+1))
+    extents = ((a * mm, L - a * mm, 0, L), (0, L, a * mm, L - a * mm))
+    for ax, d, ext, name in zip(axes, (dx, dy), extents, ("x-throats", "y-throats")):
+        im = ax.imshow(d, origin="lower", extent=ext, cmap="RdBu_r", vmin=-vmax, vmax=vmax,
+                       interpolation="nearest")
+        ax.set_xlim(0, L)
+        ax.set_ylim(0, L)
+        ax.set_aspect("equal")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("x [mm]")
+    axes[0].set_ylabel("y [mm]")
+    fig.colorbar(im, ax=list(axes), shrink=0.8, label="(r - r0) / r0 [%]")
+    fig.suptitle(title, fontsize=9)
+    fig.savefig(path, dpi=DPI)
+
+
+def plot_p_in(t, p_in, q, percolated, path, title=""):
+    """P_in against time and against injected volume q t (P_in holds over (t_{k-1}, t_k])."""
+    t, p = np.asarray(t, dtype=float), np.asarray(p_in, dtype=float)
+    if len(p):                                  # P_in[0] holds from t = 0
+        t, p = np.concatenate([[0.0], t]), np.concatenate([p[:1], p])
+    fig = _figure((6, 5))
+    axes = fig.subplots(2, 1, sharey=True)
+    for ax, x, label in zip(axes, (t, q * t), ("time [s]", "injected volume q t [m^3]")):
+        ax.plot(x, p, drawstyle="steps-pre", lw=0.9, color="C0")
+        if percolated and len(x) > 1:
+            ax.axvline(x[-1], color="C3", ls=":", lw=1.0, label="percolation")
+            ax.legend(loc="lower right", fontsize=8, frameon=False)
+        ax.set_xlabel(label)
+        ax.set_ylabel("P_in [Pa]")
+        ax.set_xlim(left=0.0)
+        ax.grid(alpha=0.3, lw=0.5)
+    axes[0].set_title(title, fontsize=9)
+    fig.savefig(path, dpi=DPI)
+
+
+def plot_run(path, group: str | None = None, magnify: float | None = None, out: str | None = None):
+    """Write ``saturation.png``, ``aperture_change.png`` and ``p_in.png`` for the run in ``path``
+    (directory or run.h5) into ``out`` (default ``DIR/figures``). ``group`` is ``final`` or
+    ``step_<k>`` (default: ``final``, else the newest snapshot); ``magnify`` the displacement
+    factor (default :func:`default_magnification`). Returns ``(paths, info)``, ``info`` holding
+    the group and the magnification used."""
+    path = run_file(path)
+    out = os.fspath(out) if out is not None else os.path.join(os.path.dirname(path) or ".", "figures")
+    with _open(path) as h5:
+        cfg = _config(h5)
+        a, q = float(cfg["lattice"]["grain_radius"]), float(cfg["injection"]["rate"])
+        groups = snapshot_groups(h5)
+        if group is None:
+            if not groups:
+                raise RunFileError(f"{path}: no field snapshot (no /fields/final, no step_<k>)")
+            group = groups[-1]
+        elif group not in groups:
+            raise RunFileError(f"{path}: no field group '{group}' (available: {', '.join(groups) or 'none'})")
+        g = h5["fields"][group]
+        S, disp = g["saturation"][:], g["displacement"][:]
+        rx, ry = g["aperture_x"][:], g["aperture_y"][:]
+        rx0, ry0 = h5["fields/initial/aperture_x"][:], h5["fields/initial/aperture_y"][:]
+        step, t_g, sat_g = _group_state(h5, group)
+        t, p_in = h5["series/time"][:], h5["series/p_in"][:]
+        percolated = bool(h5.attrs["percolated"])
+    if magnify is None:
+        magnify = default_magnification(disp, a)
+    os.makedirs(out, exist_ok=True)
+    n = S.shape[0]
+    state = _title_state(step, t_g, sat_g)
+    label = f"{group}, {state}" if state and group == "final" else (state or group)
+    umax = float(np.max(np.hypot(disp[..., 0], disp[..., 1])))
+    mag = f"displacement x {magnify:g}" if umax > 0 else "no displacement (rigid lattice)"
+    mech = "on" if cfg["mechanics"]["enabled"] else "off"
+    dr = max(float(np.max(np.abs(rx - rx0), initial=0.0)), float(np.max(np.abs(ry - ry0), initial=0.0)))
+    paths = [os.path.join(out, name) for name in PNG_NAMES]
+    plot_saturation(S, disp, a, magnify, paths[0],
+                    title=f"{n} x {n}, {label}\nsaturation; grain lattice, {mag}")
+    plot_aperture_change(rx, ry, rx0, ry0, a, paths[1],
+                         title=f"{n} x {n}, {label}\naperture change, mechanics {mech}, "
+                               f"max |r - r0| = {dr:.3g} m")
+    plot_p_in(t, p_in, q, percolated, paths[2],
+              title=f"{n} x {n}: inlet pressure, {len(t)} steps" + (", percolated" if percolated else ""))
+    return paths, {"group": group, "magnify": magnify}
