@@ -1,4 +1,5 @@
-"""Command line: ``hmpnm run CONFIG [--set section.key=value ...] [--output DIR] [PETSc options]``.
+"""Command line: ``hmpnm run CONFIG [--set section.key=value ...] [--output DIR] [PETSc options]``,
+``hmpnm info DIR`` and ``hmpnm plot DIR [--group G] [--magnify M] [--out FOLDER]``.
 
 Exit codes: 0 finished, 2 bad input (configuration, files, checkpoints), 3 a solver failed (the output
 written so far is flushed and closed first), 4 checkpointed and stopped before the end (signal or
@@ -28,14 +29,41 @@ def _parser():
                    "run directory, or from one checkpoint file")
     r.add_argument("--walltime", metavar="HH:MM:SS", default="",
                    help="checkpoint and exit with code 4 before this wall-clock time")
-    i = sub.add_parser("info", help="print the summary of a finished run")
-    i.add_argument("directory")
+    i = sub.add_parser("info", help="print the summary table of a run (no MPI/PETSc needed)")
+    i.add_argument("directory", help="run directory (holding run.h5) or the run.h5 file")
+    g = sub.add_parser("plot", help="write PNG figures of a run: saturation with the deformed lattice, "
+                       "aperture change, P_in (no MPI/PETSc needed)")
+    g.add_argument("directory", help="run directory (holding run.h5) or the run.h5 file")
+    g.add_argument("--group", default=None, metavar="final|step_<k>",
+                   help="field snapshot to draw (default: final, else the newest step_<k>)")
+    g.add_argument("--magnify", type=_magnification, default=None, metavar="M",
+                   help="displacement magnification of the drawn lattice (default: a round factor "
+                        "that makes the largest displacement about 0.3 grain spacings)")
+    g.add_argument("--out", default=None, metavar="DIR", help="folder for the PNGs (default: DIR/figures)")
     return p
+
+
+def _magnification(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value >= 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+SERIAL_COMMANDS = ("info", "plot")      # read run.h5 with h5py only; never initialise PETSc or MPI
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args, petsc_args = _parser().parse_known_args(argv)
+    parser = _parser()
+    args, petsc_args = parser.parse_known_args(argv)
+    if args.command in SERIAL_COMMANDS:
+        if petsc_args:
+            parser.error(f"unrecognized arguments: {' '.join(petsc_args)}")
+        return _info(args) if args.command == "info" else _plot(args)
     import petsc4py
     # PETSc's signal handler would abort on SIGTERM before the job can checkpoint (jobcontrol.py).
     petsc4py.init([sys.argv[0]] + petsc_args + ["-no_signal_handler"])
@@ -43,8 +71,6 @@ def main(argv=None) -> int:
     comm = MPI.COMM_WORLD
     if args.command == "run":
         return _run(args, comm)
-    if args.command == "info":
-        return _info(args, comm)
     return EXIT_INPUT  # pragma: no cover
 
 
@@ -161,25 +187,47 @@ def _run(args, comm) -> int:
     return EXIT_OK
 
 
-def _info(args, comm) -> int:
-    import os
-    import h5py
-    path = os.path.join(args.directory, "run.h5") if os.path.isdir(args.directory) else args.directory
-    if not os.path.isfile(path):
-        return _fail(comm, f"no run file at {path}", EXIT_INPUT)
-    if comm.Get_rank() == 0:
-        with h5py.File(path, "r") as h5:
-            s = h5["series"]
-            n = len(s["step"])
-            rows = [("steps", n), ("percolated", bool(h5.attrs["percolated"])), ("ranks", int(h5.attrs["n_ranks"]))]
-            if n:
-                rows += [("final time [s]", f"{s['time'][-1]:.6g}"),
-                         ("saturation at end", f"{s['saturation'][-1]:.4f}"),
-                         ("final P_in [Pa]", f"{s['p_in'][-1]:.6g}"),
-                         ("max P_in [Pa]", f"{s['p_in'][:].max():.6g}"),
-                         ("wall time [s]", f"{s['wall_time'][-1]:.2f}")]
-            for k, v in rows:
-                print(f"{k:24s} {v}")
+def _launcher_rank() -> int:
+    """This process's rank when started by mpirun/srun (from the launcher's environment), else 0.
+    ``info`` and ``plot`` do not use MPI: under ``mpirun -n k`` only rank 0 does the work."""
+    for var in ("OMPI_COMM_WORLD_RANK", "PMIX_RANK", "PMI_RANK", "SLURM_PROCID"):
+        value = os.environ.get(var, "")
+        if value.isdigit():
+            return int(value)
+    return 0
+
+
+def _serial_fail(message: str) -> int:
+    print(f"hmpnm: error: {message}", file=sys.stderr, flush=True)
+    return EXIT_INPUT
+
+
+def _info(args) -> int:
+    if _launcher_rank() != 0:
+        return EXIT_OK
+    from .plotting import RunFileError, format_summary, summary
+    try:
+        table = format_summary(summary(args.directory))
+    except RunFileError as exc:
+        return _serial_fail(str(exc))
+    print(table, flush=True)
+    return EXIT_OK
+
+
+def _plot(args) -> int:
+    if _launcher_rank() != 0:
+        return EXIT_OK
+    import matplotlib
+    matplotlib.use("Agg")
+    from .plotting import RunFileError, plot_run
+    try:
+        paths, used = plot_run(args.directory, group=args.group, magnify=args.magnify, out=args.out)
+    except RunFileError as exc:
+        return _serial_fail(str(exc))
+    except OSError as exc:                      # e.g. --out not writable
+        return _serial_fail(f"cannot write figures: {exc}")
+    print(f"hmpnm: figures of {used['group']} (displacement x {used['magnify']:g}): {', '.join(paths)}",
+          flush=True)
     return EXIT_OK
 
 
