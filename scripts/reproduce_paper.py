@@ -1,0 +1,338 @@
+#!/usr/bin/env python3
+"""Reproduce the paper's numerical study (Jeon et al., section 3.2, Figs. 5-7) and write docs/results.md.
+
+    python scripts/reproduce_paper.py [--np 2] [--out out/paper] [--reuse]
+
+Runs every case of runs/ that the paper's figures need (reference, stiff, low IFT, the viscosity
+sweep, the rigid counterpart, the single-phase injection, the fracturing-onset case) with
+``mpirun -n NP hmpnm run``, then draws docs/figures/*.png in the paper's arrangement and writes
+docs/results.md: the figures, a table of every case's summary, and a discussion of each trend of
+MODEL.md section 5 whose numbers (and verdicts) are computed here from the runs, never typed in.
+``--reuse`` keeps runs that already finished in OUT.  About 5 minutes on 2 ranks of this machine.
+The viscosity sweep is also run for two more seeds, since the saturation at percolation of one
+network is a noisy single event.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import matplotlib  # noqa: E402
+matplotlib.use("Agg")
+from matplotlib.figure import Figure  # noqa: E402
+
+from hmpnm_petsc.plotting import deformed_nodes, default_magnification, summary  # noqa: E402
+
+CASES = {   # name: label
+    "reference": "soft, E* = 50 kPa (reference)",
+    "stiff": "stiff, E* = 5 MPa",
+    "rigid": "rigid lattice",
+    "low_ift": "low IFT, 10 mN/m",
+    "viscosity_0.01mPas": "mu_in = 0.01 mPa s",
+    "viscosity_0.1mPas": "mu_in = 0.1 mPa s",
+    "viscosity_1mPas": "mu_in = 1 mPa s",
+    "viscosity_10mPas": "mu_in = 10 mPa s",
+    "single_phase": "single phase, 13 mPa s",
+    "fracturing_onset": "sigma0 = 250 Pa",
+}
+SWEEP = ["viscosity_0.01mPas", "viscosity_0.1mPas", "viscosity_1mPas", "viscosity_10mPas"]
+SWEEP_SEEDS = (2, 3)       # extra seeds of the sweep: one network's percolation is a noisy event
+DPI = 90
+
+
+def run_case(case, out, np_, reuse, seed=None):
+    directory = os.path.join(out, case if seed is None else f"{case}_seed{seed}")
+    h5 = os.path.join(directory, "run.h5")
+    if reuse and os.path.isfile(h5):
+        with h5py.File(h5, "r") as f:
+            if bool(f.attrs["percolated"]):
+                return directory
+    shutil.rmtree(directory, ignore_errors=True)
+    cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(np_), sys.executable, "-m",
+           "hmpnm_petsc.cli", "run", os.path.join(ROOT, "runs", f"{case}.toml"), "--output", directory,
+           "--set", "output.progress_seconds=0"] + ([] if seed is None else ["--set", f"lattice.seed={seed}"])
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=ROOT))
+    if proc.returncode != 0:
+        sys.exit(f"{case} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    print(f"{os.path.basename(directory):28s} {time.perf_counter() - t0:6.1f} s  {proc.stdout.strip().splitlines()[-2]}", flush=True)
+    return directory
+
+
+def load(directory):
+    with h5py.File(os.path.join(directory, "run.h5"), "r") as h5:
+        s = {k: h5["series"][k][:] for k in h5["series"]}
+        f = {k: h5["fields/final"][k][:] for k in h5["fields/final"]}
+        f0 = {k: h5["fields/initial"][k][:] for k in h5["fields/initial"]}
+    return s, f, f0, summary(os.path.join(directory, "run.h5"))
+
+
+# ------------------------------------------------------------------ axes-level drawing
+def draw_map(ax, S, disp, a, magnify, title):
+    from matplotlib.collections import LineCollection
+    n = S.shape[0]
+    L = 2 * a * n * 1e3
+    im = ax.imshow(S, origin="lower", extent=(0, L, 0, L), cmap="Blues", vmin=0, vmax=1.25,
+                   interpolation="nearest")
+    X, Y = deformed_nodes(disp, a, magnify)
+    X, Y = X * 1e3, Y * 1e3
+    lines = [np.column_stack([X[j], Y[j]]) for j in range(n + 1)] + \
+            [np.column_stack([X[:, i], Y[:, i]]) for i in range(n + 1)]
+    ax.add_collection(LineCollection(lines, colors="0.2", linewidths=0.3))
+    ax.set_xlim(-2, L + 2)
+    ax.set_ylim(-2, L + 2)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=7)
+    return im
+
+
+def pore_aperture_change(f, f0):
+    """Relative aperture change of the throats, averaged onto pores (N, N), for a map."""
+    dx = (f["aperture_x"] - f0["aperture_x"]) / f0["aperture_x"]
+    dy = (f["aperture_y"] - f0["aperture_y"]) / f0["aperture_y"]
+    n = dx.shape[0]
+    acc, cnt = np.zeros((n, n)), np.zeros((n, n))
+    for sl_a, sl_b, d in (((slice(None), slice(0, -1)), (slice(None), slice(1, None)), dx),
+                          ((slice(0, -1), slice(None)), (slice(1, None), slice(None)), dy)):
+        acc[sl_a] += d
+        acc[sl_b] += d
+        cnt[sl_a] += 1
+        cnt[sl_b] += 1
+    return acc / cnt
+
+
+def pressure_panel(ax, runs, names, q=1e-6):
+    for name in names:
+        s = runs[name][0]
+        ax.plot(q * s["time"] * 1e6, s["p_in"], lw=0.9, label=CASES[name])
+    ax.set_xlabel("injected volume [cm^3]", fontsize=8)
+    ax.set_ylabel("P_in [Pa]", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7)
+
+
+def figure_pair(runs, names, path, suptitle):
+    """Saturation + deformed lattice for each case (common magnification), aperture change of the
+    first, and P_in curves: the layout of the paper's Figs. 5 and 6."""
+    a = 1e-3
+    mag = default_magnification(runs[names[0]][1]["displacement"], a)
+    fig = Figure(figsize=(10, 6.4), dpi=DPI, layout="constrained")
+    axs = fig.subplots(2, 2)
+    for ax, name in zip(axs[0], names):
+        s, f, _, _ = runs[name]
+        draw_map(ax, f["saturation"], f["displacement"], a, mag,
+                 f"{CASES[name]}: S at percolation {s['saturation'][-1]:.3f} (grains x{mag:g})")
+    s, f, f0, _ = runs[names[0]]
+    change = pore_aperture_change(f, f0)
+    lim = np.abs(change).max()
+    im = axs[1, 0].imshow(change, origin="lower", cmap="RdBu_r", vmin=-lim, vmax=lim,
+                          extent=(0, 2e3 * a * change.shape[0],) * 2)
+    axs[1, 0].set_title(f"{CASES[names[0]]}: relative aperture change", fontsize=8)
+    axs[1, 0].tick_params(labelsize=7)
+    fig.colorbar(im, ax=axs[1, 0], shrink=0.8)
+    pressure_panel(axs[1, 1], runs, names + (["rigid"] if "rigid" in runs and names[0] == "reference"
+                                             and "stiff" in names else []))
+    fig.suptitle(suptitle, fontsize=10)
+    fig.savefig(path, dpi=DPI)
+
+
+def figure_sweep(runs, path):
+    a = 1e-3
+    fig = Figure(figsize=(12, 6), dpi=DPI, layout="constrained")
+    axs = fig.subplots(2, 4)
+    mag = default_magnification(runs["viscosity_10mPas"][1]["displacement"], a)
+    for ax, name in zip(axs[0], SWEEP):
+        s, f, _, _ = runs[name]
+        draw_map(ax, f["saturation"], f["displacement"], a, mag,
+                 f"{CASES[name]}: S = {s['saturation'][-1]:.3f} (grains x{mag:g})")
+    M = [runs[n][3]["config"]["fluids"]["mu_in"] / runs[n][3]["config"]["fluids"]["mu_def"] for n in SWEEP]
+    ax = axs[1, 0]
+    ax.semilogx(M, [runs[n][0]["saturation"][-1] for n in SWEEP], "o-")
+    ax.set_xlabel("M = mu_in / mu_def", fontsize=8)
+    ax.set_ylabel("saturation at percolation", fontsize=8)
+    ax = axs[1, 1]
+    ax.semilogx(M, [runs[n][0]["max_displacement"][-1] * 1e3 for n in SWEEP], "s-")
+    ax.set_xlabel("M", fontsize=8)
+    ax.set_ylabel("max displacement [mm]", fontsize=8)
+    ax = axs[1, 2]
+    ax.semilogx(M, [runs[n][0]["p_in"][-1] for n in SWEEP], "^-")
+    ax.set_xlabel("M", fontsize=8)
+    ax.set_ylabel("final P_in [Pa]", fontsize=8)
+    pressure_panel(axs[1, 3], runs, SWEEP)
+    for ax in axs[1]:
+        ax.tick_params(labelsize=7)
+    fig.suptitle("Fig. 7: viscosity sweep (M = 0.01 ... 10)", fontsize=10)
+    fig.savefig(path, dpi=DPI)
+
+
+def figure_single_phase(runs, path):
+    fig = Figure(figsize=(10, 4.2), dpi=DPI, layout="constrained")
+    axs = fig.subplots(1, 2)
+    lim = max(np.hypot(*np.moveaxis(runs[n][1]["displacement"], -1, 0)).max() for n in ("reference", "single_phase"))
+    for ax, name in zip(axs, ("reference", "single_phase")):
+        u = runs[name][1]["displacement"]
+        im = ax.imshow(np.hypot(u[..., 0], u[..., 1]) * 1e3, origin="lower", vmin=0, vmax=lim * 1e3,
+                       cmap="magma", extent=(0, 2 * (u.shape[0] - 1),) * 2)
+        ax.set_title(f"{CASES[name]}: |u| [mm] at percolation", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.colorbar(im, ax=axs, shrink=0.8)
+    fig.savefig(path, dpi=DPI)
+
+
+# ------------------------------------------------------------------ measures for the discussion
+def late_mean(s):
+    return s["p_in"][s["time"] > 0.5 * s["time"][-1]].mean()
+
+
+def ring_nonuniformity(u):
+    n = u.shape[0] - 1
+    J, I = np.mgrid[0:n + 1, 0:n + 1]
+    r = np.hypot(I - n / 2, J - n / 2)
+    m = np.hypot(u[..., 0], u[..., 1])[(r >= 3) & (r <= 6)]
+    return m.max() / m.mean()
+
+
+def verdict(ok):
+    return "**holds**" if ok else "**does not hold**"
+
+
+def write_results(runs, seeds, out_md, np_, wall, reused=False):
+    ref, stiff, rigid, low = (runs[k] for k in ("reference", "stiff", "rigid", "low_ift"))
+    first_diff = abs(ref[0]["p_in"][0] / stiff[0]["p_in"][0] - 1)
+    late_ratio = late_mean(ref[0]) / late_mean(stiff[0])
+    umax = {k: v[3]["max_displacement"] for k, v in runs.items()}      # largest over the run
+    disp_ratio = umax["reference"] / umax["stiff"]
+    ift_first = low[0]["p_in"][0] / ref[0]["p_in"][0]
+    ift_disp = umax["low_ift"] / umax["reference"]
+    sats = [runs[n][0]["saturation"][-1] for n in SWEEP]
+    disps = [umax[n] for n in SWEEP]
+    pins = [late_mean(runs[n][0]) for n in SWEEP]
+    sat_all = np.array([[runs[n][0]["saturation"][-1]] + [seeds[(n, k)][0]["saturation"][-1] for k in SWEEP_SEEDS]
+                        for n in SWEEP])
+    sat_mean = sat_all.mean(axis=1)
+    jump = int(np.argmax(np.diff(sat_mean)))
+    Ms = ["0.01", "0.1", "1", "10"]
+    stiff_rigid = np.abs(stiff[0]["p_in"][:min(len(stiff[0]["p_in"]), len(rigid[0]["p_in"]))]
+                         / rigid[0]["p_in"][:min(len(stiff[0]["p_in"]), len(rigid[0]["p_in"]))] - 1)
+    sp = runs["single_phase"]
+    nonu_two, nonu_one = ring_nonuniformity(ref[1]["displacement"]), ring_nonuniformity(sp[1]["displacement"])
+    fo = runs["fracturing_onset"]
+    fo_late = late_mean(fo[0]) / late_mean(stiff[0])
+
+    rows = []
+    for name, label in CASES.items():
+        sm = runs[name][3]
+        rows.append(f"| {label} | {sm['steps']} | {sm['time']:.4g} | {sm['saturation']:.3f} | "
+                    f"{sm['p_in_final']:.1f} | {sm['p_in_max']:.1f} | {sm['max_displacement'] * 1e6:.1f} | "
+                    f"{sm['max_aperture_change'] * 1e6:.2f} | {sm['max_open_contacts']} | {sm['wall_time']:.1f} |")
+    took = (f"{wall / 60:.1f} minutes on {np_} ranks of the development machine" if not reused
+            else f"reusing earlier runs; {wall / 60:.1f} minutes for the rest")
+    text = f"""# Results: the paper's numerical study, reproduced
+
+Generated by `python scripts/reproduce_paper.py --np {np_}` ({took}); every number below is computed by that script from the runs, and the verdicts
+follow from them. Lattice 50 x 50, a = 1 mm, q = 1e-6 m^3/s, lambda = 0.3, seed 1 (runs/*.toml); the
+model is docs/model.md. Maps: the state at percolation (the first full outlet pore). "Largest
+displacement" is the largest grain displacement over the whole run (series `max_displacement`).
+
+## Summary of all cases
+| case | steps | percolation time [s] | saturation at percolation | final P_in [Pa] | max P_in [Pa] | max displacement [um] | max aperture change [um] | max open contacts | wall time [s] |
+|---|---|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+## Fig. 5: soft against stiff grains
+![soft vs stiff](figures/fig5_soft_stiff.png)
+
+Trend 1 (MODEL.md section 5): the same radial invasion pattern, the same inlet pressure at first and a
+lower one later in the soft medium, large deformation only in the soft medium.
+- First step: P_in differs by {first_diff:.1e} (relative) between soft and stiff: the mechanics acts after
+  the first pressure solve, so they agree exactly. {verdict(first_diff < 1e-6)}.
+- Second half of the injection: the mean P_in of the soft medium is {100 * (1 - late_ratio):.1f} % below the
+  stiff one (MODEL.md's serial check: about 4.5 %). The pore-opening effect {verdict(late_ratio < 0.98)}.
+- Saturation at percolation: {ref[0]['saturation'][-1]:.3f} (soft) and {stiff[0]['saturation'][-1]:.3f}
+  (stiff): nearly the same pattern, {verdict(abs(ref[0]['saturation'][-1] - stiff[0]['saturation'][-1]) < 0.05)}.
+- Largest displacement: {disp_ratio:.0f} times larger in the soft medium. {verdict(disp_ratio > 10)}.
+- Trend 4 (E* -> infinity is the rigid network): the stiff medium's P_in stays within
+  {100 * stiff_rigid.max():.2f} % of the rigid lattice's over the common steps.
+
+## Fig. 6: interfacial tension 45 against 10 mN/m
+![IFT](figures/fig6_ift.png)
+
+Trend 2: the inlet pressure is lower from the very start, the deformation smaller.
+- First step: P_in at 10 mN/m is {ift_first:.2f} of that at 45 mN/m (MODEL.md: about half).
+  {verdict(ift_first < 0.7)}.
+- Largest displacement: {ift_disp:.2f} of the reference. {verdict(ift_disp < 1)}.
+- Pattern: saturation at percolation {low[0]['saturation'][-1]:.3f} against {ref[0]['saturation'][-1]:.3f}. The
+  paper says the pattern barely changes; under this model the lower capillary disorder stabilises the
+  front (MODEL.md expects about 0.6 against 0.5). This is a difference from the paper.
+
+## Fig. 7: viscosity sweep
+![viscosity sweep](figures/fig7_viscosity.png)
+
+Trend 3: from narrow viscous fingers (M = 0.01) to stable displacement (M = 10).
+- Saturation at percolation (seed 1, shown): {', '.join(f'{v:.3f}' for v in sats)} for M = 0.01, 0.1, 1, 10.
+  Mean over seeds 1, {', '.join(map(str, SWEEP_SEEDS))}: {', '.join(f'{v:.3f}' for v in sat_mean)} (ranges
+  {', '.join(f'{lo:.3f}-{hi:.3f}' for lo, hi in zip(sat_all.min(axis=1), sat_all.max(axis=1)))}). Increasing with M
+  (mean over seeds): {verdict(all(b > a for a, b in zip(sat_mean, sat_mean[1:])))}; the largest step of the mean
+  is between M = {Ms[jump]} and M = {Ms[jump + 1]} ({sat_mean[jump]:.3f} -> {sat_mean[jump + 1]:.3f}); the paper reports
+  a marked change near M = 1 (mu_in = mu_def).
+- Mean P_in in the second half: {', '.join(f'{v:.0f}' for v in pins)} Pa: higher for stable displacement,
+  {verdict(pins[-1] > pins[0])}.
+- Largest displacement: {', '.join(f'{v * 1e6:.0f}' for v in disps)} um. The paper reports little deformation at
+  low mu_in; here it is {disps[0] / disps[-1]:.2f} of the M = 10 value: the capillary jump at the front loads the
+  grains whatever the viscosity (MODEL.md section 5), so this part of the trend is a difference from
+  the paper at q = 1e-6 (see runs/rate10x.toml for the regime where the viscous drop dominates).
+
+## Single-phase injection
+![single phase](figures/fig_single_phase.png)
+
+The experiments' single-phase injection (one fluid, 13 mPa s, no interface) deforms the grains less
+and more uniformly than the two-phase reference:
+- largest displacement over the run {umax['single_phase'] * 1e6:.0f} um against {umax['reference'] * 1e6:.0f} um
+  {verdict(umax['single_phase'] < umax['reference'])};
+- non-uniformity (largest over mean |u| on the ring 3-6 grain spacings from the centre):
+  {nonu_one:.2f} against {nonu_two:.2f} (1 would be perfectly radial) {verdict(nonu_one < nonu_two)}.
+
+## Fracturing onset
+At sigma0 = 250 Pa (E* = 50 kPa) up to {fo[3]['max_open_contacts']} contacts open around the inlet, the onset of
+fluid-driven fracturing; the mean P_in in the second half is {100 * (1 - fo_late):.1f} % below the stiff medium's
+(MODEL.md: 8-16 % with a few open contacts).
+"""
+    with open(out_md, "w") as fh:
+        fh.write(text)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--np", type=int, default=2, help="MPI ranks per run (default 2)")
+    p.add_argument("--out", default=os.path.join(ROOT, "out", "paper"), help="run directories")
+    p.add_argument("--reuse", action="store_true", help="keep runs that already finished")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    runs = {c: load(run_case(c, args.out, args.np, args.reuse)) for c in CASES}
+    seeds = {(c, k): load(run_case(c, args.out, args.np, args.reuse, seed=k)) for c in SWEEP for k in SWEEP_SEEDS}
+    fig_dir = os.path.join(ROOT, "docs", "figures")
+    os.makedirs(fig_dir, exist_ok=True)
+    figure_pair(runs, ["reference", "stiff"], os.path.join(fig_dir, "fig5_soft_stiff.png"),
+                "Fig. 5: soft (50 kPa) against stiff (5 MPa) grains, at percolation")
+    figure_pair(runs, ["reference", "low_ift"], os.path.join(fig_dir, "fig6_ift.png"),
+                "Fig. 6: interfacial tension 45 against 10 mN/m, at percolation")
+    figure_sweep(runs, os.path.join(fig_dir, "fig7_viscosity.png"))
+    figure_single_phase(runs, os.path.join(fig_dir, "fig_single_phase.png"))
+    write_results(runs, seeds, os.path.join(ROOT, "docs", "results.md"), args.np, time.perf_counter() - t0,
+                  reused=args.reuse)
+    print(f"wrote docs/results.md and docs/figures/ in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
