@@ -144,36 +144,28 @@ class Config:
     @classmethod
     def load(cls, path: str | None, overrides: list[str] = ()) -> "Config":
         """Read ``path`` (None: defaults only) and apply ``section.key=value`` overrides."""
-        data: dict = {}
+        text = ""
         if path is not None:
             if not os.path.isfile(path):
                 raise ConfigError(f"configuration file not found: {path}")
-            try:
-                with open(path, "rb") as fh:
-                    data = tomllib.load(fh)
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-        for item in overrides:
-            _apply_override(data, item)
-        return cls.from_dict(data)
+            with open(path, encoding="utf-8") as fh:
+                text = fh.read()
+        return cls.load_text(text, overrides, source=path)
 
     @classmethod
-    def load_text(cls, text: str, overrides: list[str] = ()) -> "Config":
+    def load_text(cls, text: str, overrides: list[str] = (), source: str | None = None) -> "Config":
         """Like :meth:`load`, from TOML text (e.g. the configuration stored in a checkpoint)."""
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"not valid TOML: {exc}") from None
+            raise ConfigError(f"{source + ': ' if source else ''}not valid TOML: {exc}") from None
         for item in overrides:
             _apply_override(data, item)
         return cls.from_dict(data)
 
     @classmethod
     def from_toml(cls, text: str) -> "Config":
-        try:
-            return cls.from_dict(tomllib.loads(text))
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"not valid TOML: {exc}") from None
+        return cls.load_text(text)
 
     def replace(self, **sections) -> "Config":
         """A copy with whole sections or ``section_key=value`` pairs changed (for tests, scripts)."""

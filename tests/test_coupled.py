@@ -4,7 +4,7 @@ import pytest
 
 from hmpnm_petsc.config import Config
 
-from conftest import run_cli, small_case
+from conftest import small_case
 
 
 def test_very_stiff_grains_reproduce_the_rigid_network(tmp_path):
@@ -99,18 +99,6 @@ def test_rigid_run_has_zero_mechanics_fields(tmp_path):
                 "mech_iterations"):
         assert (s[key] == 0).all()
     assert (f["final"]["displacement"] == 0).all() and (f["final"]["contraction_x"] == 0).all()
-
-
-@pytest.mark.parametrize("np_", [1, 2])
-def test_snes_failure_exits_3_after_flushing_output(tmp_path, np_):
-    out = tmp_path / "fail"
-    proc = run_cli(["run", "runs/reference.toml", "--output", str(out), "--set", "lattice.n=12",
-                    "--set", "output.progress_seconds=0", "-mech_snes_max_it", "1"], np_=np_, check=False)
-    assert proc.returncode == 3, proc.stdout + proc.stderr
-    assert proc.stderr.count("mechanics SNES failed at step 1: DIVERGED_MAX_IT") == 1, proc.stderr
-    import h5py
-    with h5py.File(out / "run.h5", "r") as h5:
-        assert not h5.attrs["percolated"] and "fields/initial/aperture_x" in h5
 
 
 def test_batched_step_keeps_mass_and_saturation_at_percolation(reference_pair, tmp_path):

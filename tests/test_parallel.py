@@ -60,12 +60,17 @@ def test_trapped_p_in_same_on_1_and_3_ranks():
 
 
 @pytest.mark.parametrize("np_", [1, 2])
-def test_solver_failure_exits_3_and_keeps_output(tmp_path, np_):
+@pytest.mark.parametrize("option,message", [
+    ("-flow_ksp_max_it", "flow KSP failed at step 1: DIVERGED_MAX_IT"),
+    ("-mech_snes_max_it", "mechanics SNES failed at step 1: DIVERGED_MAX_IT")])
+def test_solver_failure_exits_3_and_keeps_output(tmp_path, np_, option, message):
     out = tmp_path / "fail"
     proc = run_cli(["run", "runs/reference.toml", "--output", str(out), "--set", "lattice.n=12",
-                    "--set", "output.progress_seconds=0", "-flow_ksp_max_it", "1"], np_=np_, check=False)
+                    "--set", "output.progress_seconds=0", option, "1"], np_=np_, check=False)
     assert proc.returncode == 3, proc.stdout + proc.stderr
-    assert proc.stderr.count("flow KSP failed at step 1: DIVERGED_MAX_IT") == 1, proc.stderr
+    assert proc.stderr.count(message) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
     import h5py
     with h5py.File(out / "run.h5", "r") as h5:          # closed properly: readable, nothing percolated
         assert not h5.attrs["percolated"] and len(h5["series/step"]) == 0
+        assert "fields/initial/aperture_x" in h5 and "fields/final" not in h5
