@@ -72,6 +72,7 @@ class RunConfig:
 class SolverConfig:
     flow_rtol: float = 1.0e-12      #: KSP relative tolerance of the pressure solves
     flow_atol: float = 1.0e-13      #: KSP absolute tolerance, as a fraction of q (flux units)
+    flow_inexact_rtol: float = 1.0e-4  #: KSP rtol while the active set changes; 0 = always flow_rtol
     max_active_set_iterations: int = 100
 
 
@@ -293,6 +294,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.run.dt_max >= 0, "run.dt_max", "must be >= 0")
     need(0 < cfg.solver.flow_rtol < 1, "solver.flow_rtol", "must be in (0, 1)")
     need(cfg.solver.flow_atol > 0, "solver.flow_atol", "must be > 0")
+    need(0 <= cfg.solver.flow_inexact_rtol < 1, "solver.flow_inexact_rtol", "must be in [0, 1)")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
     need(cfg.output.progress_seconds >= 0, "output.progress_seconds", "must be >= 0")

@@ -325,12 +325,20 @@ class PressureSolver:
         open_e, open_n = de > 0, dn > 0
         history = []
         ksp_its, cycled = 0, False
+        # Inexact active set: while the set is being found only the signs of the driving forces
+        # matter, so those solves stop at a loose tolerance; once a set reproduces itself it is
+        # re-solved (same matrix, warm start) at the full tolerance and checked again.
+        loose = cfg.solver.flow_inexact_rtol
+        tight, assemble = not loose > 0, True
         for it in range(1, cfg.solver.max_active_set_iterations + 1):
             if not lat.any(self._owned_any(open_e, open_n)):
                 open_e, open_n = self._open_weakest(th)
-            _EV_ASSEMBLY.begin()
-            self._assemble(th, open_e, open_n, dirichlet, value0)
-            _EV_ASSEMBLY.end()
+                assemble = True
+            if assemble:
+                _EV_ASSEMBLY.begin()
+                self._assemble(th, open_e, open_n, dirichlet, value0)
+                _EV_ASSEMBLY.end()
+            self.ksp.setTolerances(rtol=cfg.solver.flow_rtol if tight else loose)
             ksp_its += self._ksp_solve()
             p_in = self._pin(dirichlet, value0)
             p = lat.padded(lat.da_pore, self.x)
@@ -342,12 +350,16 @@ class PressureSolver:
             same = self._owned_bits(open_e, open_n)
             eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]))
             if eq[0]:
-                break
+                if tight:
+                    break
+                tight, assemble = True, False
+                continue
             history.append(same)
+            tight, assemble = not loose > 0, True
             if eq[1:].any():
                 # Cycle: solve once more with the union of the sets in the cycle (MODEL.md 2.3).
                 first = int(np.argmax(eq[1:]))
-                cycled = True
+                cycled, tight = True, True
                 open_e, open_n = self._union(new_e, new_n, history[first:], th)
                 continue
             open_e, open_n = new_e, new_n
