@@ -1,0 +1,453 @@
+"""Performance report: per-step cost split, solver comparison, memory and scaling to percolation.
+
+Writes ``docs/performance.md`` (and ``docs/figures/scaling.png``) and prints the same tables.
+Plain Python (time.perf_counter and PETSc log events); nothing is asserted on timings.
+
+Parts (each measured in this run):
+
+1. Per-step split for N in ``--sizes`` on 1 and 2 ranks: ``scripts/bench_flow.py``'s worker (PETSc
+   events ``hmpnm.flow.assembly``, ``hmpnm.flow.ksp``, ``hmpnm.invasion``, ``hmpnm.trapping`` and
+   the timed ``Simulation._deform``) is imported and run under ``mpirun`` by this script's own
+   worker, which adds the output cost (one snapshot of ``hmpnm_petsc.output.Writer``, measured after
+   the timed steps and divided by ``output.every``) and the peak resident memory (``ru_maxrss``
+   summed over ranks).  The active-set iterations are inside assembly + ksp (their count is shown).
+2. Pressure solve of one step (1 rank): the last assembled matrix/rhs of ``PressureSolver`` after a
+   few steps, solved by PETSc CG+GAMG (options of ``_make_ksp``, setup included, and a re-solve
+   with the setup reused), by ``scipy.sparse.linalg.spsolve`` and by pyamg (smoothed aggregation +
+   CG, setup included; skipped if pyamg cannot be imported -- add it with e.g.
+   ``pip install --no-deps --target /tmp/pyamg_site pyamg==5.0.1`` and ``--pyamg-path``).
+3. Full runs of the reference case (runs/reference.toml) to percolation for small N on 2 ranks via
+   the CLI; steps and wall time are fitted against N on log-log axes and extrapolated to N = 1024.
+
+Run from the repository root::
+
+    /usr/bin/python3 scripts/bench.py            # full report (~15-20 min on 2 cores)
+    /usr/bin/python3 scripts/bench.py --quick    # smaller sizes (~3 min)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "scripts"))
+sys.path.insert(0, ROOT)
+import bench_flow  # noqa: E402  (reused: worker, PHASES, MPIRUN, TAG)
+
+TAG2 = "BENCH2_JSON "
+OUTPUT_EVERY = 100          # output.every of runs/reference.toml: one snapshot per 100 steps
+PY = sys.executable
+
+
+# ----------------------------------------------------------------------------------------- workers
+def step_worker(n: int, steps: int, warmup: int) -> None:
+    """bench_flow.worker plus output cost and peak memory (run under mpirun)."""
+    import petsc4py
+    petsc4py.init(sys.argv[:1])
+    import resource
+    from mpi4py import MPI
+    import hmpnm_petsc.simulation as simmod
+
+    holder = {}
+    orig_init = simmod.Simulation.__init__
+
+    def init(self, *a, **kw):
+        orig_init(self, *a, **kw)
+        holder["sim"] = self
+    simmod.Simulation.__init__ = init
+    bench_flow.worker(n, steps, warmup, False, [])
+    comm = MPI.COMM_WORLD
+    rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss = comm.allreduce(rss_kib * 1024, op=MPI.SUM)
+    rss_max = comm.allreduce(rss_kib * 1024, op=MPI.MAX)
+
+    from hmpnm_petsc.output import Writer
+    sim = holder["sim"]
+    tmp = tempfile.mkdtemp(prefix="hmpnm_bench_") if comm.rank == 0 else None
+    tmp = comm.bcast(tmp, root=0)
+    writer = Writer(tmp, sim.cfg, sim.lat)
+    writer.initial(sim)
+    times = []
+    for i in range(2):
+        comm.Barrier()
+        t = time.perf_counter()
+        writer.snapshot(f"step_{i}", sim)
+        comm.Barrier()
+        times.append(time.perf_counter() - t)
+    writer.h5 and writer.h5.close()
+    every = OUTPUT_EVERY
+    if comm.rank == 0:
+        import shutil
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(TAG2 + json.dumps(dict(n=n, ranks=comm.size, rss=rss, rss_max_rank=rss_max,
+                                     snapshot=min(times), output=min(times) / every, every=every)),
+              flush=True)
+
+
+def solver_worker(n: int, steps: int, pyamg_path: str | None) -> None:
+    """One rank: pressure system of the last step, PETSc vs spsolve vs pyamg."""
+    import numpy as np
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    from petsc4py import PETSc
+    from hmpnm_petsc.config import Config
+    from hmpnm_petsc.lattice import Lattice
+    from hmpnm_petsc.simulation import Simulation
+
+    cfg = Config.load(None, [f"lattice.n={n}", "output.progress_seconds=0"])
+    sim = Simulation(cfg, Lattice(cfg))
+    for _ in range(steps):
+        sim.step()
+    fl = sim.flow
+    A, b = fl.mat, fl.b
+    ai, aj, av = A.getValuesCSR()
+    Acsr = sp.csr_matrix((av, aj, ai), shape=A.getSize())
+    bn = b.getArray().copy()
+    out = dict(n=n, unknowns=int(Acsr.shape[0]), nnz=int(Acsr.nnz), steps=steps,
+               rtol=cfg.solver.flow_rtol)
+
+    def petsc_solve(reset: bool):
+        if reset:
+            fl.reset_preconditioner()
+        x = A.createVecRight()
+        x.set(0.0)
+        t = time.perf_counter()
+        fl.ksp.solve(b, x)
+        dt = time.perf_counter() - t
+        return dt, x.getArray().copy(), fl.ksp.getIterationNumber()
+
+    t1, x1, it1 = petsc_solve(True)       # setup + solve
+    t2, x2, it2 = petsc_solve(False)      # re-solve, GAMG hierarchy reused
+    out.update(petsc_setup_solve=t1, petsc_resolve=t2, petsc_its=it2)
+
+    t = time.perf_counter()
+    xs = spla.spsolve(Acsr.tocsc(), bn)
+    out["spsolve"] = time.perf_counter() - t
+    ref = np.linalg.norm(xs)
+    out["petsc_reldiff"] = float(np.linalg.norm(x1 - xs) / ref)
+
+    try:
+        if pyamg_path:
+            sys.path.insert(0, pyamg_path)
+        import pyamg
+        t = time.perf_counter()
+        ml = pyamg.smoothed_aggregation_solver(Acsr)
+        res = []
+        xa = ml.solve(bn, tol=cfg.solver.flow_rtol, accel="cg", maxiter=1000, residuals=res)
+        out["pyamg"] = time.perf_counter() - t
+        out["pyamg_its"] = len(res) - 1
+        out["pyamg_reldiff"] = float(np.linalg.norm(xa - xs) / ref)
+        out["pyamg_version"] = pyamg.__version__
+    except ImportError as exc:
+        out["pyamg_error"] = str(exc)
+    print(TAG2 + json.dumps(out), flush=True)
+
+
+# ------------------------------------------------------------------------------------------ driver
+def run_tagged(cmd: list[str], env=None) -> list[dict]:
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+    rows = []
+    for line in proc.stdout.splitlines():
+        for tag in (bench_flow.TAG, TAG2):
+            if line.startswith(tag):
+                rows.append(json.loads(line[len(tag):]))
+    if proc.returncode != 0 or not rows:
+        print(f"failed (exit {proc.returncode}): {shlex.join(cmd)}\n{(proc.stdout + proc.stderr)[-2000:]}",
+              file=sys.stderr)
+        return []
+    return rows
+
+
+def steps_for(n: int, quick: bool) -> tuple[int, int]:
+    """(timed, warm-up) steps: few at large N, where one step costs seconds."""
+    if n >= 1024:
+        return 3, 2
+    if n >= 512:
+        return 4, 2
+    return (8, 2) if n >= 256 else (15, 3)
+
+
+def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
+    import h5py
+    import numpy as np
+    out = tempfile.mkdtemp(prefix=f"hmpnm_perc_{n}_")
+    cmd = bench_flow.MPIRUN + ["-n", str(ranks), PY, "-m", "hmpnm_petsc.cli", "run", "runs/reference.toml",
+                               "--set", f"lattice.n={n}", "--set", "output.progress_seconds=0",
+                               "--set", f"run.step_rule={step_rule}", "--output", out]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    wall_proc = time.perf_counter() - t
+    if proc.returncode != 0:
+        print(f"failed: {shlex.join(cmd)}\n{(proc.stdout + proc.stderr)[-2000:]}", file=sys.stderr)
+        return None
+    with h5py.File(os.path.join(out, "run.h5"), "r") as h5:
+        steps = int(h5["series/step"][-1])
+        wall = float(h5["series/wall_time"][-1])
+        perc = bool(h5.attrs.get("percolated", False))
+    subprocess.run(["rm", "-rf", out])
+    return dict(n=n, ranks=ranks, rule=step_rule, steps=steps, wall=wall, wall_process=wall_proc,
+                percolated=perc)
+
+
+def fit(xs, ys):
+    import numpy as np
+    k, c = np.polyfit(np.log(xs), np.log(ys), 1)
+    return float(k), float(c)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="small sizes only (a few minutes)")
+    p.add_argument("--sizes", type=int, nargs="+", help="step-split sizes (default 64..1024)")
+    p.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--solver-sizes", type=int, nargs="+", help="solver comparison sizes")
+    p.add_argument("--perc-sizes", type=int, nargs="+", help="percolation-run sizes")
+    p.add_argument("--batched", action="store_true", help="also run percolation with run.step_rule=batched")
+    p.add_argument("--pyamg-path", default=os.environ.get("PYAMG_PATH", "/tmp/pyamg_site"),
+                   help="extra sys.path entry for pyamg (benchmark-only install)")
+    p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
+    p.add_argument("--step-worker", type=int, nargs=3, help=argparse.SUPPRESS)
+    p.add_argument("--solver-worker", type=int, nargs=2, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.step_worker:
+        step_worker(*args.step_worker)
+        return
+    if args.solver_worker:
+        solver_worker(*args.solver_worker, args.pyamg_path)
+        return
+
+    sizes = args.sizes or ([64, 128, 256] if args.quick else [64, 128, 256, 512, 1024])
+    solver_sizes = args.solver_sizes or ([128, 256] if args.quick else [256, 512, 1024])
+    perc_sizes = args.perc_sizes or ([16, 24, 32] if args.quick else [16, 24, 32, 50, 64])
+    t_start = time.perf_counter()
+    md: list[str] = []
+
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+
+    def emit(line: str = "") -> None:
+        """Print and (re)write the report, so an interrupted run leaves its finished parts."""
+        print(line, flush=True)
+        md.append(line)
+        with open(args.out, "w") as fh:
+            fh.write("\n".join(md) + "\n")
+
+    # PETSc is not imported here: an MPI-initialised driver would break the mpirun children.
+    pv = subprocess.run([PY, "-c", "from petsc4py import PETSc; print('.'.join(map(str, PETSc.Sys.getVersion())))"],
+                        capture_output=True, text=True).stdout.strip()
+    cmdline = shlex.join(["/usr/bin/python3", "scripts/bench.py"] + sys.argv[1:])
+    emit("# Performance")
+    emit()
+    emit(f"Generated by `{cmdline}` (the numbers below are from one run of that command; no timing is "
+         f"asserted anywhere).")
+    emit()
+    emit(f"Machine: {platform.processor() or platform.machine()}, `nproc` = {os.cpu_count()}, "
+         f"Linux {platform.release()}, Python {platform.python_version()} ({PY}), PETSc {pv}, "
+         f"MPI via `{' '.join(bench_flow.MPIRUN)} -n K`.")
+    emit()
+
+    # ---------------------------------------------------------------- 1. step split
+    emit("## 1. Per-step cost split (reference case, mechanics on, no output during timed steps)")
+    emit()
+    emit("ms per step, maximum over ranks (PETSc log events, see `scripts/bench_flow.py`). "
+         "assembly and ksp cover all active-set iterations of a step (AS it = their mean count, "
+         "KSP it = flow CG iterations per step). output = one `Writer.snapshot` measured after the "
+         "timed steps / `output.every` (100). other = total - the columns before it except output. "
+         "pore-upd/s = N^2 x steps/s. RSS = peak resident memory summed over ranks.")
+    emit()
+    head = ("| N | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | output | "
+            "other | total | steps/s | pore-upd/s | speedup | RSS MB | B/pore |")
+    emit(head)
+    emit("|" + "---|" * (head.count("|") - 1))
+    split = {}
+    for n in sizes:
+        steps, warm = steps_for(n, args.quick)
+        for k in sorted(args.ranks):
+            rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__),
+                                                   "--step-worker", str(n), str(steps), str(warm)])
+            if len(rows) < 2:
+                emit(f"| {n} | {k} | failed |")
+                continue
+            r = {**rows[0], **rows[1]}
+            split[(n, k)] = r
+            ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
+            other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
+            base = split.get((n, min(args.ranks)))
+            sp_ = f"{base['total'] / r['total']:.2f}" if base and k != min(args.ranks) else "-"
+            sps = 1 / r["total"]
+            emit(f"| {n} | {k} | {steps}{'*' if r['percolated'] else ''} | {ms['assembly']:.1f} | "
+                 f"{ms['ksp']:.1f} | {r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | "
+                 f"{ms['trapping']:.1f} | {ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f} | "
+                 f"{ms['total']:.1f} | {sps:.2f} | {n * n * sps:.3g} | {sp_} | {r['rss'] / 2**20:.0f} | "
+                 f"{r['rss'] / n**2:.0f} |")
+    emit()
+    emit("steps: timed steps (after 2-3 untimed warm-up steps that include the GAMG setup); "
+         "'*' = percolated during timing. speedup = total(1 rank) / total(this row).")
+    emit()
+
+    # ---------------------------------------------------------------- 2. solver comparison
+    emit("## 2. Pressure solve of one step: PETSc CG+GAMG vs scipy spsolve vs pyamg (1 rank)")
+    emit()
+    emit("Matrix and right-hand side of the last assembled pressure system after 3 steps of the "
+         "reference case. PETSc: a fresh KSP from `PressureSolver._make_ksp` (CG, GAMG, SOR "
+         "smoothing, zero initial guess): 'setup+solve' includes the GAMG setup, 're-solve' reuses "
+         "it (as the step loop does). pyamg: `smoothed_aggregation_solver(A).solve(b, tol=rtol, "
+         "accel='cg')`, setup included. reldiff = ||x - x_spsolve|| / ||x_spsolve||. Ratios are "
+         "spsolve (or pyamg) time / PETSc time, all measured in the same process.")
+    emit()
+    emit("| N | unknowns | nnz | PETSc setup+solve s | PETSc re-solve s | KSP it | spsolve s | pyamg s | "
+         "pyamg it | spsolve/PETSc(setup) | spsolve/PETSc(re-solve) | pyamg/PETSc(setup) | "
+         "PETSc reldiff | pyamg reldiff |")
+    emit("|" + "---|" * 14)
+    solver = {}
+    pyamg_note = None
+    for n in solver_sizes:
+        rows = run_tagged([PY, os.path.abspath(__file__), "--solver-worker", str(n), "3",
+                           "--pyamg-path", args.pyamg_path])
+        if not rows:
+            emit(f"| {n} | failed |")
+            continue
+        r = rows[0]
+        solver[n] = r
+        pa = r.get("pyamg")
+        if pa is None:
+            pyamg_note = r.get("pyamg_error")
+        f = (lambda v: f"{v:.3g}" if v is not None else "n/a")
+        emit(f"| {n} | {r['unknowns']} | {r['nnz']} | {r['petsc_setup_solve']:.3f} | "
+             f"{r['petsc_resolve']:.3f} | {r['petsc_its']} | {r['spsolve']:.3f} | {f(pa)} | "
+             f"{r.get('pyamg_its', 'n/a')} | {r['spsolve'] / r['petsc_setup_solve']:.1f} | "
+             f"{r['spsolve'] / r['petsc_resolve']:.1f} | "
+             f"{f(pa / r['petsc_setup_solve'] if pa else None)} | {r['petsc_reldiff']:.1e} | "
+             f"{f(r.get('pyamg_reldiff'))} |")
+    emit()
+    if pyamg_note:
+        emit(f"pyamg could not be imported ({pyamg_note}); its columns are n/a.")
+    elif solver:
+        v = next(iter(solver.values())).get("pyamg_version")
+        emit(f"pyamg {v} was installed for the benchmark only (`pip install --no-deps --target "
+             f"/tmp/pyamg_site pyamg==5.0.1`; Debian has no python3-pyamg, and newer pyamg needs a newer "
+             f"scipy than Debian's).")
+    emit()
+
+    # ---------------------------------------------------------------- 3. percolation scaling
+    emit("## 3. Steps to percolation and wall time against N (reference case, 2 ranks)")
+    emit()
+    emit("Full runs `mpirun -n 2 /usr/bin/python3 -m hmpnm_petsc.cli run runs/reference.toml --set "
+         "lattice.n=N --set output.progress_seconds=0 --output DIR` (output every 100 steps on), "
+         "steps and wall time read from the last row of `DIR/run.h5` series (`step`, `wall_time`).")
+    emit()
+    emit("| N | step rule | steps | wall s (series) | process s | percolated |")
+    emit("|---|---|---|---|---|---|")
+    perc = []
+    rules = ["event"] + (["batched"] if args.batched else [])
+    for rule in rules:
+        for n in perc_sizes:
+            r = percolation_run(n, 2, rule)
+            if r is None:
+                emit(f"| {n} | {rule} | failed |")
+                continue
+            perc.append(r)
+            emit(f"| {n} | {rule} | {r['steps']} | {r['wall']:.1f} | {r['wall_process']:.1f} | "
+                 f"{r['percolated']} |")
+    emit()
+    fits = {}
+    for rule in rules:
+        pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
+        if len(pr) >= 2:
+            ns = [r["n"] for r in pr]
+            fits[rule] = dict(steps=fit(ns, [r["steps"] for r in pr]), wall=fit(ns, [r["wall"] for r in pr]))
+    import math
+    est = {}
+    for rule, fr in fits.items():
+        ks, cs = fr["steps"]
+        kw, cw = fr["wall"]
+        s1024 = math.exp(cs) * 1024 ** ks
+        w1024 = math.exp(cw) * 1024 ** kw
+        est[rule] = dict(steps=s1024, wall_fit=w1024)
+        emit(f"Fit ({rule}): steps ~ N^{ks:.2f}, wall ~ N^{kw:.2f}; extrapolated to N = 1024: "
+             f"{s1024:.3g} steps, {w1024 / 3600:.3g} h from the wall-time fit.")
+        if (1024, 2) in split:
+            w = s1024 * split[(1024, 2)]["total"]
+            est[rule]["wall_step"] = w
+            emit(f"  From the measured N = 1024 step on 2 ranks ({split[(1024, 2)]['total']:.2f} s/step, "
+                 f"early steps) x {s1024:.3g} steps: {w / 3600:.3g} h.")
+        emit()
+    if fits:
+        try:
+            import matplotlib
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+            import numpy as np
+            fig, ax = plt.subplots(1, 2, figsize=(8, 3.2), dpi=80)
+            for rule in fits:
+                pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
+                ns = np.array([r["n"] for r in pr], dtype=float)
+                grid = np.geomspace(ns.min(), 1024, 50)
+                for a, key, lab in ((ax[0], "steps", "steps"), (ax[1], "wall", "wall time [s]")):
+                    k, c = fits[rule][key]
+                    a.loglog(ns, [r[key] for r in pr], "o", label=f"{rule}")
+                    a.loglog(grid, np.exp(c) * grid ** k, "--", label=f"fit N^{k:.2f}")
+                    a.set_xlabel("N"); a.set_ylabel(lab); a.legend(fontsize=7)
+            fig.suptitle("reference case to percolation, 2 ranks", fontsize=9)
+            fig.tight_layout()
+            os.makedirs(os.path.join(ROOT, "docs", "figures"), exist_ok=True)
+            fig.savefig(os.path.join(ROOT, "docs", "figures", "scaling.png"))
+            emit("![steps and wall time to percolation against N](figures/scaling.png)")
+            emit()
+        except Exception as exc:  # noqa: BLE001 - the plot is optional
+            emit(f"(plot failed: {exc})")
+
+    # ---------------------------------------------------------------- targets
+    emit("## Targets")
+    emit()
+    emit("| target | measured | reached |")
+    emit("|---|---|---|")
+
+    def target(name, value, ok):
+        emit(f"| {name} | {value} | {'n/a (not measured)' if ok is None else ('yes' if ok else 'no')} |")
+    nmax = max(solver) if solver else None
+    s1024 = solver.get(1024)
+    for kk in (1, 2):
+        r = split.get((1024, kk))
+        if r:
+            target(f"pressure solve (assembly+ksp) at N=1024 < 0.5 s per step, {kk} rank(s)",
+                   f"{r['ksp']:.2f} s ksp + {r['assembly']:.2f} s assembly", r["ksp"] + r["assembly"] < 0.5)
+    target("pressure solve >= 10x faster than spsolve (N=1024, setup included)",
+           f"{s1024['spsolve'] / s1024['petsc_setup_solve']:.1f}x (re-solve {s1024['spsolve'] / s1024['petsc_resolve']:.1f}x)"
+           if s1024 else f"largest N measured: {nmax}",
+           s1024['spsolve'] / s1024['petsc_setup_solve'] >= 10 if s1024 else None)
+    r2 = split.get((1024, 2))
+    target("coupled step at N=1024 < 1.5 s on 2 ranks", f"{r2['total']:.2f} s" if r2 else "-",
+           r2["total"] < 1.5 if r2 else None)
+    for n in sizes:
+        if n >= 512 and (n, 1) in split and (n, 2) in split:
+            s = split[(n, 1)]["total"] / split[(n, 2)]["total"]
+            target(f"2 ranks >= 1.6x faster than 1 at N={n}", f"{s:.2f}x", s >= 1.6)
+    if r2 or (1024, 1) in split:
+        rr = r2 or split[(1024, 1)]
+        target(f"<= 2 KB memory per pore at N=1024 (all ranks, {rr['ranks']} rank(s))",
+               f"{rr['rss'] / 1024**2:.0f} B/pore",
+               rr["rss"] / 1024**2 <= 2048)
+    ref = [r for r in perc if r["n"] == 50 and r["rule"] == "event"]
+    target("reference case (50x50) to percolation < 20 s (2 ranks)",
+           f"{ref[0]['wall']:.1f} s ({ref[0]['steps']} steps)" if ref else "-",
+           ref[0]["wall"] < 20 if ref else None)
+    e = est.get("event")
+    if e:
+        w = e.get("wall_step", e["wall_fit"])
+        target("coupled 1024x1024 to percolation < 2 h on 2 ranks (estimate, not run)",
+               f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if "wall_step" in e
+               else f"~{w / 3600:.2g} h (wall-time fit)", w < 7200)
+    emit()
+    emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s.")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
