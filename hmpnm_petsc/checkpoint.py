@@ -26,7 +26,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from .config import Config, ConfigError
-from .output import open_h5, read_blocks, write_blocks
+from .output import make_directory, open_h5, read_blocks, write_blocks
 
 CHECKPOINT_VERSION = 1
 _EV_CKPT = PETSc.Log.Event("hmpnm.checkpoint")
@@ -74,15 +74,14 @@ def write_checkpoint(sim, directory: str, keep: int) -> str:
     st = sim.state
     final = os.path.join(directory, f"ckpt_{st.step:09d}.h5")
     tmp = final + ".tmp"
-    if rank == 0:
-        os.makedirs(directory, exist_ok=True)
-    comm.Barrier()
+    make_directory(directory, comm)
+    wall = sim.wall_time()                    # collective: before any rank-0-only branch
     h5, gather = open_h5(tmp, "w", comm)
     write_blocks(h5, comm, gather, "state", _state_blocks(sim))
     if h5 is not None:
         h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
                              step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
-                             produced_volume=st.produced_volume, wall_time=sim.wall_time(),
+                             produced_volume=st.produced_volume, wall_time=wall,
                              n_ranks=np.int64(comm.Get_size())))
         for name, values in sim.series.items():
             ds = h5.create_dataset(f"series/{name}", shape=(len(values),),
@@ -109,6 +108,21 @@ def write_checkpoint(sim, directory: str, keep: int) -> str:
     sim.reset_preconditioners()
     _EV_CKPT.end()
     return final
+
+
+def discard_after(directory: str, step: int, comm) -> None:
+    """Delete the checkpoints of steps after ``step`` (a restart from an older one abandons them)."""
+    if comm.Get_rank() == 0:
+        for path in glob.glob(os.path.join(directory, "ckpt_*.h5")):
+            try:
+                later = int(os.path.basename(path)[5:14]) > step
+            except ValueError:
+                continue
+            if later:
+                for f in (path, path + ".sha256"):
+                    if os.path.exists(f):
+                        os.remove(f)
+    comm.Barrier()
 
 
 # ---------------------------------------------------------------- restart (rank 0 validates)

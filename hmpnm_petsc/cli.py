@@ -114,6 +114,8 @@ def _load_config(args, comm):
             msg = ("ok", (cfg.to_toml(), ckpt, out, notes))
         except ConfigError as exc:
             msg = ("error", str(exc))
+        except Exception as exc:          # unreadable file, bad checkpoint attributes, ...: never hang
+            msg = ("error", f"{type(exc).__name__}: {exc}")
     else:
         msg = None
     status, payload = comm.bcast(msg, root=0)
@@ -138,7 +140,22 @@ def _run(args, comm) -> int:
 
     for note in notes:
         PETSc.Sys.Print(f"hmpnm: {note}")
+    from .output import OutputError
     lat = Lattice(cfg, PETSc.COMM_WORLD)
+    try:
+        return _simulate(cfg, lat, ckpt, outdir, args, comm)
+    except OutputError as exc:
+        return _fail(comm, str(exc), EXIT_INPUT)
+
+
+def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
+    from petsc4py import PETSc
+    from .checkpoint import discard_after, load_state
+    from .errors import SolverError
+    from .jobcontrol import JobControl
+    from .output import Writer
+    from .simulation import Simulation, State
+
     if ckpt is None:
         writer = Writer(outdir, cfg, lat)
         sim = Simulation(cfg, lat, writer)
@@ -155,6 +172,10 @@ def _run(args, comm) -> int:
         writer.restore_series(restored["series"])
         sim = Simulation(cfg, lat, writer, state=state, series=restored["series"],
                          wall_offset=restored["wall_time"])
+        if writer.created:
+            writer.initial(sim)               # a new output directory: the drawn apertures too
+        # Checkpoints after this one belong to the abandoned continuation: never restart from them.
+        discard_after(os.path.join(outdir, "checkpoints"), state.step, comm)
         sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
         sim.flow.x.assemble()
         PETSc.Sys.Print(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
@@ -165,8 +186,11 @@ def _run(args, comm) -> int:
     try:
         finished = sim.run(after_step=jobs)
     except SolverError as exc:
+        sim.restore_step_start()              # the last good state: the end of the previous step
+        saved = jobs.checkpoint(sim) if sim.state.step > 0 else None
         writer.close()          # series and snapshots so far; no half-finished step as "final"
-        return _fail(comm, str(exc), EXIT_SOLVER)
+        return _fail(comm, str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""),
+                     EXIT_SOLVER)
     if not finished:
         writer.close(sim)
         PETSc.Sys.Print(f"hmpnm: stopped by {jobs.stop_reason} at step {sim.state.step}; checkpoint "

@@ -149,8 +149,11 @@ class Config:
         if path is not None:
             if not os.path.isfile(path):
                 raise ConfigError(f"configuration file not found: {path}")
-            with open(path, encoding="utf-8") as fh:
-                text = fh.read()
+            try:
+                with open(path, encoding="utf-8") as fh:
+                    text = fh.read()
+            except (OSError, UnicodeError) as exc:
+                raise ConfigError(f"cannot read configuration file {path}: {exc}") from None
         return cls.load_text(text, overrides, source=path)
 
     @classmethod
@@ -278,6 +281,15 @@ def _validate(cfg: Config) -> None:
     need(0 < cfg.mechanics.r_min < cfg.mechanics.r_max, "mechanics.r_min", "must be in (0, r_max)")
     need(cfg.mechanics.k_min > 0, "mechanics.k_min", "must be > 0")
     need(cfg.mechanics.max_aperture_step >= 0, "mechanics.max_aperture_step", "must be >= 0")
+    m, lat = cfg.mechanics, cfg.lattice
+    if m.enabled:
+        need(m.confining_stress > 0 or m.h0 > 0, "mechanics.confining_stress",
+             "must be > 0 (or mechanics.h0 > 0) when mechanics is enabled")
+        need(m.h0 < 2 * lat.grain_radius, "mechanics.h0", "must be below the grain spacing 2a")
+    need(m.r_max >= 0.5 * (1 + lat.disorder), "mechanics.r_max",
+         f"must be >= (1 + disorder)/2 = {0.5 * (1 + lat.disorder):g} (the largest drawn radius, in a)")
+    need(m.r_min <= 0.5 * (1 - lat.disorder), "mechanics.r_min",
+         f"must be <= (1 - disorder)/2 = {0.5 * (1 - lat.disorder):g} (the smallest drawn radius, in a)")
     need(cfg.run.max_steps >= 0, "run.max_steps", "must be >= 0")
     need(cfg.run.end_time >= 0, "run.end_time", "must be >= 0")
     need(cfg.run.end_volume >= 0, "run.end_volume", "must be >= 0")

@@ -190,6 +190,7 @@ class PressureSolver:
             if not opts.hasName(key):
                 opts.setValue(key, value)
         ksp.setFromOptions()
+        self.rtol = ksp.getTolerances()[0]      # solver.flow_rtol unless -flow_ksp_rtol overrides it
         return ksp
 
     def reset_preconditioner(self) -> None:
@@ -252,7 +253,7 @@ class PressureSolver:
         return out[:m], out[m:2 * m], out[2 * m:] > 0.5
 
     # ------------------------------------------------------------ one linear solve
-    def _assemble(self, th: Throats, open_e, open_n, dirichlet, value0):
+    def _assemble(self, th: Throats, open_e, open_n, dirichlet, value0, p_guess):
         lat = self.lat
         ny, nx = lat.ny, lat.nx
         ge = th.g_on_e + np.where(open_e, th.g_e, 0.0)
@@ -272,7 +273,9 @@ class PressureSolver:
         cs_e = np.where(open_e, th.g_e * np.where(np.isfinite(th.pc_e), th.pc_e, 0.0) * th.orient_e, 0.0)
         cs_n = np.where(open_n, th.g_n * np.where(np.isfinite(th.pc_n), th.pc_n, 0.0) * th.orient_n, 0.0)
         cap = cs_e[1:-1, 1:nx + 1] - cs_e[1:-1, 0:nx] + cs_n[1:ny + 1, 1:-1] - cs_n[0:ny, 1:-1]
-        b = np.where(d_own, self.g_ref * lat.owned(value0), np.where(inlet_own, 0.0, cap))
+        # Decoupled inlet rows take the warm-start value, so they start with zero residual.
+        b = np.where(d_own, self.g_ref * lat.owned(value0),
+                     np.where(inlet_own, self.g_ref * lat.owned(p_guess), cap))
 
         g_x, cap_x, dir_x = self._ext_values(ge, gn, cs_e, cs_n, dirichlet)
         if self.rep_local is not None:
@@ -329,16 +332,18 @@ class PressureSolver:
         # matter, so those solves stop at a loose tolerance; once a set reproduces itself it is
         # re-solved (same matrix, warm start) at the full tolerance and checked again.
         loose = cfg.solver.flow_inexact_rtol
-        tight, assemble = not loose > 0, True
+        tight, assemble, n_loose = not loose > 0, True, 0
+        breakthrough = lat.any((lat.outlet & (s >= 1.0)).any())
         for it in range(1, cfg.solver.max_active_set_iterations + 1):
-            if not lat.any(self._owned_any(open_e, open_n)):
+            if not breakthrough and not lat.any(self._owned_any(open_e, open_n)):
+                # Before breakthrough the inlet reaches the outlet only through interface throats.
                 open_e, open_n = self._open_weakest(th)
                 assemble = True
             if assemble:
                 _EV_ASSEMBLY.begin()
-                self._assemble(th, open_e, open_n, dirichlet, value0)
+                self._assemble(th, open_e, open_n, dirichlet, value0, p_guess)
                 _EV_ASSEMBLY.end()
-            self.ksp.setTolerances(rtol=cfg.solver.flow_rtol if tight else loose)
+            self.ksp.setTolerances(rtol=self.rtol if tight else max(loose, self.rtol))
             ksp_its += self._ksp_solve()
             p_in = self._pin(dirichlet, value0)
             p = lat.padded(lat.da_pore, self.x)
@@ -348,18 +353,25 @@ class PressureSolver:
                 break
             cur = self._owned_bits(new_e, new_n)
             same = self._owned_bits(open_e, open_n)
+            if not tight:
+                # Loose solves only propose sets; cycles are judged on full-tolerance solves alone.
+                n_loose += 1
+                settled = lat.all_of(np.array([np.array_equal(cur, same)]))[0]
+                tight = settled or n_loose >= 10
+                if settled:
+                    assemble = False          # the same matrix, now solved to the full tolerance
+                else:
+                    open_e, open_n, assemble = new_e, new_n, True
+                continue
             eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]))
             if eq[0]:
-                if tight:
-                    break
-                tight, assemble = True, False
-                continue
+                break
             history.append(same)
-            tight, assemble = not loose > 0, True
+            assemble = True
             if eq[1:].any():
                 # Cycle: solve once more with the union of the sets in the cycle (MODEL.md 2.3).
                 first = int(np.argmax(eq[1:]))
-                cycled, tight = True, True
+                cycled = True
                 open_e, open_n = self._union(new_e, new_n, history[first:], th)
                 continue
             open_e, open_n = new_e, new_n
@@ -377,9 +389,12 @@ class PressureSolver:
                   + np.where(th.orient_n[1:ny + 1, 1:-1] == -1, fn[1:ny + 1, 1:-1], 0.0))
         produced = self._production(th, p, s >= 1.0)
         total = lat.sum(inflow.sum())
-        if not total > 0:
+        if total > 0:
+            rescale = (q - produced) / total
+        elif produced > 0:
+            rescale = 1.0          # after breakthrough all injected fluid may leave through the outlet
+        else:
             raise SolverError("flow active set", step, "no invading inflow", f"total {total:.3e}")
-        rescale = (q - produced) / total
         return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_e=open_e, open_n=open_n,
                           ksp_iterations=ksp_its, active_set_iterations=it, flux_rescale=rescale,
                           cycled=cycled, production=produced)

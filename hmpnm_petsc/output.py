@@ -99,6 +99,26 @@ def read_blocks(path: str, prefix: str, blocks: dict) -> dict:
     return out
 
 
+class OutputError(OSError):
+    """The output directory or file cannot be written (exit code 2)."""
+
+
+def make_directory(path: str, comm) -> None:
+    """Create ``path`` on rank 0 and tell every rank whether it worked (collective: no rank is left
+    waiting in a barrier when rank 0 fails)."""
+    err = None
+    if comm.Get_rank() == 0:
+        try:
+            os.makedirs(path, exist_ok=True)
+            if not os.access(path, os.W_OK):
+                err = f"output directory {path} is not writable"
+        except OSError as exc:
+            err = f"cannot create output directory {path}: {exc.strerror or exc}"
+    err = comm.bcast(err, root=0)
+    if err:
+        raise OutputError(err)
+
+
 class Writer:
     """Owns ``DIR/run.h5`` for the duration of a run (all methods are collective)."""
 
@@ -108,11 +128,10 @@ class Writer:
         self.lat, self.comm = lat, lat.mpi
         self.rank, self.size = self.comm.Get_rank(), self.comm.Get_size()
         self.directory = directory
-        if self.rank == 0:
-            os.makedirs(directory, exist_ok=True)
-        self.comm.Barrier()
+        make_directory(directory, self.comm)
         self.path = os.path.join(directory, "run.h5")
         mode = "w" if resume_step is None or not os.path.isfile(self.path) else "a"
+        self.created = mode == "w"
         self.h5, self.gather = open_h5(self.path, mode, self.comm)
         if self.gather and self.rank == 0:
             PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")

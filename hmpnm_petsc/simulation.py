@@ -68,6 +68,7 @@ class Simulation:
             from .mechanics import MechanicsSolver
             self.mechanics = MechanicsSolver(lat, cfg)
         self.n_open = 0
+        self.steady = False
         self.series: dict[str, list] = {k: list((series or {}).get(k, [])) for k in SERIES}
         self._t0 = _time.perf_counter() - wall_offset
         radius = self.series["front_radius"][-1] if self.series["front_radius"] else 0.0
@@ -95,6 +96,7 @@ class Simulation:
     def step(self) -> None:
         lat, st, cfg = self.lat, self.state, self.cfg
         k = st.step + 1
+        self._keep_step_start()
         s_pad = lat.padded(lat.da_pore, st.s)
         trapped_pad = lat.padded(lat.da_pore, st.trapped) > 0.5
         p_pad = lat.padded(lat.da_pore, st.p)
@@ -149,11 +151,37 @@ class Simulation:
         return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / n_throats,
                     max_aperture_change=lat.max(np.abs(dr).max() if dr.size else 0.0))
 
+    _KEPT = ("s", "trapped", "p", "u", "r")
+    _KEPT_SCALARS = ("step", "time", "p_in", "percolated", "produced_volume")
+
+    def _keep_step_start(self) -> None:
+        """Copy the state at the start of the step, so that a solver failure in it can leave the
+        last good state behind (a mechanics failure comes after S and p have moved)."""
+        if not hasattr(self, "_kept"):
+            self._kept = {name: getattr(self.state, name).duplicate() for name in self._KEPT}
+        for name in self._KEPT:
+            getattr(self.state, name).copy(self._kept[name])
+        self._kept_scalars = {name: getattr(self.state, name) for name in self._KEPT_SCALARS}
+
+    def restore_step_start(self) -> None:
+        """Back to the state at the start of the step being taken (after a solver failure)."""
+        if not hasattr(self, "_kept"):
+            return
+        for name in self._KEPT:
+            self._kept[name].copy(getattr(self.state, name))
+        for name, value in self._kept_scalars.items():
+            setattr(self.state, name, value)
+
     def _advance(self, s, res) -> bool:
         """Time step and saturation update (MODEL.md 2.4); advances the clock.  True if a pore filled."""
         lat, st, run = self.lat, self.state, self.cfg.run
         dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max)
         dt, filled = self._cap_to_end(dt, filled)
+        if not np.isfinite(dt):
+            # After breakthrough with every interface throat closed, all injected fluid leaves through
+            # the outlet and nothing changes any more: a steady state, which ends the run.
+            self.steady = True
+            dt = 0.0
         if run.step_rule == "batched" and filled >= 0:
             threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction)
             dt_cap, _ = self._cap_to_end(threshold, 0)
@@ -212,7 +240,7 @@ class Simulation:
     # ------------------------------------------------------------ the loop
     def finished(self) -> bool:
         run, st = self.cfg.run, self.state
-        if run.stop_at_percolation and st.percolated:
+        if self.steady or (run.stop_at_percolation and st.percolated):
             return True
         if run.max_steps and st.step >= run.max_steps:
             return True

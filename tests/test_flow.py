@@ -83,7 +83,7 @@ def test_volume_balance_every_step(tmp_path):
     expected = 4 * V + q * series["time"]
     np.testing.assert_allclose(series["invaded_volume"], expected, rtol=1e-9, atol=0)
     assert fields["final"]["saturation"].sum() * V == pytest.approx(series["invaded_volume"][-1], rel=1e-12)
-    np.testing.assert_allclose(series["flux_rescale"], 1.0, atol=1e-8)
+    np.testing.assert_allclose(series["flux_rescale"], 1.0, atol=1e-9)   # the solve conserves mass
     # one pore fills per event step, so n_full climbs by one each step
     np.testing.assert_array_equal(np.diff(series["n_full"]), 1)
     assert attrs["percolated"] and series["step"][-1] == len(series["step"])
@@ -101,7 +101,7 @@ def test_volume_balance_past_breakthrough(tmp_path):
     cfg = Config.from_toml(attrs["config"])
     V, q = cfg.pore_volume, cfg.injection.rate
     after = series["produced_volume"] > 0
-    assert after.sum() > 5 and attrs["percolated"]
+    assert after.sum() > 5 and attrs["percolated"] and len(series["step"]) == 90
     np.testing.assert_allclose(series["invaded_volume"], 4 * V + q * series["time"] - series["produced_volume"],
                                rtol=1e-9, atol=0)
     np.testing.assert_allclose(series["flux_rescale"], 1.0, atol=1e-8)

@@ -114,3 +114,24 @@ def test_uniform_pressure_moves_no_interior_node():
     u = _solve_with(mech, lat, np.full((n, n), 700.0))
     interior = ~lat.owned(lat.node_fixed)
     assert np.abs(u[interior]).max() < 1e-12 * mech.h0
+
+
+def test_solver_failure_leaves_the_last_good_state():
+    """A mechanics failure comes after S and p have moved: the step start is restored."""
+    from hmpnm_petsc.errors import SolverError
+    from hmpnm_petsc.simulation import Simulation
+    cfg = Config.load(None, ["lattice.n=12", "output.progress_seconds=0"])
+    lat = Lattice(cfg)
+    sim = Simulation(cfg, lat)
+    for _ in range(10):
+        sim.step()
+    before = {n: getattr(sim.state, n).getArray().copy() for n in ("s", "p", "u", "r", "trapped")}
+    t0 = sim.state.time
+    sim.mechanics.snes.setTolerances(max_it=1)
+    with pytest.raises(SolverError, match="mechanics SNES failed at step 11"):
+        sim.step()
+    assert not np.array_equal(before["s"], sim.state.s.getArray())      # the failed step had moved S
+    sim.restore_step_start()
+    for name, arr in before.items():
+        np.testing.assert_array_equal(getattr(sim.state, name).getArray(), arr, err_msg=name)
+    assert sim.state.time == t0 and sim.state.step == 10

@@ -51,6 +51,7 @@ def test_enclosed_cluster_is_trapped(np_):
     assert out["n_trapped"] == 4 and out["wrong"] == 0 and out["trapped_series"] == 4
     assert out["frozen_ok"] and out["finite"] and out["p_in"] > 0
     assert out["inflow_total"] == pytest.approx(out["q"], rel=1e-12)
+    assert abs(out["flux_rescale"] - 1) < 1e-9          # the solve itself conserves mass
 
 
 def test_trapped_p_in_same_on_1_and_3_ranks():

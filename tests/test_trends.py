@@ -51,7 +51,8 @@ def ring_nonuniformity(u):
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_soft_vs_stiff(results, seed):
-    """Trend 1: the same P_in at first (within 2 %; exactly, as mechanics acts after the first solve),
+    """Trend 1: the same P_in at first (the issue asks within 2 %; the mechanics acts after the first
+    solve, so it is exact: tested to 1e-6 in test_coupled.py),
     lower in the soft medium later (pore-opening effect), larger deformation."""
     soft, _ = results[("reference", seed)]
     stiff, _ = results[("stiff", seed)]
