@@ -251,6 +251,12 @@ def main() -> None:
          f"Linux {platform.release()}, Python {platform.python_version()} ({PY}), PETSc {pv}, "
          f"MPI via `{' '.join(bench_flow.MPIRUN)} -n K`.")
     emit()
+    load0 = os.getloadavg()
+    emit(f"Load average at the start: {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (1/5/15 min). "
+         f"A load above `nproc` means other processes competed for the cores during the run: all "
+         f"times are then pessimistic, the 2-rank ones most (each rank wants a whole core). The "
+         f"'load' column gives the 1-minute load average just before each case.")
+    emit()
 
     # ---------------------------------------------------------------- 1. step split
     emit("## 1. Per-step cost split (reference case, mechanics on, no output during timed steps)")
@@ -262,13 +268,14 @@ def main() -> None:
          "pore-upd/s = N^2 x steps/s. RSS = peak resident memory summed over ranks.")
     emit()
     head = ("| N | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | output | "
-            "other | total | steps/s | pore-upd/s | speedup | RSS MB | B/pore |")
+            "other | total | steps/s | pore-upd/s | speedup | RSS MB | B/pore | load |")
     emit(head)
     emit("|" + "---|" * (head.count("|") - 1))
     split = {}
     for n in sizes:
         steps, warm = steps_for(n, args.quick)
         for k in sorted(args.ranks):
+            load = os.getloadavg()[0]
             rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__),
                                                    "--step-worker", str(n), str(steps), str(warm)])
             if len(rows) < 2:
@@ -285,7 +292,7 @@ def main() -> None:
                  f"{ms['ksp']:.1f} | {r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | "
                  f"{ms['trapping']:.1f} | {ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f} | "
                  f"{ms['total']:.1f} | {sps:.2f} | {n * n * sps:.3g} | {sp_} | {r['rss'] / 2**20:.0f} | "
-                 f"{r['rss'] / n**2:.0f} |")
+                 f"{r['rss'] / n**2:.0f} | {load:.1f} |")
     emit()
     emit("steps: timed steps (after 2-3 untimed warm-up steps that include the GAMG setup); "
          "'*' = percolated during timing. speedup = total(1 rank) / total(this row).")
@@ -445,7 +452,9 @@ def main() -> None:
                f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if "wall_step" in e
                else f"~{w / 3600:.2g} h (wall-time fit)", w < 7200)
     emit()
-    emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s.")
+    load1 = os.getloadavg()
+    emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
+         f"the end {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.")
     print(f"wrote {args.out}")
 
 
