@@ -33,7 +33,7 @@ from petsc4py import PETSc
 
 from .config import Config
 from .errors import SolverError, petsc_reason_name
-from .lattice import Lattice
+from .lattice import Lattice, spd_csr_matrix
 
 _EV_ASSEMBLY = PETSc.Log.Event("hmpnm.flow.assembly")
 _EV_KSP = PETSc.Log.Event("hmpnm.flow.ksp")
@@ -149,19 +149,8 @@ class PressureSolver:
         key = np.where(cols < 0, np.iinfo(np.int64).max, cols)
         self._perm = np.argsort(key, axis=1, kind="stable")
         sorted_cols = np.take_along_axis(cols, self._perm, axis=1)
-        self._mask = sorted_cols >= 0
         self._width = width
-        self._indptr = np.concatenate([[0], np.cumsum(self._mask.sum(axis=1))]).astype(PETSc.IntType)
-        self._indices = sorted_cols[self._mask].astype(PETSc.IntType)
-        nloc, nglob = ny * nx, n * n
-        self.mat = PETSc.Mat().create(comm=lat.comm)
-        self.mat.setSizes(((nloc, nglob), (nloc, nglob)))
-        # mpiaij even on one rank: hypre on seqaij corrupts the heap on re-setup (DESIGN.md pitfalls).
-        self.mat.setType(PETSc.Mat.Type.MPIAIJ)
-        self.mat.setPreallocationCSR((self._indptr, self._indices))
-        self.mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-        self.mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-        self.mat.setOption(PETSc.Mat.Option.SPD, True)
+        self.mat, self._indptr, self._indices, self._mask = spd_csr_matrix(lat.comm, sorted_cols, n * n)
 
         # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
         self.g_ref = float(conductance(0.5 * cfg.a, cfg.fluids.mu_def, cfg.a))

@@ -224,6 +224,26 @@ class Lattice:
         return min(pairs)
 
 
+def spd_csr_matrix(comm, cols: np.ndarray, nglob: int):
+    """A symmetric positive-definite MPIAIJ matrix with the fixed pattern ``cols`` (one row per
+    owned row, -1 = no entry, columns sorted) and ``nglob`` global rows.  Returns
+    ``(mat, indptr, indices, mask)``; values are later set with ``mat.setValuesCSR(indptr, indices,
+    values[mask])``.  mpiaij even on one rank: hypre on seqaij corrupts the heap on re-setup
+    (DESIGN.md pitfalls); the pattern is preallocated exactly and never grows."""
+    mask = cols >= 0
+    indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=1))]).astype(PETSc.IntType)
+    indices = cols[mask].astype(PETSc.IntType)
+    nloc = cols.shape[0]
+    mat = PETSc.Mat().create(comm=comm)
+    mat.setSizes(((nloc, nglob), (nloc, nglob)))
+    mat.setType(PETSc.Mat.Type.MPIAIJ)
+    mat.setPreallocationCSR((indptr, indices))
+    mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+    mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+    mat.setOption(PETSc.Mat.Option.SPD, True)
+    return mat, indptr, indices, mask
+
+
 class _OwnershipMap:
     """Global (i, j) -> PETSc global index for a DMDA with ownership sizes lx, ly."""
 

@@ -24,7 +24,7 @@ from petsc4py import PETSc
 
 from .config import Config
 from .errors import SolverError, petsc_reason_name
-from .lattice import EAST, NORTH, Lattice
+from .lattice import EAST, NORTH, Lattice, spd_csr_matrix
 
 _EV_RES = PETSc.Log.Event("hmpnm.mech.residual")
 _EV_JAC = PETSc.Log.Event("hmpnm.mech.jacobian")
@@ -106,16 +106,7 @@ class MechanicsSolver:
             c[fixed, 0] = -1
             c[fixed, 2] = -1
         cols = np.stack([cx, cy], axis=2).reshape(-1, 3)          # rows in DMDA order: node, dof
-        self._mask = cols >= 0
-        self._indptr = np.concatenate([[0], np.cumsum(self._mask.sum(axis=1))]).astype(PETSc.IntType)
-        self._indices = cols[self._mask].astype(PETSc.IntType)
-        nloc, nglob = 2 * nny * nnx, 2 * (lat.n + 1) ** 2
-        self.J = PETSc.Mat().create(comm=lat.comm)
-        self.J.setSizes(((nloc, nglob), (nloc, nglob)))
-        self.J.setType(PETSc.Mat.Type.MPIAIJ)
-        self.J.setPreallocationCSR((self._indptr, self._indices))
-        self.J.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-        self.J.setOption(PETSc.Mat.Option.SPD, True)
+        self.J, self._indptr, self._indices, self._mask = spd_csr_matrix(lat.comm, cols, 2 * (lat.n + 1) ** 2)
 
         self.u = None                     # the state's displacement Vec, set by solve()
         self.F = lat.da_node.createGlobalVec()
