@@ -120,7 +120,7 @@ def test_sigterm_then_restart_equals_uninterrupted(tmp_path):
 
 def test_walltime_stop_exit_4_and_continue(tmp_path):
     out = tmp_path / "wt"
-    proc = run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=30",
+    proc = run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=40",
                     "--set", "output.progress_seconds=0", "--walltime", "00:00:02"], np_=1, check=False)
     assert proc.returncode == 4, proc.stdout + proc.stderr
     assert "stopped by wall-time limit" in proc.stdout
