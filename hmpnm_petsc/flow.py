@@ -21,7 +21,7 @@ Tolerances: the KSP residual is the unpreconditioned mass-balance residual in m^
 units; Dirichlet rows scaled by a reference conductance), converged to ``flow_rtol`` relative and
 ``flow_atol * q`` absolute.  The interface inflows are then rescaled to sum exactly to q (minus the
 invading fluid produced through full outlet pores, after breakthrough), and the factor is reported as
-the series ``flux_rescale`` (it stays within ~1e-10 of 1).
+the series ``flux_rescale`` (it stays within ~1e-11 of 1).
 """
 from __future__ import annotations
 
