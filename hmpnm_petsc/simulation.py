@@ -126,17 +126,15 @@ class Simulation:
         """Mechanics with this step's pressure, then the apertures the next step will see."""
         lat, st, mech = self.lat, self.state, self.mechanics
         mech.solve(k, st.p, st.u)
-        r_e, r_n = mech.throat_apertures(lat.throats(st.r0))
+        target = np.stack(mech.throat_apertures(lat.throats(st.r0)), axis=-1)
         self.n_open = mech.n_open()
         limit = self.cfg.mechanics.max_aperture_step
         r = lat.throats(st.r)
         if limit > 0 and self.n_open > 0:
             # Open contacts make the one-pass coupling chatter (MODEL.md 3.3): let each aperture move
             # by at most `limit` of itself per step, so it follows the mechanics over a few steps.
-            r_e = r[..., EAST] + np.clip(r_e - r[..., EAST], -limit * r[..., EAST], limit * r[..., EAST])
-            r_n = r[..., NORTH] + np.clip(r_n - r[..., NORTH], -limit * r[..., NORTH], limit * r[..., NORTH])
-        r[..., EAST] = r_e
-        r[..., NORTH] = r_n
+            target = r + np.clip(target - r, -limit * r, limit * r)
+        r[:] = target
         st.r.assemble()
 
     def deformation_measures(self) -> dict:
@@ -151,7 +149,8 @@ class Simulation:
         return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / n_throats,
                     max_aperture_change=lat.max(np.abs(dr).max() if dr.size else 0.0))
 
-    _KEPT = ("s", "trapped", "p", "u", "r")
+    # r is not kept: it changes only after the mechanics of the step has succeeded.
+    _KEPT = ("s", "trapped", "p", "u")
     _KEPT_SCALARS = ("step", "time", "p_in", "percolated", "produced_volume")
 
     def _keep_step_start(self) -> None:
@@ -182,20 +181,21 @@ class Simulation:
             # the outlet and nothing changes any more: a steady state, which ends the run.
             self.steady = True
             dt = 0.0
-        if run.step_rule == "batched" and filled >= 0:
+        any_filled = filled >= 0
+        batch = run.step_rule == "batched" and any_filled
+        if batch:
             threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction)
-            dt_cap, _ = self._cap_to_end(threshold, 0)
-            if dt_cap == threshold:
-                placed, n_filled = fill_batch(lat, s, res.inflow, threshold)
-                # The inflows sum to q - Q_prod: the time that places exactly this volume.
-                dt = placed / (self.cfg.injection.rate - res.production)
-                st.time += dt
-                st.produced_volume += res.production * dt
-                return n_filled > 0
-        advance_saturation(lat, s, res.inflow, dt, filled)
+            batch = self._cap_to_end(threshold, 0)[0] == threshold    # no end time/volume inside it
+        if batch:
+            placed, n_filled = fill_batch(lat, s, res.inflow, threshold)
+            # The inflows sum to q - Q_prod: the time that places exactly this volume.
+            dt = placed / (self.cfg.injection.rate - res.production)
+            any_filled = n_filled > 0
+        else:
+            advance_saturation(lat, s, res.inflow, dt, filled)
         st.time += dt
         st.produced_volume += res.production * dt
-        return filled >= 0
+        return any_filled
 
     def _cap_to_end(self, dt, filled):
         run, q, t = self.cfg.run, self.cfg.injection.rate, self.state.time
@@ -211,9 +211,10 @@ class Simulation:
 
     def _record(self, res) -> None:
         st, lat = self.state, self.lat
-        row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=self.invaded_volume(),
+        invaded = self.invaded_volume()
+        row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
                    produced_volume=st.produced_volume,
-                   saturation=self.invaded_volume() / (lat.n * lat.n * lat.pore_volume),
+                   saturation=invaded / (lat.n * lat.n * lat.pore_volume),
                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
                    front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
