@@ -140,11 +140,12 @@ def _run(args, comm) -> int:
 
     for note in notes:
         PETSc.Sys.Print(f"hmpnm: {note}")
+    from .config import ConfigError
     from .output import OutputError
     lat = Lattice(cfg, PETSc.COMM_WORLD)
     try:
         return _simulate(cfg, lat, ckpt, outdir, args, comm)
-    except OutputError as exc:
+    except (OutputError, ConfigError) as exc:     # e.g. a flow_pc this PETSc lacks (same on all ranks)
         return _fail(comm, str(exc), EXIT_INPUT)
 
 
@@ -181,7 +182,8 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
         PETSc.Sys.Print(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
     PETSc.Sys.Print(f"hmpnm: {cfg.lattice.n} x {cfg.lattice.n} pores on {comm.Get_size()} rank(s), "
                     f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "
-                    f"mechanics {'on' if cfg.mechanics.enabled else 'off'}; output {writer.path}")
+                    f"mechanics {'on' if cfg.mechanics.enabled else 'off'}, pressure PC {sim.flow.pc_type}; "
+                    f"output {writer.path}")
     jobs = JobControl(cfg, outdir, args.walltime).install()
     try:
         finished = sim.run(after_step=jobs)

@@ -73,6 +73,9 @@ class SolverConfig:
     flow_rtol: float = 1.0e-12      #: KSP relative tolerance of the pressure solves
     flow_atol: float = 1.0e-13      #: KSP absolute tolerance, as a fraction of q (flux units)
     flow_inexact_rtol: float = 1.0e-4  #: KSP rtol while the active set changes; 0 = always flow_rtol
+    flow_pc: str = "auto"           #: pressure preconditioner: "auto" (ml if PETSc has it, else gamg), "gamg", "ml", "hypre"
+    flow_pc_rebuild: float = 1.5    #: rebuild the pressure preconditioner when a step's final solve needs this factor
+                                    #: more CG iterations than right after the last rebuild; 0 = rebuild at every solve
     max_active_set_iterations: int = 100
 
 
@@ -307,6 +310,10 @@ def _validate(cfg: Config) -> None:
     need(0 < cfg.solver.flow_rtol < 1, "solver.flow_rtol", "must be in (0, 1)")
     need(cfg.solver.flow_atol > 0, "solver.flow_atol", "must be > 0")
     need(0 <= cfg.solver.flow_inexact_rtol < 1, "solver.flow_inexact_rtol", "must be in [0, 1)")
+    need(cfg.solver.flow_pc in ("auto", "gamg", "ml", "hypre"), "solver.flow_pc",
+         "must be 'auto', 'gamg', 'ml' or 'hypre'")
+    need(cfg.solver.flow_pc_rebuild == 0 or cfg.solver.flow_pc_rebuild >= 1, "solver.flow_pc_rebuild",
+         "must be 0 (rebuild at every solve) or >= 1")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
     need(cfg.output.progress_seconds >= 0, "output.progress_seconds", "must be >= 0")

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
-from .config import Config
+from .config import Config, ConfigError
 from .errors import SolverError, petsc_reason_name
-from .lattice import Lattice, spd_csr_matrix
+from .lattice import FixedPattern, Lattice
 
 _EV_ASSEMBLY = PETSc.Log.Event("hmpnm.flow.assembly")
 _EV_KSP = PETSc.Log.Event("hmpnm.flow.ksp")
@@ -145,15 +145,15 @@ class PressureSolver:
             cols[self.rep_local][:] = -1
             cols[self.rep_local][0] = self.rep_petsc
             cols[self.rep_local][1:1 + len(self.ext_nb_petsc)] = self.ext_nb_petsc
-        cols = cols.reshape(ny * nx, width)
-        key = np.where(cols < 0, np.iinfo(np.int64).max, cols)
-        self._perm = np.argsort(key, axis=1, kind="stable")
-        sorted_cols = np.take_along_axis(cols, self._perm, axis=1)
         self._width = width
-        self.mat, self._indptr, self._indices, self._mask = spd_csr_matrix(lat.comm, sorted_cols, n * n)
+        self.pattern = FixedPattern(lat.comm, cols.reshape(ny * nx, width), n * n)
+        self.mat = self.pattern.mat
 
         # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
         self.g_ref = float(conductance(0.5 * cfg.a, cfg.fluids.mu_def, cfg.a))
+        self.pc_type = resolve_pc(cfg.solver.flow_pc)
+        self.pc_setups = 0                        #: preconditioner set-ups so far
+        self._last_full = None                    # padded full mask of the previous solve
         self.ksp = self._make_ksp()
         self.b = self.mat.createVecLeft()
         self.x = lat.pore_vec()
@@ -164,29 +164,45 @@ class PressureSolver:
         ksp = PETSc.KSP().create(comm=self.lat.comm)
         ksp.setOptionsPrefix("flow_")
         ksp.setType(PETSc.KSP.Type.CG)
-        ksp.getPC().setType(PETSc.PC.Type.GAMG)
+        ksp.getPC().setType(self.pc_type)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setTolerances(rtol=cfg.solver.flow_rtol, atol=cfg.solver.flow_atol * cfg.injection.rate,
                           max_it=10000)
         ksp.setInitialGuessNonzero(True)
         ksp.setOperators(self.mat)
-        # GAMG reuses its interpolation while the pattern is fixed; its Chebyshev smoother then keeps
-        # eigenvalue estimates of an older matrix and went indefinite on a 2-rank reference run
-        # (DIVERGED_INDEFINITE_PC at step 1062).  SOR smoothing is symmetric positive definite for any
-        # SPD matrix, so it is the default; command-line options still take precedence.
+        # The preconditioner is kept while the matrix changes (see solve()); a multigrid smoother
+        # that depends on eigenvalue estimates of an older matrix (GAMG's default Chebyshev) went
+        # DIVERGED_INDEFINITE_PC at step 1062 of a 2-rank reference run.  SOR smoothing is symmetric
+        # positive definite for any SPD matrix and always sees the current fine-level matrix, so it is
+        # the default for both multigrid preconditioners; command-line options still take precedence.
         opts = PETSc.Options()
-        for key, value in (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor")):
+        defaults = {"gamg": (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor")),
+                    # ML: one SOR sweep per level, and coarsening stopped at <= 20000 unknowns (3
+                    # levels at N = 1024, solved exactly on the coarsest), were the fastest per
+                    # step at N = 512 and 1024 (1 and 2 ranks, docs/performance.md).
+                    # Anorm: damp the prolongator with a matrix norm instead of ML's eigenvalue
+                    # estimate, which starts from a random vector whose seed advances from one set-up
+                    # to the next in a process, so a restarted run could not repeat the original.
+                    "ml": (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor"),
+                           ("flow_mg_levels_ksp_max_it", "1"), ("flow_pc_ml_maxCoarseSize", "20000"),
+                           ("flow_pc_ml_SpectralNormScheme_Anorm", "1"))}
+        for key, value in defaults.get(self.pc_type, ()):
             if not opts.hasName(key):
                 opts.setValue(key, value)
         ksp.setFromOptions()
+        self.pc_type = ksp.getPC().getType()     # -flow_pc_type may have overridden it
         self.rtol = ksp.getTolerances()[0]      # solver.flow_rtol unless -flow_ksp_rtol overrides it
+        self._rebuild = True                    # set up the preconditioner at the next solve
+        self._ref_its = 0
         return ksp
 
     def reset_preconditioner(self) -> None:
-        """Start over with a new KSP: GAMG otherwise keeps interpolation built from earlier
-        matrices, which a restarted run cannot reproduce."""
+        """Start over with a new KSP and no memory of earlier steps: the preconditioner is otherwise
+        built from an earlier matrix, and the open-set guess uses the previous step's full pores,
+        neither of which a restarted run can reproduce."""
         self.ksp.destroy()
         self.ksp = self._make_ksp()
+        self._last_full = None
 
     def _setup_inlet(self):
         """The super-node: representative inlet pore and the throats leaving the inlet block."""
@@ -253,10 +269,10 @@ class PressureSolver:
         d_nb = [dirichlet[0:ny, 1:-1], dirichlet[1:-1, 0:nx], dirichlet[1:-1, 2:], dirichlet[2:, 1:-1]]
         g_nb = [gs_, gw_, ge_, gn_]
         inlet_own = lat.owned(lat.inlet)
-        vals = np.zeros((ny, nx, self._width))
-        vals[..., 2] = np.where(d_own | inlet_own, self.g_ref, gs_ + gw_ + ge_ + gn_)
-        for k, g, dn in zip((0, 1, 3, 4), g_nb, d_nb):
-            vals[..., k] = np.where(d_own | dn | inlet_own, 0.0, -g)
+        decoupled = d_own | inlet_own
+        # Slots S, W, C, E, N (the column order of the pattern, see __init__).
+        vals = [np.where(decoupled | dn, 0.0, -g) for g, dn in zip(g_nb, d_nb)]
+        vals.insert(2, np.where(decoupled, self.g_ref, gs_ + gw_ + ge_ + gn_))
 
         # Capillary sources of open interface throats: b_full += g Pc, b_nonfull -= g Pc.
         cs_e = np.where(open_e, th.g_e * np.where(np.isfinite(th.pc_e), th.pc_e, 0.0) * th.orient_e, 0.0)
@@ -267,30 +283,49 @@ class PressureSolver:
                      np.where(inlet_own, self.g_ref * lat.owned(p_guess), cap))
 
         g_x, cap_x, dir_x = self._ext_values(ge, gn, cs_e, cs_n, dirichlet)
+        extra = [np.empty(0)] * (self._width - 5)
         if self.rep_local is not None:
-            row = vals[self.rep_local]
-            row[:] = 0.0
+            # The super-node row: [P_in, every external neighbour] in the slots of __init__.
+            row = np.zeros(self._width)
             row[0] = g_x.sum()
             row[1:1 + len(g_x)] = np.where(dir_x, 0.0, -g_x)
+            for k in range(5):
+                vals[k][self.rep_local] = row[k]
+            extra = [row[k:k + 1] for k in range(5, self._width)]
             b[self.rep_local] = self.cfg.injection.rate + cap_x.sum()
-        vals = vals.reshape(ny * nx, self._width)
-        vals = np.take_along_axis(vals, self._perm, axis=1)[self._mask]
-        self.mat.setValuesCSR(self._indptr, self._indices, vals)
-        self.mat.assemble()
+        self.pattern.fill(vals + extra)
         self.b.getArray()[:] = b.ravel()
         self.b.assemble()
         return cs_e, cs_n
 
     def _ksp_solve(self):
+        # Keep the preconditioner of an earlier matrix unless a rebuild is due: the matrix changes
+        # only locally from one active-set iteration or step to the next (a few throats open or
+        # close, one pore fills), so the old one stays a good SPD preconditioner for CG.
+        self.ksp.getPC().setReusePreconditioner(not self._rebuild)
+        if self._rebuild:
+            self.pc_setups += 1
         _EV_KSP.begin()
         self.ksp.solve(self.b, self.x)
         _EV_KSP.end()
+        self._rebuild = False
         reason = self.ksp.getConvergedReason()
         if reason < 0:
             raise SolverError("flow KSP", self.step, petsc_reason_name(PETSc.KSP.ConvergedReason, reason),
                               f"{self.ksp.getIterationNumber()} iterations, "
                               f"residual {self.ksp.getResidualNorm():.3e}")
         return self.ksp.getIterationNumber()
+
+    def _schedule_rebuild(self, rebuilt: bool, its: int) -> None:
+        """Rebuild policy (``solver.flow_pc_rebuild`` = g): after a step's final, full-tolerance
+        solve of ``its`` CG iterations, rebuild at the next step if ``its > max(g ref, ref + 3)``,
+        ``ref`` being the final solve's iterations in the step of the last rebuild.  It depends only
+        on iteration counts, so a run and its restart (which rebuilds at the checkpoint, as the run
+        did) take the same decisions."""
+        g = self.cfg.solver.flow_pc_rebuild
+        if rebuilt:
+            self._ref_its = its
+        self._rebuild = g == 0 or its > max(g * self._ref_its, self._ref_its + 3)
 
     # ------------------------------------------------------------ the step's pressure problem
     def solve(self, step: int, s, trapped, frozen_p, r_e, r_n, p_guess) -> FlowResult:
@@ -313,8 +348,11 @@ class PressureSolver:
             dn = th.orient_n * (p[:-1, :] - p[1:, :]) - th.pc_n
             return np.where(th.orient_e != 0, de, -np.inf), np.where(th.orient_n != 0, dn, -np.inf)
 
-        de, dn = driving(p_guess)
+        full = s >= 1.0
+        de, dn = driving(self._predict(p_guess, full))
         open_e, open_n = de > 0, dn > 0
+        self._last_full = full
+        rebuilt = self._rebuild
         history = []
         ksp_its, cycled = 0, False
         # Inexact active set: while the set is being found only the signs of the driving forces
@@ -333,7 +371,8 @@ class PressureSolver:
                 self._assemble(th, open_e, open_n, dirichlet, value0, p_guess)
                 _EV_ASSEMBLY.end()
             self.ksp.setTolerances(rtol=self.rtol if tight else max(loose, self.rtol))
-            ksp_its += self._ksp_solve()
+            its = self._ksp_solve()
+            ksp_its += its
             p_in = self._pin(dirichlet, value0)
             p = lat.padded(lat.da_pore, self.x)
             de, dn = driving(p)
@@ -368,6 +407,7 @@ class PressureSolver:
             raise SolverError("flow active set", step, "DIVERGED_ITS",
                               f"no stable set of open interface throats after {it} iterations")
 
+        self._schedule_rebuild(rebuilt, its)
         # Interface inflows into non-full pores at the converged set (one-sided: max(0, .)).
         fe = np.where(open_e, th.g_e * np.maximum(de, 0.0), 0.0)
         fn = np.where(open_n, th.g_n * np.maximum(dn, 0.0), 0.0)
@@ -406,6 +446,32 @@ class PressureSolver:
         return lat.sum(local)
 
     # ------------------------------------------------------------ helpers
+    def _predict(self, p_guess, full):
+        """Pressure for guessing the open set: the previous solution, except that a pore filled
+        since the previous solve takes the highest pressure of its full neighbours.  Once full it
+        is joined to them by a throat without capillary barrier, so its pressure rises to theirs;
+        guessed with its old, lower pressure its new interface throats looked closed, which cost
+        one more active-set solve in most event steps (N = 128: 3.78 -> 2.79 solves per step)."""
+        last = self._last_full
+        if last is None:
+            return p_guess
+        new = full & ~last
+        if not self.lat.any(self.lat.owned(new).any()):
+            return p_guess
+        up = np.where(last, p_guess, -np.inf)
+        nb = np.full(p_guess.shape, -np.inf)
+        np.maximum(nb[1:, :], up[:-1, :], out=nb[1:, :])
+        np.maximum(nb[:-1, :], up[1:, :], out=nb[:-1, :])
+        np.maximum(nb[:, 1:], up[:, :-1], out=nb[:, 1:])
+        np.maximum(nb[:, :-1], up[:, 1:], out=nb[:, :-1])
+        pred = np.where(new & np.isfinite(nb), nb, p_guess)
+        # The halo cells lack some neighbours here: take their values from their owners, so that
+        # every rank guesses a shared throat alike.
+        vec = self.lat.pore_vec(self.lat.owned(pred))
+        pred = self.lat.padded(self.lat.da_pore, vec)
+        vec.destroy()
+        return pred
+
     def _owned_bits(self, oe, on):
         ny, nx = self.lat.ny, self.lat.nx
         return np.concatenate([oe[1:-1, 1:nx + 1].ravel(), on[1:ny + 1, 1:-1].ravel()])
@@ -459,6 +525,17 @@ class PressureSolver:
         x[lat.owned(lat.inlet).ravel()] = p_in
         self.x.assemble()
         return p_in
+
+
+def resolve_pc(name: str) -> str:
+    """PETSc PC type of ``solver.flow_pc``: "auto" is ML where PETSc was built with it (Debian's
+    PETSc is; 1.4x faster per step than GAMG at N = 1024, docs/performance.md), GAMG otherwise."""
+    if name == "auto":
+        return "ml" if PETSc.Sys.hasExternalPackage("ml") else "gamg"
+    if name in ("ml", "hypre") and not PETSc.Sys.hasExternalPackage(name):
+        raise ConfigError(f"solver.flow_pc = {name!r}: this PETSc was built without {name}; "
+                          f"use 'gamg' (always available) or 'auto'")
+    return name
 
 
 def _inlet_block(n):

@@ -224,24 +224,67 @@ class Lattice:
         return min(pairs)
 
 
-def spd_csr_matrix(comm, cols: np.ndarray, nglob: int):
-    """A symmetric positive-definite MPIAIJ matrix with the fixed pattern ``cols`` (one row per
-    owned row, -1 = no entry, columns sorted) and ``nglob`` global rows.  Returns
-    ``(mat, indptr, indices, mask)``; values are later set with ``mat.setValuesCSR(indptr, indices,
-    values[mask])``.  mpiaij even on one rank: hypre on seqaij corrupts the heap on re-setup
-    (DESIGN.md pitfalls); the pattern is preallocated exactly and never grows."""
-    mask = cols >= 0
-    indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=1))]).astype(PETSc.IntType)
-    indices = cols[mask].astype(PETSc.IntType)
-    nloc = cols.shape[0]
-    mat = PETSc.Mat().create(comm=comm)
-    mat.setSizes(((nloc, nglob), (nloc, nglob)))
-    mat.setType(PETSc.Mat.Type.MPIAIJ)
-    mat.setPreallocationCSR((indptr, indices))
-    mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-    mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
-    mat.setOption(PETSc.Mat.Option.SPD, True)
-    return mat, indptr, indices, mask
+class FixedPattern:
+    """A symmetric positive-definite MPIAIJ matrix with a fixed non-zero pattern, filled slot by slot.
+
+    ``cols`` has one row per owned matrix row and one column per *slot* (e.g. the S, W, C, E, N
+    neighbours of a pore), holding the global column index or -1 where the row has no such entry;
+    the columns need not be sorted.  ``nglob`` is the global number of rows.  The CSR pattern is
+    preallocated exactly and never grows (NEW_NONZERO_ALLOCATION_ERR).  mpiaij even on one rank:
+    hypre on seqaij corrupts the heap on re-setup (DESIGN.md pitfalls).
+
+    ``fill(slot_values)`` writes the values straight into the CSR value array: for each slot the
+    rows that have it and their positions in that array are computed once here, so an assembly
+    costs one gather-scatter per slot and no (rows x slots) temporary.
+    """
+
+    def __init__(self, comm, cols: np.ndarray, nglob: int):
+        nloc, width = cols.shape
+        key = np.where(cols < 0, np.iinfo(np.int64).max, cols)
+        perm = np.argsort(key, axis=1, kind="stable")
+        sorted_cols = np.take_along_axis(cols, perm, axis=1)
+        mask = sorted_cols >= 0
+        self.indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=1))]).astype(PETSc.IntType)
+        self.indices = sorted_cols[mask].astype(PETSc.IntType)
+        pos = np.full(cols.shape, -1, dtype=np.int64)
+        sorted_pos = np.full(cols.shape, -1, dtype=np.int64)
+        sorted_pos[mask] = np.arange(int(mask.sum()))
+        np.put_along_axis(pos, perm, sorted_pos, axis=1)
+        # Per slot, the position of each row's entry in the value array.  A slot that most rows
+        # have keeps one position per row, those without it pointing at a spare element past the
+        # end (so a fill scatters whole slot arrays, no gather first); a slot of a few rows (the
+        # super-node's extra neighbours) keeps the positions of those rows only.
+        nnz = len(self.indices)
+        has = pos >= 0
+        self.nloc = nloc
+        self.slots = []
+        for k in range(width):
+            if has[:, k].sum() > nloc // 2:
+                self.slots.append((np.where(has[:, k], pos[:, k], nnz), None))
+            else:
+                self.slots.append((pos[has[:, k], k], np.flatnonzero(has[:, k])))
+        self._values = np.zeros(nnz + 1)
+        self.values = self._values[:nnz]
+        mat = PETSc.Mat().create(comm=comm)
+        mat.setSizes(((nloc, nglob), (nloc, nglob)))
+        mat.setType(PETSc.Mat.Type.MPIAIJ)
+        mat.setPreallocationCSR((self.indptr, self.indices))
+        mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        mat.setOption(PETSc.Mat.Option.SPD, True)
+        self.mat = mat
+
+    def fill(self, slot_values, mat: PETSc.Mat | None = None) -> None:
+        """Set and assemble the values.  ``slot_values[k]`` holds one value per owned row (any shape
+        of that size; rows without the slot are ignored) or, for a slot of only a few rows, one value
+        per such row in row order."""
+        vals = self._values
+        for (dst, rows), v in zip(self.slots, slot_values):
+            v = np.ravel(v)
+            vals[dst] = v[rows] if rows is not None and v.size == self.nloc else v
+        mat = self.mat if mat is None else mat
+        mat.setValuesCSR(self.indptr, self.indices, self.values)
+        mat.assemble()
 
 
 class _OwnershipMap:

@@ -24,7 +24,7 @@ from petsc4py import PETSc
 
 from .config import Config
 from .errors import SolverError, petsc_reason_name
-from .lattice import EAST, NORTH, Lattice, spd_csr_matrix
+from .lattice import EAST, NORTH, FixedPattern, Lattice
 
 _EV_RES = PETSc.Log.Event("hmpnm.mech.residual")
 _EV_JAC = PETSc.Log.Event("hmpnm.mech.jacobian")
@@ -76,6 +76,31 @@ def pore_forces(p_pad: np.ndarray, nny: int, nnx: int, a: float, t: float):
     return a * t * ((ll + ul) - (lr + ur)), a * t * ((ll + lr) - (ul + ur))
 
 
+def chain_subdomain(lat: Lattice) -> PETSc.IS:
+    """This rank's share of whole spring chains, as global indices of the node Vec (sorted).
+
+    The u_x of the nodes of row j form one chain, the u_y of column i another.  Row j goes to the
+    rank of process column ``j mod px`` among the ranks that own row j, column i to process row
+    ``i mod py`` among those that own column i: every unknown lies in exactly one subdomain, and the
+    chains are shared out evenly.  Sorted global indices keep each chain in its own order, so its
+    matrix stays tridiagonal (no fill in ILU(0)).
+    """
+    n = lat.n
+    rank = lat.comm.getRank()
+    pxr, pyr = rank % lat.proc_x, rank // lat.proc_x
+    rows = np.arange(lat.nys, lat.nye)
+    rows = rows[rows % lat.proc_x == pxr]
+    cols = np.arange(lat.nxs, lat.nxe)
+    cols = cols[cols % lat.proc_y == pyr]
+    every = np.arange(n + 1)
+    ii, jj = np.meshgrid(every, rows)
+    ux = 2 * lat._node_map(ii.ravel(), jj.ravel())
+    ii, jj = np.meshgrid(cols, every)
+    uy = 2 * lat._node_map(ii.ravel(), jj.ravel()) + 1
+    idx = np.sort(np.concatenate([ux, uy])).astype(PETSc.IntType)
+    return PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
+
+
 class MechanicsSolver:
     """One SNES (options prefix ``mech_``) for the node displacements, warm-started every step."""
 
@@ -106,11 +131,13 @@ class MechanicsSolver:
             c[fixed, 0] = -1
             c[fixed, 2] = -1
         cols = np.stack([cx, cy], axis=2).reshape(-1, 3)          # rows in DMDA order: node, dof
-        self.J, self._indptr, self._indices, self._mask = spd_csr_matrix(lat.comm, cols, 2 * (lat.n + 1) ** 2)
+        self.pattern = FixedPattern(lat.comm, cols, 2 * (lat.n + 1) ** 2)
+        self.J = self.pattern.mat
 
         self.u = None                     # the state's displacement Vec, set by solve()
         self.F = lat.da_node.createGlobalVec()
         self._p_pad = None
+        self._forces_of = self._forces = None
         self.snes = PETSc.SNES().create(comm=lat.comm)
         self.snes.setOptionsPrefix("mech_")
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
@@ -120,47 +147,71 @@ class MechanicsSolver:
         self.snes.setTolerances(rtol=1e-12, atol=1e-10 * self.f0, stol=1e-14, max_it=100)
         ksp = self.snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
-        # The tangent stiffness of axial springs is a set of tridiagonal chains: block Jacobi with an
-        # exact LU per rank solves it in one iteration on one rank and in ~10 CG iterations when the
-        # chains are cut by the decomposition; GAMG needed ~12 per Newton step and cost 6x more at
-        # N = 400 (scripts/bench_flow.py).  Command-line options still take precedence.
-        ksp.getPC().setType(PETSc.PC.Type.BJACOBI)
         ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)
+        # The tangent stiffness of axial springs is a set of independent tridiagonal chains: u_x along
+        # each row of nodes, u_y along each column.  Additive Schwarz with one subdomain per rank made
+        # of *whole chains* (chain_subdomain) is then the exact inverse even where the decomposition
+        # cuts the chains, and ILU(0) is an exact LU of a tridiagonal chain: one CG iteration per
+        # Newton step on any number of ranks.  (Block Jacobi + LU, the former default, cuts the
+        # chains at rank boundaries: ~10 CG iterations per Newton step on 2 ranks; GAMG needed ~12
+        # and cost 6x more at N = 400.)  Command-line options still take precedence.
+        pc = ksp.getPC()
+        self._chains = None
+        if lat.comm.getSize() == 1:
+            pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
+        else:
+            pc.setType(PETSc.PC.Type.ASM)
+            pc.setASMType(PETSc.PC.ASMType.BASIC)   # symmetric, as CG needs; no overlap anyway
+            self._chains = chain_subdomain(lat)
+            pc.setASMLocalSubdomains(1, [self._chains])
         opts = PETSc.Options()
         if not opts.hasName("mech_sub_pc_type"):
-            opts.setValue("mech_sub_pc_type", "lu")
+            opts.setValue("mech_sub_pc_type", "ilu")
         self.snes.setFromOptions()
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
 
     def reset_preconditioner(self) -> None:
-        self.snes.getKSP().reset()
+        ksp = self.snes.getKSP()
+        ksp.reset()
+        if self._chains is not None and ksp.getPC().getType() == PETSc.PC.Type.ASM:   # may drop them
+            ksp.getPC().setASMLocalSubdomains(1, [self._chains])
 
     # ------------------------------------------------------------ contractions from displacements
     def _u_pad(self, X):
         return self.lat.padded(self.lat.da_node, X)
 
+    def springs(self, U):
+        """Contractions [m] of the springs touching the owned nodes, each spring once, from the padded
+        displacement: x springs (nny, nnx + 1), entry k joining padded node columns k and k + 1; y
+        springs (nny + 1, nnx), entry k joining padded node rows k and k + 1."""
+        ux, uy = U[..., 0], U[..., 1]
+        hx = self.h0 - (ux[1:-1, 1:] - ux[1:-1, :-1])
+        hy = self.h0 - (uy[1:, 1:-1] - uy[:-1, 1:-1])
+        return hx, hy
+
     def contractions(self, U):
         """(hx_right, hx_left, hy_up, hy_down) of every owned node from the padded displacement."""
-        nny, nnx = self.lat.nny, self.lat.nnx
-        ux, uy = U[..., 0], U[..., 1]
-        c = ux[1:-1, 1:-1]
-        hx_right = self.h0 - (ux[1:-1, 2:] - c)
-        hx_left = self.h0 - (c - ux[1:-1, 0:nnx])
-        c = uy[1:-1, 1:-1]
-        hy_up = self.h0 - (uy[2:, 1:-1] - c)
-        hy_down = self.h0 - (c - uy[0:nny, 1:-1])
-        return hx_right, hx_left, hy_up, hy_down
+        hx, hy = self.springs(U)
+        return hx[:, 1:], hx[:, :-1], hy[1:, :], hy[:-1, :]
+
+    def _pore_forces(self):
+        """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
+        if self._forces_of is not self._p_pad:
+            self._forces = pore_forces(self._p_pad, self.lat.nny, self.lat.nnx, self.a, self.t)
+            self._forces_of = self._p_pad
+        return self._forces
 
     def _form_function(self, snes, X, F):
         _EV_RES.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
         U = self._u_pad(X)
-        hr, hl, hu, hd = self.contractions(U)
-        fx, fy = pore_forces(self._p_pad, lat.nny, lat.nnx, a, self.t)
-        rx = contact_force(hl, E, a, kf) - contact_force(hr, E, a, kf) + fx
-        ry = contact_force(hd, E, a, kf) - contact_force(hu, E, a, kf) + fy
+        hx, hy = self.springs(U)
+        fx, fy = self._pore_forces()
+        Fx, Fy = contact_force(hx, E, a, kf), contact_force(hy, E, a, kf)   # each spring once
+        rx = Fx[:, :-1] - Fx[:, 1:] + fx
+        ry = Fy[:-1, :] - Fy[1:, :] + fy
         fixed = lat.owned(lat.node_fixed)
         own_u = U[1:-1, 1:-1]
         out = F.getArray().reshape(lat.nny, lat.nnx, 2)
@@ -173,21 +224,23 @@ class MechanicsSolver:
         _EV_JAC.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
         U = self._u_pad(X)
-        hr, hl, hu, hd = self.contractions(U)
-        kr, kl = contact_stiffness(hr, E, a, kf), contact_stiffness(hl, E, a, kf)
-        ku, kd = contact_stiffness(hu, E, a, kf), contact_stiffness(hd, E, a, kf)
+        hx, hy = self.springs(U)
+        Kx, Ky = contact_stiffness(hx, E, a, kf), contact_stiffness(hy, E, a, kf)   # each spring once
+        kr, kl, ku, kd = Kx[:, 1:], Kx[:, :-1], Ky[1:, :], Ky[:-1, :]
         fixed = lat.owned(lat.node_fixed)
         nfix = lat.node_fixed
         nny, nnx = lat.nny, lat.nnx
         west_fixed, east_fixed = nfix[1:-1, 0:nnx], nfix[1:-1, 2:]
         south_fixed, north_fixed = nfix[0:nny, 1:-1], nfix[2:, 1:-1]
-        vx = np.stack([np.where(fixed | west_fixed, 0.0, -kl), np.where(fixed, self.k0, kl + kr),
-                       np.where(fixed | east_fixed, 0.0, -kr)], axis=-1)
-        vy = np.stack([np.where(fixed | south_fixed, 0.0, -kd), np.where(fixed, self.k0, kd + ku),
-                       np.where(fixed | north_fixed, 0.0, -ku)], axis=-1)
-        vals = np.stack([vx, vy], axis=2).reshape(-1, 3)[self._mask]
-        P.setValuesCSR(self._indptr, self._indices, vals)
-        P.assemble()
+        # Slots W/S, centre, E/N of the pattern (see __init__), rows (node, dof) interleaved.
+        slots = [np.empty((nny, nnx, 2)) for _ in range(3)]
+        slots[0][..., 0] = np.where(fixed | west_fixed, 0.0, -kl)
+        slots[0][..., 1] = np.where(fixed | south_fixed, 0.0, -kd)
+        slots[1][..., 0] = np.where(fixed, self.k0, kl + kr)
+        slots[1][..., 1] = np.where(fixed, self.k0, kd + ku)
+        slots[2][..., 0] = np.where(fixed | east_fixed, 0.0, -kr)
+        slots[2][..., 1] = np.where(fixed | north_fixed, 0.0, -ku)
+        self.pattern.fill(slots, P)
         if J != P:
             J.assemble()
         _EV_JAC.end()
