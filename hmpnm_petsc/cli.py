@@ -208,7 +208,8 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
         f"wall time {ser['wall_time'][-1]:.2f} s")
     PETSc.Sys.Print(
         f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
-        f"{sum(ser['active_set_iterations'])} solves; mechanics SNES {sum(ser['mech_iterations'])} Newton / "
+        f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups since the "
+        f"last (re)start); mechanics SNES {sum(ser['mech_iterations'])} Newton / "
         f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts {max(ser['n_open_contacts'], default=0)}")
     return EXIT_OK
 

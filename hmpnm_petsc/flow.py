@@ -152,7 +152,7 @@ class PressureSolver:
         # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
         self.g_ref = float(conductance(0.5 * cfg.a, cfg.fluids.mu_def, cfg.a))
         self.pc_type = resolve_pc(cfg.solver.flow_pc)
-        self.pc_setups = 0                        #: preconditioner set-ups so far
+        self.pc_setups = 0                        #: solves allowed to set up the preconditioner
         self._last_full = None                    # padded full mask of the previous solve
         self.ksp = self._make_ksp()
         self.b = self.mat.createVecLeft()
@@ -179,12 +179,14 @@ class PressureSolver:
         defaults = {"gamg": (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor")),
                     # ML: one SOR sweep per level, and coarsening stopped at <= 20000 unknowns (3
                     # levels at N = 1024, solved exactly on the coarsest), were the fastest per
-                    # step at N = 512 and 1024 (1 and 2 ranks, docs/performance.md).
+                    # step at N = 512 and 1024 (1 and 2 ranks, docs/performance.md); at most N^2/8
+                    # so that a small lattice still gets a coarse level (with none, ML is plain SOR).
                     # Anorm: damp the prolongator with a matrix norm instead of ML's eigenvalue
                     # estimate, which starts from a random vector whose seed advances from one set-up
                     # to the next in a process, so a restarted run could not repeat the original.
                     "ml": (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor"),
-                           ("flow_mg_levels_ksp_max_it", "1"), ("flow_pc_ml_maxCoarseSize", "20000"),
+                           ("flow_mg_levels_ksp_max_it", "1"),
+                           ("flow_pc_ml_maxCoarseSize", str(min(20000, max(100, self.lat.n ** 2 // 8)))),
                            ("flow_pc_ml_SpectralNormScheme_Anorm", "1"))}
         for key, value in defaults.get(self.pc_type, ()):
             if not opts.hasName(key):
@@ -308,7 +310,7 @@ class PressureSolver:
         _EV_KSP.begin()
         self.ksp.solve(self.b, self.x)
         _EV_KSP.end()
-        self._rebuild = False
+        self._rebuild = self.cfg.solver.flow_pc_rebuild == 0
         reason = self.ksp.getConvergedReason()
         if reason < 0:
             raise SolverError("flow KSP", self.step, petsc_reason_name(PETSc.KSP.ConvergedReason, reason),
@@ -319,12 +321,12 @@ class PressureSolver:
     def _schedule_rebuild(self, rebuilt: bool, its: int) -> None:
         """Rebuild policy (``solver.flow_pc_rebuild`` = g): after a step's final, full-tolerance
         solve of ``its`` CG iterations, rebuild at the next step if ``its > max(g ref, ref + 3)``,
-        ``ref`` being the final solve's iterations in the step of the last rebuild.  It depends only
-        on iteration counts, so a run and its restart (which rebuilds at the checkpoint, as the run
-        did) take the same decisions."""
+        ``ref`` being the fewest iterations such a solve took since the last rebuild (the step right
+        after a rebuild can be unusually hard, e.g. the first one).  It depends only on iteration
+        counts, so a run and its restart (which rebuilds at the checkpoint, as the run did) take
+        the same decisions."""
         g = self.cfg.solver.flow_pc_rebuild
-        if rebuilt:
-            self._ref_its = its
+        self._ref_its = its if rebuilt else min(self._ref_its, its)
         self._rebuild = g == 0 or its > max(g * self._ref_its, self._ref_its + 3)
 
     # ------------------------------------------------------------ the step's pressure problem
@@ -527,12 +529,16 @@ class PressureSolver:
         return p_in
 
 
+def _petsc_has(package: str) -> bool:
+    return bool(PETSc.Sys.hasExternalPackage(package))
+
+
 def resolve_pc(name: str) -> str:
     """PETSc PC type of ``solver.flow_pc``: "auto" is ML where PETSc was built with it (Debian's
     PETSc is; 1.4x faster per step than GAMG at N = 1024, docs/performance.md), GAMG otherwise."""
     if name == "auto":
-        return "ml" if PETSc.Sys.hasExternalPackage("ml") else "gamg"
-    if name in ("ml", "hypre") and not PETSc.Sys.hasExternalPackage(name):
+        return "ml" if _petsc_has("ml") else "gamg"
+    if name in ("ml", "hypre") and not _petsc_has(name):
         raise ConfigError(f"solver.flow_pc = {name!r}: this PETSc was built without {name}; "
                           f"use 'gamg' (always available) or 'auto'")
     return name

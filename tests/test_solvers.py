@@ -1,0 +1,87 @@
+"""The solver machinery behind the speed: fixed-pattern fills, chain subdomains, preconditioner reuse."""
+import json
+
+import numpy as np
+import pytest
+from petsc4py import PETSc
+
+from hmpnm_petsc import flow
+from hmpnm_petsc.config import Config, ConfigError
+from hmpnm_petsc.lattice import FixedPattern, Lattice
+from hmpnm_petsc.simulation import Simulation
+
+from conftest import run_mpi_script
+
+
+def test_fixed_pattern_fill_matches_dense():
+    """Unsorted slots, rows lacking slots and a slot of a single row land where they belong."""
+    rng = np.random.default_rng(3)
+    nrow, width = 9, 4
+    cols = np.full((nrow, width), -1, dtype=np.int64)
+    for r in range(nrow):
+        k = rng.integers(1, width)                          # slots 0..k-1 used, in random order
+        cols[r, :k] = rng.permutation(nrow)[:k]
+    cols[4, :3] = [7, 2, 5]
+    cols[4, 3] = 0                                           # slot 3 on this one row only
+    cols[4, 3] = next(c for c in range(nrow) if c not in cols[4, :3])
+    pat = FixedPattern(PETSc.COMM_SELF, cols, nrow)
+    for trial in range(2):                                   # refills overwrite every entry
+        values = [rng.standard_normal(nrow) for _ in range(width)]
+        few = [k for k in range(width) if (cols[:, k] >= 0).sum() <= nrow // 2]
+        given = [v[cols[:, k] >= 0] if k in few else v for k, v in enumerate(values)]
+        pat.fill(given)
+        want = np.zeros((nrow, nrow))
+        for r in range(nrow):
+            for k in range(width):
+                if cols[r, k] >= 0:
+                    want[r, cols[r, k]] = values[k][r]
+        got = np.array([[pat.mat.getValue(r, c) for c in range(nrow)] for r in range(nrow)])
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("np_", [2, 3, 4])
+def test_chain_subdomains_hold_whole_chains_and_solve_exactly(np_):
+    """Every unknown in exactly one subdomain, every chain on one rank, and so one CG iteration
+    per Newton step even where the decomposition cuts the chains (block Jacobi needed ~10)."""
+    out = json.loads(run_mpi_script("chain_case.py", [13], np_).stdout.strip().splitlines()[-1])
+    assert out["covered"] == out["n_unknowns"] and out["max_owners"] == 1
+    assert out["max_ranks_per_chain"] == 1
+    assert max(out["sizes"]) <= 1.5 * min(out["sizes"])      # chains shared out evenly
+    assert out["newton"] >= 2 and out["ksp"] == out["newton"]
+
+
+def _run(overrides, steps):
+    cfg = Config.load(None, ["lattice.n=24", "lattice.seed=5", "output.progress_seconds=0"] + overrides)
+    sim = Simulation(cfg, Lattice(cfg))
+    solves = 0
+    for _ in range(steps):
+        sim.step()
+        solves += sim.last_flow.active_set_iterations
+    return sim, solves
+
+
+@pytest.mark.parametrize("pc", ["gamg", "ml"])
+def test_reused_preconditioner_gives_the_same_run(pc):
+    """Keeping the preconditioner of an older matrix changes the CG path, not the answer."""
+    if not PETSc.Sys.hasExternalPackage(pc) and pc != "gamg":
+        pytest.skip(f"PETSc without {pc}")
+    fresh, solves = _run([f"solver.flow_pc={pc}", "solver.flow_pc_rebuild=0"], 150)
+    kept, _ = _run([f"solver.flow_pc={pc}"], 150)
+    assert fresh.flow.pc_setups == solves                     # rebuild=0: a set-up at every solve
+    assert kept.flow.pc_setups <= 0.05 * solves
+    for key in ("n_full", "n_trapped"):
+        np.testing.assert_array_equal(kept.series[key], fresh.series[key])
+    for key in ("p_in", "time", "max_displacement"):
+        np.testing.assert_allclose(kept.series[key], fresh.series[key], rtol=1e-8, err_msg=key)
+
+
+def test_flow_pc_choice(monkeypatch):
+    assert flow.resolve_pc("gamg") == "gamg"
+    with pytest.raises(ConfigError, match="solver.flow_pc"):
+        Config.load(None, ["solver.flow_pc=amg"])
+    with pytest.raises(ConfigError, match="solver.flow_pc_rebuild"):
+        Config.load(None, ["solver.flow_pc_rebuild=0.5"])
+    monkeypatch.setattr(flow, "_petsc_has", lambda package: False)
+    assert flow.resolve_pc("auto") == "gamg"                  # no ML: fall back to GAMG
+    with pytest.raises(ConfigError, match="built without ml"):
+        flow.resolve_pc("ml")
