@@ -77,6 +77,7 @@ class SolverConfig:
     flow_pc_rebuild: float = 1.5    #: rebuild the pressure preconditioner when a step's final solve needs this factor
                                     #: more CG iterations than right after the last rebuild; 0 = rebuild at every solve
     max_active_set_iterations: int = 100
+    mech_atol: float = 1.0e-8       #: Newton stops when the rms force residual per unknown is below this fraction of F(h0)
 
 
 @dataclass(frozen=True)
@@ -314,6 +315,7 @@ def _validate(cfg: Config) -> None:
          "must be 'auto', 'gamg', 'ml' or 'hypre'")
     need(cfg.solver.flow_pc_rebuild == 0 or cfg.solver.flow_pc_rebuild >= 1, "solver.flow_pc_rebuild",
          "must be 0 (rebuild at every solve) or >= 1")
+    need(0 < cfg.solver.mech_atol < 1, "solver.mech_atol", "must be in (0, 1)")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
     need(cfg.output.progress_seconds >= 0, "output.progress_seconds", "must be >= 0")

@@ -143,8 +143,14 @@ class MechanicsSolver:
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
         self.snes.setFunction(self._form_function, self.F)
         self.snes.setJacobian(self._form_jacobian, self.J)
-        # Residuals are forces [N]: converge to 1e-10 of the confining contact force.
-        self.snes.setTolerances(rtol=1e-12, atol=1e-10 * self.f0, stol=1e-14, max_it=100)
+        # Residuals are forces [N].  Converged when their rms over the unknowns is below
+        # solver.mech_atol (1e-8) of the confining contact force F(h0): the rms displacement error is
+        # then ~1e-8 F(h0) / K(h0) = 7e-9 h0, a relative aperture error below 1e-7.  Newton needs 2
+        # iterations per step at N >= 256 instead of the 3 that a fixed 1e-10 F(h0) on the 2-norm
+        # took (it tightens with the lattice size).
+        nunk = 2 * (lat.n + 1) ** 2
+        self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(nunk),
+                                stol=1e-14, max_it=100)
         ksp = self.snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)

@@ -47,7 +47,7 @@ PY = sys.executable
 
 
 # ----------------------------------------------------------------------------------------- workers
-def step_worker(n: int, steps: int, warmup: int) -> None:
+def step_worker(n: int, steps: int, warmup: int, rule: str = "event") -> None:
     """bench_flow.worker plus output cost and peak memory (run under mpirun)."""
     import petsc4py
     petsc4py.init(sys.argv[:1])
@@ -62,7 +62,7 @@ def step_worker(n: int, steps: int, warmup: int) -> None:
         orig_init(self, *a, **kw)
         holder["sim"] = self
     simmod.Simulation.__init__ = init
-    bench_flow.worker(n, steps, warmup, False, [])
+    bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}"])
     comm = MPI.COMM_WORLD
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss = comm.allreduce(rss_kib * 1024, op=MPI.SUM)
@@ -111,7 +111,7 @@ def solver_worker(n: int, steps: int, pyamg_path: str | None) -> None:
     Acsr = sp.csr_matrix((av, aj, ai), shape=A.getSize())
     bn = b.getArray().copy()
     out = dict(n=n, unknowns=int(Acsr.shape[0]), nnz=int(Acsr.nnz), steps=steps,
-               rtol=cfg.solver.flow_rtol)
+               rtol=cfg.solver.flow_rtol, pc=fl.pc_type)
 
     def petsc_solve(reset: bool):
         if reset:
@@ -124,7 +124,7 @@ def solver_worker(n: int, steps: int, pyamg_path: str | None) -> None:
         return dt, x.getArray().copy(), fl.ksp.getIterationNumber()
 
     t1, x1, it1 = petsc_solve(True)       # setup + solve
-    t2, x2, it2 = petsc_solve(False)      # re-solve, GAMG hierarchy reused
+    t2, x2, it2 = petsc_solve(False)      # re-solve, multigrid hierarchy reused
     out.update(petsc_setup_solve=t1, petsc_resolve=t2, petsc_its=it2)
 
     t = time.perf_counter()
@@ -209,15 +209,17 @@ def main() -> None:
     p.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     p.add_argument("--solver-sizes", type=int, nargs="+", help="solver comparison sizes")
     p.add_argument("--perc-sizes", type=int, nargs="+", help="percolation-run sizes")
-    p.add_argument("--batched", action="store_true", help="also run percolation with run.step_rule=batched")
+    p.add_argument("--batched-sizes", type=int, nargs="*",
+                   help="percolation-run sizes with run.step_rule=batched (default 32..256; none: skip)")
     p.add_argument("--pyamg-path", default=os.environ.get("PYAMG_PATH", "/tmp/pyamg_site"),
                    help="extra sys.path entry for pyamg (benchmark-only install)")
     p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
     p.add_argument("--step-worker", type=int, nargs=3, help=argparse.SUPPRESS)
+    p.add_argument("--rule", default="event", help=argparse.SUPPRESS)
     p.add_argument("--solver-worker", type=int, nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.step_worker:
-        step_worker(*args.step_worker)
+        step_worker(*args.step_worker, rule=args.rule)
         return
     if args.solver_worker:
         solver_worker(*args.solver_worker, args.pyamg_path)
@@ -226,6 +228,8 @@ def main() -> None:
     sizes = args.sizes or ([64, 128, 256] if args.quick else [64, 128, 256, 512, 1024])
     solver_sizes = args.solver_sizes or ([128, 256] if args.quick else [256, 512, 1024])
     perc_sizes = args.perc_sizes or ([16, 24, 32] if args.quick else [16, 24, 32, 50, 64])
+    batched_sizes = (args.batched_sizes if args.batched_sizes is not None
+                     else ([32, 64] if args.quick else [32, 64, 128, 256]))
     t_start = time.perf_counter()
     md: list[str] = []
 
@@ -294,24 +298,42 @@ def main() -> None:
                  f"{ms['total']:.1f} | {sps:.2f} | {n * n * sps:.3g} | {sp_} | {r['rss'] / 2**20:.0f} | "
                  f"{r['rss'] / n**2:.0f} | {load:.1f} |")
     emit()
-    emit("steps: timed steps (after 2-3 untimed warm-up steps that include the GAMG setup); "
-         "'*' = percolated during timing. speedup = total(1 rank) / total(this row).")
+    pcs = sorted({r.get("pc", "?") for r in split.values()})
+    emit("steps: timed steps (after 2-3 untimed warm-up steps that include the first preconditioner "
+         f"set-up; pressure preconditioner {', '.join(pcs)}); '*' = percolated during timing. "
+         "speedup = total(1 rank) / total(this row).")
+    emit()
+    # The batched step (MODEL.md 2.4) at the largest size on 2 ranks: what a long run pays per step.
+    nb = max(sizes)
+    batched_step = None
+    if batched_sizes and 2 in args.ranks:
+        steps, warm = steps_for(nb, args.quick)
+        rows = run_tagged(bench_flow.MPIRUN + ["-n", "2", PY, os.path.abspath(__file__), "--step-worker",
+                                               str(nb), str(steps), str(warm), "--rule", "batched"])
+        if len(rows) >= 2:
+            batched_step = {**rows[0], **rows[1]}
+            b = batched_step
+            emit(f"Batched step (`run.step_rule = \"batched\"`, theta = 0.1) at N = {nb} on 2 ranks, the "
+                 f"same warm-up and timing: {1e3 * b['total']:.0f} ms per step (assembly "
+                 f"{1e3 * b['assembly']:.0f}, ksp {1e3 * b['ksp']:.0f}, mech {1e3 * b['mech']:.0f}), "
+                 f"{b['as_it']:.2f} active-set solves and {b['filled']:.1f} pores filled per step.")
+            emit()
     emit()
 
     # ---------------------------------------------------------------- 2. solver comparison
-    emit("## 2. Pressure solve of one step: PETSc CG+GAMG vs scipy spsolve vs pyamg (1 rank)")
+    emit("## 2. Pressure solve of one step: PETSc CG + multigrid vs scipy spsolve vs pyamg (1 rank)")
     emit()
     emit("Matrix and right-hand side of the last assembled pressure system after 3 steps of the "
-         "reference case. PETSc: a fresh KSP from `PressureSolver._make_ksp` (CG, GAMG, SOR "
-         "smoothing, zero initial guess): 'setup+solve' includes the GAMG setup, 're-solve' reuses "
-         "it (as the step loop does). pyamg: `smoothed_aggregation_solver(A).solve(b, tol=rtol, "
+         "reference case. PETSc: a fresh KSP from `PressureSolver._make_ksp` (CG and the default "
+         "preconditioner of `solver.flow_pc`, named in the 'PC' column, zero initial guess): "
+         "'setup+solve' includes the preconditioner set-up, 're-solve' reuses it (as the step loop does). pyamg: `smoothed_aggregation_solver(A).solve(b, tol=rtol, "
          "accel='cg')`, setup included. reldiff = ||x - x_spsolve|| / ||x_spsolve||. Ratios are "
          "spsolve (or pyamg) time / PETSc time, all measured in the same process.")
     emit()
-    emit("| N | unknowns | nnz | PETSc setup+solve s | PETSc re-solve s | KSP it | spsolve s | pyamg s | "
+    emit("| N | unknowns | nnz | PC | PETSc setup+solve s | PETSc re-solve s | KSP it | spsolve s | pyamg s | "
          "pyamg it | spsolve/PETSc(setup) | spsolve/PETSc(re-solve) | pyamg/PETSc(setup) | "
          "PETSc reldiff | pyamg reldiff |")
-    emit("|" + "---|" * 14)
+    emit("|" + "---|" * 15)
     solver = {}
     pyamg_note = None
     for n in solver_sizes:
@@ -326,7 +348,7 @@ def main() -> None:
         if pa is None:
             pyamg_note = r.get("pyamg_error")
         f = (lambda v: f"{v:.3g}" if v is not None else "n/a")
-        emit(f"| {n} | {r['unknowns']} | {r['nnz']} | {r['petsc_setup_solve']:.3f} | "
+        emit(f"| {n} | {r['unknowns']} | {r['nnz']} | {r.get('pc', '?')} | {r['petsc_setup_solve']:.3f} | "
              f"{r['petsc_resolve']:.3f} | {r['petsc_its']} | {r['spsolve']:.3f} | {f(pa)} | "
              f"{r.get('pyamg_its', 'n/a')} | {r['spsolve'] / r['petsc_setup_solve']:.1f} | "
              f"{r['spsolve'] / r['petsc_resolve']:.1f} | "
@@ -352,9 +374,9 @@ def main() -> None:
     emit("| N | step rule | steps | wall s (series) | process s | percolated |")
     emit("|---|---|---|---|---|---|")
     perc = []
-    rules = ["event"] + (["batched"] if args.batched else [])
+    rules = ["event"] + (["batched"] if batched_sizes else [])
     for rule in rules:
-        for n in perc_sizes:
+        for n in (perc_sizes if rule == "event" else batched_sizes):
             r = percolation_run(n, 2, rule)
             if r is None:
                 emit(f"| {n} | {rule} | failed |")
@@ -379,10 +401,12 @@ def main() -> None:
         est[rule] = dict(steps=s1024, wall_fit=w1024)
         emit(f"Fit ({rule}): steps ~ N^{ks:.2f}, wall ~ N^{kw:.2f}; extrapolated to N = 1024: "
              f"{s1024:.3g} steps, {w1024 / 3600:.3g} h from the wall-time fit.")
-        if (1024, 2) in split:
-            w = s1024 * split[(1024, 2)]["total"]
+        step = (batched_step if rule == "batched" and batched_step and batched_step["n"] == 1024
+                else split.get((1024, 2)) if rule == "event" else None)
+        if step:
+            w = s1024 * step["total"]
             est[rule]["wall_step"] = w
-            emit(f"  From the measured N = 1024 step on 2 ranks ({split[(1024, 2)]['total']:.2f} s/step, "
+            emit(f"  From the measured N = 1024 {rule} step on 2 ranks ({step['total']:.2f} s/step, "
                  f"early steps) x {s1024:.3g} steps: {w / 3600:.3g} h.")
         emit()
     if fits:
@@ -445,12 +469,13 @@ def main() -> None:
     target("reference case (50x50) to percolation < 20 s (2 ranks)",
            f"{ref[0]['wall']:.1f} s ({ref[0]['steps']} steps)" if ref else "-",
            ref[0]["wall"] < 20 if ref else None)
-    e = est.get("event")
-    if e:
-        w = e.get("wall_step", e["wall_fit"])
-        target("coupled 1024x1024 to percolation < 2 h on 2 ranks (estimate, not run)",
-               f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if "wall_step" in e
-               else f"~{w / 3600:.2g} h (wall-time fit)", w < 7200)
+    for rule in ("batched", "event"):
+        e = est.get(rule)
+        if e:
+            w = e.get("wall_step", e["wall_fit"])
+            target(f"coupled 1024x1024 to percolation < 2 h on 2 ranks ({rule} step; estimate, not run)",
+                   f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if "wall_step" in e
+                   else f"~{w / 3600:.2g} h (wall-time fit)", w < 7200)
     emit()
     load1 = os.getloadavg()
     emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "

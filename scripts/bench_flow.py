@@ -77,8 +77,9 @@ TAG = "BENCH_JSON "
 MPIRUN = ["mpirun", "--allow-run-as-root", "--oversubscribe"]
 
 
-def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str]) -> None:
-    """Run one case on the ranks of COMM_WORLD; rank 0 prints ``TAG + json``."""
+def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], extra=()) -> None:
+    """Run one case on the ranks of COMM_WORLD; rank 0 prints ``TAG + json``.  ``extra``: more
+    ``section.key=value`` overrides of the configuration."""
     import petsc4py
     petsc4py.init(sys.argv[:1] + petsc_args)
     from petsc4py import PETSc
@@ -96,7 +97,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str]) 
     overrides = [f"lattice.n={n}", "output.progress_seconds=0"]
     if rigid:
         overrides.append("mechanics.enabled=false")
-    cfg = Config.load(None, overrides)
+    cfg = Config.load(None, overrides + list(extra))
     sim = Simulation(cfg, Lattice(cfg))
 
     # Time the mechanics part of the step (SNES + aperture update) and log it in its own stage.
@@ -149,6 +150,8 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str]) 
                    ksp_it=float(np.mean(ser["flow_iterations"][-steps:])),
                    newton_it=float(np.mean(ser["mech_iterations"][-steps:])),
                    mech_ksp_it=float(np.mean(ser["mech_ksp_iterations"][-steps:])),
+                   filled=float(np.mean(np.diff(ser["n_full"][-steps - 1:]))), pc=sim.flow.pc_type,
+                   pc_setups=sim.flow.pc_setups,
                    percolated=bool(sim.state.percolated))
         print(TAG + json.dumps(row), flush=True)
 
