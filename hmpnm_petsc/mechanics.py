@@ -270,11 +270,17 @@ class MechanicsSolver:
         if reason < 0:
             raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
-        umax = lat.max(np.abs(self.u.getArray()).max() if self.u.getLocalSize() else 0.0)
-        if not np.isfinite(umax) or umax > 0.5 * self.l:
+        # A segment cut loose by two open contacts and carrying a net load moves by load / k_floor:
+        # its contacts then gape far wider than any real opening.  Judged on the gap of the contacts,
+        # not on |u|: on a long chain the displacements of closed contacts add up, so |u| > l/2 is
+        # legitimate at N = 256 (batched reference run, 0 open contacts, |u| = 1.0 mm at step 321).
+        hx, hy = self.spring_fields()
+        local = max(-hx.min() if hx.size else 0.0, -hy.min() if hy.size else 0.0)
+        gap = lat.max(local if np.isfinite(local) else np.inf)
+        if not np.isfinite(gap) or gap > 0.5 * self.l:
             raise SolverError("mechanics SNES", step, "floating chain segment",
-                              f"max |u| = {umax:.3e} m > l/2: a segment between two open contacts carries "
-                              f"a net load (k_floor = {self.k_floor:.3e} N/m)")
+                              f"an open contact gapes by {gap:.3e} m > l/2: a segment between two open "
+                              f"contacts carries a net load (k_floor = {self.k_floor:.3e} N/m)")
 
     # ------------------------------------------------------------ derived fields
     def spring_fields(self, u: PETSc.Vec | None = None):

@@ -135,3 +135,26 @@ def test_solver_failure_leaves_the_last_good_state():
     for name, arr in before.items():
         np.testing.assert_array_equal(getattr(sim.state, name).getArray(), arr, err_msg=name)
     assert sim.state.time == t0 and sim.state.step == 10
+
+
+def test_long_chains_may_move_more_than_half_a_spacing():
+    """Closed contacts only, yet |u| > l/2: on long chains the compressions add up (this once
+    stopped a 256 x 256 batched reference run as a 'floating segment')."""
+    n = 100
+    _, lat, mech = make(n)
+    I, J = np.meshgrid(np.arange(n), np.arange(n))
+    p = 1000.0 * np.exp(-((I - n / 2 + 0.5) ** 2 + (J - n / 2 + 0.5) ** 2) / (2 * (n / 6) ** 2))
+    u = _solve_with(mech, lat, p)
+    assert mech.n_open() == 0
+    assert np.abs(u).max() > 0.5 * lat.l
+
+
+def test_floating_segment_is_a_solver_error():
+    """Two open contacts around a loaded segment: it would move by load / k_floor."""
+    from hmpnm_petsc.errors import SolverError
+    n = 10
+    _, lat, mech = make(n, ["mechanics.confining_stress=100"])
+    p = np.zeros((n, n))
+    p[4, 3:7] = 1e3 * np.array([1.0, 2.0, 3.0, 1.0])
+    with pytest.raises(SolverError, match="floating chain segment.*gapes by"):
+        _solve_with(mech, lat, p)
