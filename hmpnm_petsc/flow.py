@@ -134,19 +134,20 @@ class PressureSolver:
         n, ny, nx = lat.n, lat.ny, lat.nx
         self._setup_inlet()
         idx = np.where(lat.inlet, self.rep_petsc, lat.petsc_index)   # inlet neighbours -> super-node
-        width = max(5, 1 + len(self.ext_nb_petsc))
-        cols = np.full((ny, nx, width), -1, dtype=np.int64)
-        cols[..., :5] = np.stack([idx[0:ny, 1:-1], idx[1:-1, 0:nx], lat.petsc_index[1:-1, 1:-1],
-                                  idx[1:-1, 2:], idx[2:, 1:-1]], axis=-1)
+        # Slots S, W, C, E, N; inlet rows are decoupled identities (centre only); the super-node row
+        # is the pattern's long row: [itself, every external neighbour].
+        cols = np.stack([idx[0:ny, 1:-1], idx[1:-1, 0:nx], lat.petsc_index[1:-1, 1:-1],
+                         idx[1:-1, 2:], idx[2:, 1:-1]], axis=-1).astype(PETSc.IntType)
         inlet_own = lat.owned(lat.inlet)
+        centre = cols[inlet_own, 2]
         cols[inlet_own, :] = -1
-        cols[inlet_own, 2] = lat.owned(lat.petsc_index)[inlet_own]
-        if self.rep_local is not None:           # super-node row: [itself, every external neighbour]
-            cols[self.rep_local][:] = -1
-            cols[self.rep_local][0] = self.rep_petsc
-            cols[self.rep_local][1:1 + len(self.ext_nb_petsc)] = self.ext_nb_petsc
-        self._width = width
-        self.pattern = FixedPattern(lat.comm, cols.reshape(ny * nx, width), n * n)
+        cols[inlet_own, 2] = centre
+        self._rep_row = None
+        long_row = None
+        if self.rep_local is not None:
+            self._rep_row = int(np.ravel_multi_index(self.rep_local, (ny, nx)))
+            long_row = (self._rep_row, np.concatenate([[self.rep_petsc], self.ext_nb_petsc]))
+        self.pattern = FixedPattern(lat.comm, cols.reshape(ny * nx, 5), n * n, long_row)
         self.mat = self.pattern.mat
 
         # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
@@ -285,17 +286,12 @@ class PressureSolver:
                      np.where(inlet_own, self.g_ref * lat.owned(p_guess), cap))
 
         g_x, cap_x, dir_x = self._ext_values(ge, gn, cs_e, cs_n, dirichlet)
-        extra = [np.empty(0)] * (self._width - 5)
+        row = ()
         if self.rep_local is not None:
-            # The super-node row: [P_in, every external neighbour] in the slots of __init__.
-            row = np.zeros(self._width)
-            row[0] = g_x.sum()
-            row[1:1 + len(g_x)] = np.where(dir_x, 0.0, -g_x)
-            for k in range(5):
-                vals[k][self.rep_local] = row[k]
-            extra = [row[k:k + 1] for k in range(5, self._width)]
+            # The super-node row, in the column order of its long row: [P_in, external neighbours].
+            row = np.concatenate([[g_x.sum()], np.where(dir_x, 0.0, -g_x)])
             b[self.rep_local] = self.cfg.injection.rate + cap_x.sum()
-        self.pattern.fill(vals + extra)
+        self.pattern.fill(vals, long_values=row)
         self.b.getArray()[:] = b.ravel()
         self.b.assemble()
         return cs_e, cs_n

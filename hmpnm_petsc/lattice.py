@@ -229,40 +229,57 @@ class FixedPattern:
 
     ``cols`` has one row per owned matrix row and one column per *slot* (e.g. the S, W, C, E, N
     neighbours of a pore), holding the global column index or -1 where the row has no such entry;
-    the columns need not be sorted.  ``nglob`` is the global number of rows.  The CSR pattern is
-    preallocated exactly and never grows (NEW_NONZERO_ALLOCATION_ERR).  mpiaij even on one rank:
-    hypre on seqaij corrupts the heap on re-setup (DESIGN.md pitfalls).
+    the columns need not be sorted, but no column may appear twice in a row.  ``long_row`` =
+    ``(row, columns)`` optionally gives one row whose entries are a list instead of slots (the
+    pressure super-node, which couples to every pore around the inlet); its slots are ignored.
+    ``nglob`` is the global number of rows.  The CSR pattern is preallocated exactly and never grows
+    (NEW_NONZERO_ALLOCATION_ERR).  mpiaij even on one rank: hypre on seqaij corrupts the heap on
+    re-setup (DESIGN.md pitfalls).
 
-    ``fill(slot_values)`` writes the values straight into the CSR value array: for each slot the
-    rows that have it and their positions in that array are computed once here, so an assembly
-    costs one gather-scatter per slot and no (rows x slots) temporary.
+    ``fill(slot_values, long_values)`` writes the values straight into the CSR value array: the
+    position of every slot entry is computed once here, so an assembly costs one scatter per slot
+    and no (rows x slots) temporary.  The set-up itself needs no sort either (the CSR order of a
+    row's entries is the rank of their columns), which keeps its peak memory near that of ``cols``.
     """
 
-    def __init__(self, comm, cols: np.ndarray, nglob: int):
+    def __init__(self, comm, cols: np.ndarray, nglob: int, long_row=None):
         nloc, width = cols.shape
-        key = np.where(cols < 0, np.iinfo(np.int64).max, cols)
-        perm = np.argsort(key, axis=1, kind="stable")
-        sorted_cols = np.take_along_axis(cols, perm, axis=1)
-        mask = sorted_cols >= 0
-        self.indptr = np.concatenate([[0], np.cumsum(mask.sum(axis=1))]).astype(PETSc.IntType)
-        self.indices = sorted_cols[mask].astype(PETSc.IntType)
-        pos = np.full(cols.shape, -1, dtype=np.int64)
-        sorted_pos = np.full(cols.shape, -1, dtype=np.int64)
-        sorted_pos[mask] = np.arange(int(mask.sum()))
-        np.put_along_axis(pos, perm, sorted_pos, axis=1)
+        valid = cols >= 0
+        if long_row is not None:
+            valid[long_row[0]] = False
+        counts = valid.sum(axis=1)
+        if long_row is not None:
+            counts[long_row[0]] = len(long_row[1])
+        self.indptr = np.zeros(nloc + 1, dtype=PETSc.IntType)
+        np.cumsum(counts, out=self.indptr[1:])
+        nnz = int(self.indptr[-1])
+        start = self.indptr[:-1].astype(np.int64)
+        key = np.where(valid, cols, np.iinfo(cols.dtype).max)
+        self.indices = np.empty(nnz, dtype=PETSc.IntType)
         # Per slot, the position of each row's entry in the value array.  A slot that most rows
         # have keeps one position per row, those without it pointing at a spare element past the
-        # end (so a fill scatters whole slot arrays, no gather first); a slot of a few rows (the
-        # super-node's extra neighbours) keeps the positions of those rows only.
-        nnz = len(self.indices)
-        has = pos >= 0
+        # end (so a fill scatters whole slot arrays, no gather first); a slot of only a few rows
+        # keeps the positions of those rows only.
         self.nloc = nloc
         self.slots = []
         for k in range(width):
-            if has[:, k].sum() > nloc // 2:
-                self.slots.append((np.where(has[:, k], pos[:, k], nnz), None))
+            rank = np.zeros(nloc, dtype=np.int8)          # entries of the row before this one
+            for j in range(width):
+                if j != k:
+                    rank += key[:, j] < key[:, k]
+            has = valid[:, k]
+            pos = start + rank
+            self.indices[pos[has]] = cols[has, k]
+            if has.sum() > nloc // 2:
+                self.slots.append((np.where(has, pos, nnz), None))
             else:
-                self.slots.append((pos[has[:, k], k], np.flatnonzero(has[:, k])))
+                self.slots.append((pos[has], np.flatnonzero(has)))
+        self._long = np.empty(0, dtype=np.int64)
+        if long_row is not None:
+            row, lcols = long_row[0], np.asarray(long_row[1], dtype=np.int64)
+            assert len(np.unique(lcols)) == len(lcols), "a column twice in the long row"
+            self._long = int(self.indptr[row]) + np.argsort(np.argsort(lcols))
+            self.indices[self._long] = lcols
         self._values = np.zeros(nnz + 1)
         self.values = self._values[:nnz]
         mat = PETSc.Mat().create(comm=comm)
@@ -274,14 +291,16 @@ class FixedPattern:
         mat.setOption(PETSc.Mat.Option.SPD, True)
         self.mat = mat
 
-    def fill(self, slot_values, mat: PETSc.Mat | None = None) -> None:
+    def fill(self, slot_values, mat: PETSc.Mat | None = None, long_values=()) -> None:
         """Set and assemble the values.  ``slot_values[k]`` holds one value per owned row (any shape
         of that size; rows without the slot are ignored) or, for a slot of only a few rows, one value
-        per such row in row order."""
+        per such row in row order.  ``long_values``: the long row's values, in its column order."""
         vals = self._values
         for (dst, rows), v in zip(self.slots, slot_values):
             v = np.ravel(v)
             vals[dst] = v[rows] if rows is not None and v.size == self.nloc else v
+        if len(self._long):
+            vals[self._long] = long_values
         mat = self.mat if mat is None else mat
         mat.setValuesCSR(self.indptr, self.indices, self.values)
         mat.assemble()

@@ -130,7 +130,7 @@ class MechanicsSolver:
         for c in (cx, cy):
             c[fixed, 0] = -1
             c[fixed, 2] = -1
-        cols = np.stack([cx, cy], axis=2).reshape(-1, 3)          # rows in DMDA order: node, dof
+        cols = np.stack([cx, cy], axis=2).reshape(-1, 3).astype(PETSc.IntType)   # rows: node, dof
         self.pattern = FixedPattern(lat.comm, cols, 2 * (lat.n + 1) ** 2)
         self.J = self.pattern.mat
 
