@@ -472,10 +472,12 @@ def main() -> None:
     for rule in ("batched", "event"):
         e = est.get(rule)
         if e:
-            w = e.get("wall_step", e["wall_fit"])
+            # Only steps x the measured N = 1024 step counts: the wall-time fit of small lattices is
+            # dominated by per-step Python overhead and extrapolates far too low.
+            w = e.get("wall_step")
             target(f"coupled 1024x1024 to percolation < 2 h on 2 ranks ({rule} step; estimate, not run)",
-                   f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if "wall_step" in e
-                   else f"~{w / 3600:.2g} h (wall-time fit)", w < 7200)
+                   f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if w
+                   else f"wall-time fit only: ~{e['wall_fit'] / 3600:.2g} h", w < 7200 if w else None)
     emit()
     load1 = os.getloadavg()
     emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
