@@ -84,3 +84,13 @@ def test_missing_file_and_bad_toml(tmp_path, np_):
     proc = run_cli(["run", str(bad)], np_=np_, check=False, timeout=120)
     assert proc.returncode == 2 and proc.stderr.count("not valid TOML") == 1
     assert "Traceback" not in proc.stderr
+
+
+def test_every_case_file_is_valid():
+    """runs/*.toml are what users start from: each must load and pass validation."""
+    import glob
+    files = sorted(glob.glob(os.path.join(ROOT, "runs", "*.toml")))
+    assert len(files) >= 10
+    for path in files:
+        Config.load(path)
+    assert Config.load(os.path.join(ROOT, "runs", "large_1024.toml")).run.step_rule == "batched"
