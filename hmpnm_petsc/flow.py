@@ -158,6 +158,7 @@ class PressureSolver:
         self.ksp = self._make_ksp()
         self.b = self.mat.createVecLeft()
         self.x = lat.pore_vec()
+        self._x0 = lat.pore_vec()
         self.step = 0
 
     def _make_ksp(self) -> PETSc.KSP:
@@ -300,6 +301,25 @@ class PressureSolver:
         # Keep the preconditioner of an earlier matrix unless a rebuild is due: the matrix changes
         # only locally from one active-set iteration or step to the next (a few throats open or
         # close, one pore fills), so the old one stays a good SPD preconditioner for CG.
+        reused = not self._rebuild
+        if reused:
+            self.x.copy(self._x0)                 # the warm start, for a retry
+        its = self._solve_once()
+        reason = self.ksp.getConvergedReason()
+        if reason < 0 and reused:
+            # A preconditioner built from an older matrix may no longer fit: rebuild it and try once
+            # more from the same warm start before calling the solve failed.
+            self._x0.copy(self.x)
+            self._rebuild = True
+            its += self._solve_once()
+            reason = self.ksp.getConvergedReason()
+        if reason < 0:
+            raise SolverError("flow KSP", self.step, petsc_reason_name(PETSc.KSP.ConvergedReason, reason),
+                              f"{self.ksp.getIterationNumber()} iterations, "
+                              f"residual {self.ksp.getResidualNorm():.3e}")
+        return its
+
+    def _solve_once(self) -> int:
         self.ksp.getPC().setReusePreconditioner(not self._rebuild)
         if self._rebuild:
             self.pc_setups += 1
@@ -307,20 +327,17 @@ class PressureSolver:
         self.ksp.solve(self.b, self.x)
         _EV_KSP.end()
         self._rebuild = self.cfg.solver.flow_pc_rebuild == 0
-        reason = self.ksp.getConvergedReason()
-        if reason < 0:
-            raise SolverError("flow KSP", self.step, petsc_reason_name(PETSc.KSP.ConvergedReason, reason),
-                              f"{self.ksp.getIterationNumber()} iterations, "
-                              f"residual {self.ksp.getResidualNorm():.3e}")
         return self.ksp.getIterationNumber()
 
     def _schedule_rebuild(self, rebuilt: bool, its: int) -> None:
-        """Rebuild policy (``solver.flow_pc_rebuild`` = g): after a step's final, full-tolerance
-        solve of ``its`` CG iterations, rebuild at the next step if ``its > max(g ref, ref + 3)``,
-        ``ref`` being the fewest iterations such a solve took since the last rebuild (the step right
-        after a rebuild can be unusually hard, e.g. the first one).  It depends only on iteration
-        counts, so a run and its restart (which rebuilds at the checkpoint, as the run did) take
-        the same decisions."""
+        """Rebuild policy (``solver.flow_pc_rebuild`` = g): ``its`` are the CG iterations of the
+        step's first full-tolerance solve, which always starts from a loose-tolerance solution (or
+        from the previous step's, with ``flow_inexact_rtol = 0``), so it is comparable from step to
+        step (later full-tolerance solves of a step may start almost converged).  Rebuild at the
+        next step if ``its > max(g ref, ref + 3)``, ``ref`` being the fewest such iterations since
+        the last rebuild (the step right after a rebuild can be unusually hard, e.g. the first one).
+        It depends only on iteration counts, so a run and its restart (which rebuilds at the
+        checkpoint, as the run did) take the same decisions."""
         g = self.cfg.solver.flow_pc_rebuild
         self._ref_its = its if rebuilt else min(self._ref_its, its)
         self._rebuild = g == 0 or its > max(g * self._ref_its, self._ref_its + 3)
@@ -351,6 +368,7 @@ class PressureSolver:
         open_e, open_n = de > 0, dn > 0
         self._last_full = full
         rebuilt = self._rebuild
+        first_tight = None
         history = []
         ksp_its, cycled = 0, False
         # Inexact active set: while the set is being found only the signs of the driving forces
@@ -371,6 +389,8 @@ class PressureSolver:
             self.ksp.setTolerances(rtol=self.rtol if tight else max(loose, self.rtol))
             its = self._ksp_solve()
             ksp_its += its
+            if tight and first_tight is None:
+                first_tight = its
             p_in = self._pin(dirichlet, value0)
             p = lat.padded(lat.da_pore, self.x)
             de, dn = driving(p)
@@ -405,7 +425,7 @@ class PressureSolver:
             raise SolverError("flow active set", step, "DIVERGED_ITS",
                               f"no stable set of open interface throats after {it} iterations")
 
-        self._schedule_rebuild(rebuilt, its)
+        self._schedule_rebuild(rebuilt, first_tight if first_tight is not None else its)
         # Interface inflows into non-full pores at the converged set (one-sided: max(0, .)).
         fe = np.where(open_e, th.g_e * np.maximum(de, 0.0), 0.0)
         fn = np.where(open_n, th.g_n * np.maximum(dn, 0.0), 0.0)

@@ -275,7 +275,8 @@ class MechanicsSolver:
         # not on |u|: on a long chain the displacements of closed contacts add up, so |u| > l/2 is
         # legitimate at N = 256 (batched reference run, 0 open contacts, |u| = 1.0 mm at step 321).
         hx, hy = self.spring_fields()
-        local = max(-hx.min() if hx.size else 0.0, -hy.min() if hy.size else 0.0)
+        mins = [h.min() for h in (hx, hy) if h.size]
+        local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
         gap = lat.max(local if np.isfinite(local) else np.inf)
         if not np.isfinite(gap) or gap > 0.5 * self.l:
             raise SolverError("mechanics SNES", step, "floating chain segment",

@@ -85,3 +85,16 @@ def test_flow_pc_choice(monkeypatch):
     assert flow.resolve_pc("auto") == "gamg"                  # no ML: fall back to GAMG
     with pytest.raises(ConfigError, match="built without ml"):
         flow.resolve_pc("ml")
+
+
+def test_stale_preconditioner_is_rebuilt_when_a_solve_fails():
+    """A solve with the kept preconditioner that fails is retried once with a fresh one."""
+    sim, _ = _run(["mechanics.enabled=false"], 20)
+    r = sim.lat.throats(sim.state.r)
+    r[:, : sim.lat.nx // 2] *= 3.0            # conductances x 81 on half the lattice: the old PC fits badly
+    sim.state.r.assemble()
+    sim.flow.ksp.setTolerances(max_it=12)     # a fresh ML preconditioner needs ~10-15 iterations here
+    before = sim.flow.pc_setups
+    sim.step()                                 # raised SolverError (DIVERGED_ITS) without the retry
+    assert sim.flow.pc_setups > before
+    assert abs(sim.series["flux_rescale"][-1] - 1) < 1e-9
