@@ -156,7 +156,9 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
     from .jobcontrol import JobControl
     from .output import Writer
     from .simulation import Simulation, State
+    from .flow import resolve_pc
 
+    resolve_pc(cfg.solver.flow_pc)            # a PC this PETSc lacks: exit 2 before any output is written
     if ckpt is None:
         writer = Writer(outdir, cfg, lat)
         sim = Simulation(cfg, lat, writer)

@@ -1,5 +1,7 @@
 """The solver machinery behind the speed: fixed-pattern fills, chain subdomains, preconditioner reuse."""
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from hmpnm_petsc.config import Config, ConfigError
 from hmpnm_petsc.lattice import FixedPattern, Lattice
 from hmpnm_petsc.simulation import Simulation
 
-from conftest import run_mpi_script
+from conftest import ENV, ROOT, run_mpi_script
 
 
 def test_fixed_pattern_fill_matches_dense():
@@ -98,3 +100,18 @@ def test_stale_preconditioner_is_rebuilt_when_a_solve_fails():
     sim.step()                                 # raised SolverError (DIVERGED_ITS) without the retry
     assert sim.flow.pc_setups > before
     assert abs(sim.series["flux_rescale"][-1] - 1) < 1e-9
+
+
+def test_missing_pc_package_is_an_input_error(tmp_path):
+    """solver.flow_pc names a package this PETSc lacks: exit 2, one message, nothing written."""
+    out = tmp_path / "o"
+    code = ("import hmpnm_petsc.flow as f; f._petsc_has = lambda package: False\n"
+            "from hmpnm_petsc.cli import main\n"
+            f"raise SystemExit(main(['run', 'runs/reference.toml', '--set', 'lattice.n=8', "
+            f"'--set', 'solver.flow_pc=ml', '--output', {str(out)!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ENV, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert proc.stderr.count("solver.flow_pc = 'ml': this PETSc was built without ml") == 1
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
