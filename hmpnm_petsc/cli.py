@@ -131,17 +131,12 @@ def _run(args, comm) -> int:
         return _fail(comm, err, EXIT_INPUT)
     cfg, ckpt, outdir, notes = resolved
     from petsc4py import PETSc
-    from .checkpoint import load_state
-    from .errors import SolverError
-    from .jobcontrol import JobControl
+    from .config import ConfigError
     from .lattice import Lattice
-    from .output import Writer
-    from .simulation import Simulation, State
+    from .output import OutputError
 
     for note in notes:
         PETSc.Sys.Print(f"hmpnm: {note}")
-    from .config import ConfigError
-    from .output import OutputError
     lat = Lattice(cfg, PETSc.COMM_WORLD)
     try:
         return _simulate(cfg, lat, ckpt, outdir, args, comm)

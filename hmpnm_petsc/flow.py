@@ -142,11 +142,10 @@ class PressureSolver:
         centre = cols[inlet_own, 2]
         cols[inlet_own, :] = -1
         cols[inlet_own, 2] = centre
-        self._rep_row = None
         long_row = None
         if self.rep_local is not None:
-            self._rep_row = int(np.ravel_multi_index(self.rep_local, (ny, nx)))
-            long_row = (self._rep_row, np.concatenate([[self.rep_petsc], self.ext_nb_petsc]))
+            long_row = (int(np.ravel_multi_index(self.rep_local, (ny, nx))),
+                        np.concatenate([[self.rep_petsc], self.ext_nb_petsc]))
         self.pattern = FixedPattern(lat.comm, cols.reshape(ny * nx, 5), n * n, long_row)
         self.mat = self.pattern.mat
 
@@ -376,7 +375,7 @@ class PressureSolver:
         # re-solved (same matrix, warm start) at the full tolerance and checked again.
         loose = cfg.solver.flow_inexact_rtol
         tight, assemble, n_loose = not loose > 0, True, 0
-        breakthrough = lat.any((lat.outlet & (s >= 1.0)).any())
+        breakthrough = lat.any((lat.outlet & full).any())
         for it in range(1, cfg.solver.max_active_set_iterations + 1):
             if not breakthrough and not lat.any(self._owned_any(open_e, open_n)):
                 # Before breakthrough the inlet reaches the outlet only through interface throats.
@@ -434,7 +433,7 @@ class PressureSolver:
                   + np.where(th.orient_e[1:-1, 1:nx + 1] == -1, fe[1:-1, 1:nx + 1], 0.0)
                   + np.where(th.orient_n[0:ny, 1:-1] == 1, fn[0:ny, 1:-1], 0.0)
                   + np.where(th.orient_n[1:ny + 1, 1:-1] == -1, fn[1:ny + 1, 1:-1], 0.0))
-        produced = self._production(th, p, s >= 1.0)
+        produced = self._production(th, p, full)
         total = lat.sum(inflow.sum())
         if total > 0:
             rescale = (q - produced) / total

@@ -138,6 +138,7 @@ class MechanicsSolver:
         self.F = lat.da_node.createGlobalVec()
         self._p_pad = None
         self._forces_of = self._forces = None
+        self._n_open = 0
         self.snes = PETSc.SNES().create(comm=lat.comm)
         self.snes.setOptionsPrefix("mech_")
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
@@ -196,11 +197,6 @@ class MechanicsSolver:
         hx = self.h0 - (ux[1:-1, 1:] - ux[1:-1, :-1])
         hy = self.h0 - (uy[1:, 1:-1] - uy[:-1, 1:-1])
         return hx, hy
-
-    def contractions(self, U):
-        """(hx_right, hx_left, hy_up, hy_down) of every owned node from the padded displacement."""
-        hx, hy = self.springs(U)
-        return hx[:, 1:], hx[:, :-1], hy[1:, :], hy[:-1, :]
 
     def _pore_forces(self):
         """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
@@ -275,6 +271,7 @@ class MechanicsSolver:
         # not on |u|: on a long chain the displacements of closed contacts add up, so |u| > l/2 is
         # legitimate at N = 256 (batched reference run, 0 open contacts, |u| = 1.0 mm at step 321).
         hx, hy = self.spring_fields()
+        self._n_open = lat.isum((hx <= 0).sum() + (hy <= 0).sum())
         mins = [h.min() for h in (hx, hy) if h.size]
         local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
         gap = lat.max(local if np.isfinite(local) else np.inf)
@@ -287,15 +284,15 @@ class MechanicsSolver:
     def spring_fields(self, u: PETSc.Vec | None = None):
         """Owned blocks of contraction_x (springs G(i,j)-G(i+1,j), i < N) and contraction_y (j < N)."""
         lat = self.lat
-        U = self._u_pad(self.u if u is None else u)
-        hr, _, hu, _ = self.contractions(U)
+        hx, hy = self.springs(self._u_pad(self.u if u is None else u))
+        hr, hu = hx[:, 1:], hy[1:, :]        # the springs east and north of each owned node
         nx_s = min(lat.nxe, lat.n) - lat.nxs
         ny_s = min(lat.nye, lat.n) - lat.nys
         return hr[:, :nx_s], hu[:ny_s, :]
 
     def n_open(self) -> int:
-        hx, hy = self.spring_fields()
-        return self.lat.isum((hx <= 0).sum() + (hy <= 0).sum())
+        """Open contacts (h <= 0) of the last solve, counted there from the springs it checked."""
+        return self._n_open
 
     def throat_apertures(self, r0: np.ndarray):
         """New (east, north) radii [m] of the owned throats from the current displacement.

@@ -96,7 +96,6 @@ def solver_worker(n: int, steps: int, pyamg_path: str | None) -> None:
     import numpy as np
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
-    from petsc4py import PETSc
     from hmpnm_petsc.config import Config
     from hmpnm_petsc.lattice import Lattice
     from hmpnm_petsc.simulation import Simulation
@@ -176,7 +175,6 @@ def steps_for(n: int, quick: bool) -> tuple[int, int]:
 
 def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
     import h5py
-    import numpy as np
     out = tempfile.mkdtemp(prefix=f"hmpnm_perc_{n}_")
     cmd = bench_flow.MPIRUN + ["-n", str(ranks), PY, "-m", "hmpnm_petsc.cli", "run", "runs/reference.toml",
                                "--set", f"lattice.n={n}", "--set", "output.progress_seconds=0",

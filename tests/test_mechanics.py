@@ -3,7 +3,6 @@ import math
 
 import numpy as np
 import pytest
-from petsc4py import PETSc
 from scipy.optimize import brentq
 
 from hmpnm_petsc.config import Config

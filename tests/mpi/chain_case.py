@@ -7,7 +7,6 @@ import json
 import sys
 
 import numpy as np
-from petsc4py import PETSc
 
 from hmpnm_petsc.config import Config
 from hmpnm_petsc.lattice import Lattice
