@@ -9,7 +9,8 @@ PY      := $(VENV)/bin/python
 NP      ?= 2
 MPIRUN  := mpirun --allow-run-as-root --oversubscribe
 DEB_PKGS := python3-petsc4py python3-mpi4py python3-h5py-mpi openmpi-bin libpetsc-real-dev \
-            python3-pytest python3-matplotlib python3-scipy python3-venv python3-setuptools python3-pip
+            python3-pytest python3-matplotlib python3-scipy python3-venv python3-setuptools python3-pip \
+            paraview python3-paraview xvfb xauth procps
 
 .PHONY: setup system-packages demo test test-serial test-mpi bench clean
 
@@ -27,7 +28,10 @@ $(VENV)/.installed: pyproject.toml | system-packages
 	@test -x $(PY) || $(PY_SYS) -m venv --system-site-packages $(VENV)
 	@# --no-deps --no-build-isolation: keep Debian's numpy/h5py/petsc4py (a PyPI numpy breaks petsc4py)
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	@$(PY) scripts/venv_shims.py
 	@$(PY) -c "import petsc4py, mpi4py, h5py, numpy, scipy; assert numpy.__file__.startswith('/usr/lib/python3/'), numpy.__file__"
+	@# pip must see every requirement of the package as met by Debian's builds
+	@! $(PY) -m pip check 2>&1 | grep -iE "hmpnm|numpy|scipy|h5py|mpi4py|petsc4py"
 	@touch $@
 
 setup: system-packages $(VENV)/.installed

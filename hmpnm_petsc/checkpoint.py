@@ -11,9 +11,14 @@ Atomic write: the file is written under a temporary name, fsync'ed and renamed; 
 written the same way.  A checkpoint is valid only if both exist and the digest matches, so a job
 killed while writing leaves the previous checkpoint as the latest valid one.
 
-Exact continuation: GAMG reuses its interpolation from earlier steps, which a restarted run cannot
-know.  Both solvers therefore drop their preconditioners right after each checkpoint, so that an
-uninterrupted run and a restarted one build the same preconditioners from the same matrices.
+Exact continuation: the pressure preconditioner is kept across steps and rebuilt by a policy
+(flow.py), and the open-set guess uses the previous step's full pores.  Neither is part of the
+physical state, so a checkpoint also stores the pressure solver's memory (the matrix its
+preconditioner was built from, the policy's counters, the previous full pores) and a restart
+rebuilds the same preconditioner from it.  Writing a checkpoint changes nothing in the running
+solvers, so a run's numbers do not depend on when, or whether, checkpoints were written.
+Version 1 checkpoints (without that memory) are still read; such a restart builds a fresh
+preconditioner and agrees with the original run to solver tolerance only.
 """
 from __future__ import annotations
 
@@ -27,8 +32,10 @@ from petsc4py import PETSc
 
 from .config import Config, ConfigError
 from .output import make_directory, open_h5, read_blocks, write_blocks
+from .simulation import INT_SERIES, SERIES
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2          #: 2 added /solver (the pressure solver's memory)
+READABLE_VERSIONS = (1, 2)
 _EV_CKPT = PETSc.Log.Event("hmpnm.checkpoint")
 
 
@@ -66,63 +73,105 @@ def _fsync(path: str) -> None:
         os.close(fd)
 
 
+def _solver_blocks(sim) -> tuple[dict, dict, np.ndarray | None]:
+    """The pressure solver's memory as owned field blocks, attributes and the super-node row."""
+    lat, flow = sim.lat, sim.flow
+    mem = flow.memory()
+    n = lat.n
+    rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
+    attrs = dict(flow_rebuild=bool(mem["rebuild"]), flow_ref_its=np.int64(mem["ref_its"]),
+                 flow_pc_setups_total=np.int64(mem["pc_setups"]), flow_has_pc=mem["pc_matrix"] is not None)
+    blocks = {}
+    if mem["last_full"] is not None:
+        blocks["flow_last_full"] = ((n, n), rows, cols, lat.owned(mem["last_full"]).astype(np.float64))
+    long_values = None
+    if mem["pc_matrix"] is not None:
+        slots, long_values = flow.pattern.slot_form(mem["pc_matrix"])
+        blocks["flow_pc_matrix"] = ((n, n), rows, cols,
+                                    np.stack([v.reshape(lat.ny, lat.nx) for v in slots], axis=-1))
+        # The super-node row lives on one rank; the others contribute zeros to an exact sum.
+        m = len(flow.ext) + 1                     # [P_in itself, every external neighbour]
+        mine = long_values if flow.rep_local is not None else np.zeros(m)
+        long_values = np.empty(m)
+        lat.mpi.Allreduce(np.ascontiguousarray(mine, dtype=np.float64), long_values)
+    return blocks, attrs, long_values
+
+
 def write_checkpoint(sim, directory: str, keep: int) -> str:
-    """Write a checkpoint of ``sim`` into ``directory`` (collective); keep the newest ``keep``."""
-    _EV_CKPT.begin()
-    comm = sim.lat.mpi
-    rank = comm.Get_rank()
-    st = sim.state
-    final = os.path.join(directory, f"ckpt_{st.step:09d}.h5")
-    tmp = final + ".tmp"
-    make_directory(directory, comm)
-    wall = sim.wall_time()                    # collective: before any rank-0-only branch
-    h5, gather = open_h5(tmp, "w", comm)
-    write_blocks(h5, comm, gather, "state", _state_blocks(sim))
-    if h5 is not None:
-        h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
-                             step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
-                             produced_volume=st.produced_volume, wall_time=wall,
-                             n_ranks=np.int64(comm.Get_size())))
-        for name, values in sim.series.items():
-            ds = h5.create_dataset(f"series/{name}", shape=(len(values),),
-                                   dtype=np.int64 if isinstance(values[0] if values else 0, (int, np.integer))
-                                   else np.float64)
-            if rank == 0 and values:
-                ds[:] = np.asarray(values)
-        h5.close()
-    comm.Barrier()
-    if rank == 0:
-        _fsync(tmp)
-        os.replace(tmp, final)
-        with open(final + ".sha256.tmp", "w") as fh:
-            fh.write(_sha256(final) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(final + ".sha256.tmp", final + ".sha256")
-        _fsync(directory)
-        for old in sorted(glob.glob(os.path.join(directory, "ckpt_*.h5")))[:-keep]:
-            for f in (old, old + ".sha256"):
-                if os.path.exists(f):
-                    os.remove(f)
-    comm.Barrier()
-    sim.reset_preconditioners()
-    _EV_CKPT.end()
+    """Write a checkpoint of ``sim`` into ``directory`` (collective); keep the newest ``keep``.
+    It only reads the simulation: the run goes on exactly as it would have without it."""
+    with _EV_CKPT:
+        comm = sim.lat.mpi
+        rank = comm.Get_rank()
+        st = sim.state
+        final = os.path.join(directory, f"ckpt_{st.step:09d}.h5")
+        tmp = final + ".tmp"
+        make_directory(directory, comm)
+        wall = sim.wall_time()                    # collective: before any rank-0-only branch
+        solver_blocks, solver_attrs, long_values = _solver_blocks(sim)
+        h5, gather = open_h5(tmp, "w", comm)
+        write_blocks(h5, comm, gather, "state", _state_blocks(sim))
+        write_blocks(h5, comm, gather, "solver", solver_blocks)
+        if h5 is not None:
+            h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
+                                 step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
+                                 produced_volume=st.produced_volume, wall_time=wall,
+                                 n_ranks=np.int64(comm.Get_size()), **solver_attrs))
+            if long_values is not None:
+                ds = h5.create_dataset("solver/flow_pc_long", shape=long_values.shape, dtype=np.float64)
+                if rank == 0:
+                    ds[:] = long_values
+            for name, values in sim.series.items():
+                ds = h5.create_dataset(f"series/{name}", shape=(len(values),),
+                                       dtype=np.int64 if name in INT_SERIES else np.float64)
+                if rank == 0 and values:
+                    ds[:] = np.asarray(values)
+            h5.close()
+        comm.Barrier()
+        if rank == 0:
+            _fsync(tmp)
+            os.replace(tmp, final)
+            with open(final + ".sha256.tmp", "w") as fh:
+                fh.write(_sha256(final) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(final + ".sha256.tmp", final + ".sha256")
+            _fsync(directory)
+            for old in sorted(glob.glob(os.path.join(directory, "ckpt_*.h5")))[:-keep]:
+                for f in (old, old + ".sha256"):
+                    if os.path.exists(f):
+                        os.remove(f)
+        comm.Barrier()
     return final
 
 
-def discard_after(directory: str, step: int, comm) -> None:
-    """Delete the checkpoints of steps after ``step`` (a restart from an older one abandons them)."""
+def _step_of(path: str) -> int | None:
+    try:
+        return int(os.path.basename(path)[5:14])
+    except ValueError:
+        return None
+
+
+def set_aside_after(directory: str, step: int, comm) -> list[str]:
+    """Move the checkpoints of steps after ``step`` into ``directory/abandoned/`` (a restart from
+    an older one abandons them: they must never be restarted from by mistake, and are not the
+    program's to delete).  Returns the moved names (on rank 0)."""
+    moved = []
     if comm.Get_rank() == 0:
-        for path in glob.glob(os.path.join(directory, "ckpt_*.h5")):
-            try:
-                later = int(os.path.basename(path)[5:14]) > step
-            except ValueError:
-                continue
-            if later:
+        later = [p for p in glob.glob(os.path.join(directory, "ckpt_*.h5"))
+                 if (_step_of(p) or -1) > step]
+        if later:
+            target = os.path.join(directory, "abandoned")
+            os.makedirs(target, exist_ok=True)
+            for path in sorted(later):
                 for f in (path, path + ".sha256"):
                     if os.path.exists(f):
-                        os.remove(f)
+                        os.replace(f, os.path.join(target, os.path.basename(f)))
+                moved.append(os.path.basename(path))
+        for stale in glob.glob(os.path.join(directory, "ckpt_*.tmp")):   # a write cut short by a kill
+            os.remove(stale)
     comm.Barrier()
+    return moved
 
 
 # ---------------------------------------------------------------- restart (rank 0 validates)
@@ -138,16 +187,16 @@ def validate(path: str) -> dict:
     if _sha256(path) != expected:
         raise CheckpointError(f"checkpoint {path} is corrupt or truncated (SHA-256 mismatch)")
     try:
-        with h5py.File(path, "r") as h5:
+        with h5py.File(path, "r", locking=False) as h5:
             attrs = dict(h5.attrs)
             if "state" not in h5 or "series" not in h5:
                 raise CheckpointError(f"checkpoint {path} lacks its state or series")
     except OSError as exc:
         raise CheckpointError(f"checkpoint {path} cannot be read: {exc}") from None
     version = int(attrs.get("checkpoint_version", -1))
-    if version != CHECKPOINT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise CheckpointError(f"checkpoint {path} has format version {version}, this program reads "
-                              f"{CHECKPOINT_VERSION}")
+                              f"{' and '.join(map(str, READABLE_VERSIONS))}")
     return attrs
 
 
@@ -182,8 +231,8 @@ def check_compatible(ckpt_cfg: Config, cfg: Config, path: str) -> None:
 
 
 def load_state(path: str, lat, state) -> dict:
-    """Fill ``state`` (a fresh State on ``lat``) from checkpoint ``path``; return the series."""
-    n = lat.n
+    """Fill ``state`` (a fresh State on ``lat``) from checkpoint ``path``; return the series, the
+    wall time and the pressure solver's memory (None for a version 1 checkpoint)."""
     rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
     blocks = read_blocks(path, "state", {k: (rows, cols) for k in (
         "saturation", "trapped", "pressure", "radius_east", "radius_north", "radius0_east", "radius0_north")})
@@ -197,11 +246,42 @@ def load_state(path: str, lat, state) -> dict:
     state.u.getArray()[:] = disp.ravel()
     for v in (state.s, state.trapped, state.p, state.r, state.r0, state.u):
         v.assemble()
-    with h5py.File(path, "r") as h5:
+    with h5py.File(path, "r", locking=False) as h5:
         a = h5.attrs
         state.step, state.time, state.p_in = int(a["step"]), float(a["time"]), float(a["p_in"])
         state.percolated, state.produced_volume = bool(a["percolated"]), float(a["produced_volume"])
         series = {k: h5["series"][k][:].tolist() for k in h5["series"]}
+        k = len(series["step"])
+        for name in SERIES:                   # a series added since the checkpoint was written
+            series.setdefault(name, [0] * k if name in INT_SERIES else [float("nan")] * k)
         wall = float(a["wall_time"])
-    assert n == lat.n
-    return {"series": series, "wall_time": wall}
+        memory = None
+        if int(a["checkpoint_version"]) >= 2:
+            memory = {"rebuild": bool(a["flow_rebuild"]), "ref_its": int(a["flow_ref_its"]),
+                      "pc_setups": int(a["flow_pc_setups_total"]), "has_pc": bool(a["flow_has_pc"]),
+                      "has_last_full": "solver/flow_last_full" in h5,
+                      "long": h5["solver/flow_pc_long"][:] if "solver/flow_pc_long" in h5 else None}
+    if memory is not None:
+        names = [k for k, has in (("flow_last_full", memory["has_last_full"]),
+                                  ("flow_pc_matrix", memory["has_pc"])) if has]
+        memory.update(read_blocks(path, "solver", {k: (rows, cols) for k in names}))
+    return {"series": series, "wall_time": wall, "flow_memory": memory}
+
+
+def restore_flow_memory(flow, lat, stored: dict | None) -> None:
+    """Give the pressure solver the memory a checkpoint stored (see :func:`_solver_blocks`)."""
+    if stored is None:
+        return
+    last_full = None
+    if stored["has_last_full"]:
+        vec = lat.pore_vec(stored["flow_last_full"])
+        last_full = lat.padded(lat.da_pore, vec) > 0.5
+        vec.destroy()
+    pc_matrix = None
+    if stored["has_pc"]:
+        slots = stored["flow_pc_matrix"]
+        long_values = stored["long"] if flow.rep_local is not None else ()
+        flow.pattern.fill([slots[..., k].ravel() for k in range(slots.shape[-1])], long_values=long_values)
+        pc_matrix = flow.pattern.values.copy()
+    flow.restore_memory({"pc_matrix": pc_matrix, "rebuild": stored["rebuild"], "ref_its": stored["ref_its"],
+                         "last_full": last_full, "pc_setups": stored["pc_setups"]})

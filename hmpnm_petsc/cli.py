@@ -14,25 +14,105 @@ import sys
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors printed once (by launcher rank 0) and no abbreviations."""
+
+    def __init__(self, *args, **kw):
+        kw.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kw)
+
+    def error(self, message):
+        if _launcher_rank() == 0:
+            self.print_usage(sys.stderr)
+            print(f"{self.prog}: error: {message}", file=sys.stderr, flush=True)
+        sys.exit(EXIT_INPUT)
+
+
+#: hmpnm's own options per command: those that take a value, and flags.  Only these exact long
+#: names are hmpnm's (``--name value`` or ``--name=value``); every other word starting with one dash
+#: is PETSc's and reaches PETSc unchanged, with its value (see :func:`split_arguments`).
+OWN_OPTIONS = {
+    "run": ({"--set", "--output", "--restart", "--walltime"}, {"--overwrite", "--help", "-h"}),
+    "info": (set(), {"--help", "-h"}),
+    "plot": ({"--group", "--magnify", "--out"}, {"--help", "-h"}),
+}
+
+
+def _is_number(word: str) -> bool:
+    try:
+        float(word)
+        return True
+    except ValueError:
+        return False
+
+
+def _is_option(word: str) -> bool:
+    return word.startswith("-") and len(word) > 1 and not _is_number(word)
+
+
+def split_arguments(command: str, words: list[str]) -> tuple[list[str], list[str]]:
+    """Split the words after the command into hmpnm's and PETSc's.
+
+    hmpnm's are the exact long options of :data:`OWN_OPTIONS` (no abbreviation) and positional
+    words.  Any other option goes to PETSc unchanged, followed by the next word when that word is
+    not an option itself, which is how PETSc reads a command line (``-flow_ksp_rtol 1e-8``,
+    ``-options_file f``, ``-log_view :log.txt``).  So a positional word (the CONFIG file) must not
+    directly follow a PETSc option: put it first.  ``--`` options other than hmpnm's are left to
+    argparse, which rejects them."""
+    valued, flags = OWN_OPTIONS[command]
+    own, petsc = [], []
+    k = 0
+    while k < len(words):
+        word = words[k]
+        name, eq, _ = word.partition("=")
+        if name in valued:
+            if not eq:
+                if k + 1 >= len(words):
+                    own.append(word)            # argparse reports the missing value
+                    break
+                word = f"{name}={words[k + 1]}"
+                k += 1
+            own.append(word)
+        elif word in flags or word.startswith("--") or not _is_option(word):
+            own.append(word)
+        else:
+            petsc.append(word)
+            if k + 1 < len(words) and not _is_option(words[k + 1]):
+                petsc.append(words[k + 1])
+                k += 1
+        k += 1
+    return own, petsc
+
+
 def _parser():
-    p = argparse.ArgumentParser(prog="hmpnm", description=__doc__.split("\n")[0],
-                                epilog="Unrecognised options starting with '-' are passed to PETSc "
-                                       "(e.g. -flow_ksp_monitor, -log_view).")
-    sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run one configuration")
+    p = _Parser(prog="hmpnm", description=__doc__.split("\n")[0], add_help=False,
+                epilog="Options with one dash go to PETSc unchanged (e.g. -flow_ksp_monitor, -log_view, "
+                       "-options_file FILE, -help); put CONFIG before them.")
+    p.add_argument("-h", "--help", action="help", help="show this help and exit")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="run one configuration", add_help=False,
+                       epilog="Every option with one dash goes to PETSc unchanged, with its value "
+                              "(-flow_ksp_monitor, -mech_snes_monitor, -log_view, -options_left, "
+                              "-options_file FILE); -help lists the flow_ and mech_ solver options "
+                              "and exits without running.  Put CONFIG before PETSc options.")
+    r.add_argument("-h", "--help", action="help", help="show this help and exit")
     r.add_argument("config", nargs="?", help="TOML run file (see runs/); optional with --restart")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one configuration key (repeatable)")
-    r.add_argument("--output", "-o", default=None, help="output directory (default: output, or the "
-                   "restarted run's directory)")
+    r.add_argument("--output", default=None, help="output directory (default: output, or the "
+                   "restarted run's directory); refused if it holds a run, unless --overwrite")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the run in the output directory (its run.h5, run.xdmf, checkpoints)")
     r.add_argument("--restart", metavar="DIR|FILE", help="continue from the newest valid checkpoint of a "
                    "run directory, or from one checkpoint file")
     r.add_argument("--walltime", metavar="HH:MM:SS", default="",
                    help="checkpoint and exit with code 4 before this wall-clock time")
-    i = sub.add_parser("info", help="print the summary table of a run (no MPI/PETSc needed)")
+    i = sub.add_parser("info", help="print the summary table of a run (no MPI/PETSc needed)", add_help=False)
+    i.add_argument("-h", "--help", action="help", help="show this help and exit")
     i.add_argument("directory", help="run directory (holding run.h5) or the run.h5 file")
     g = sub.add_parser("plot", help="write PNG figures of a run: saturation with the deformed lattice, "
-                       "aperture change, P_in (no MPI/PETSc needed)")
+                       "aperture change, P_in (no MPI/PETSc needed)", add_help=False)
+    g.add_argument("-h", "--help", action="help", help="show this help and exit")
     g.add_argument("directory", help="run directory (holding run.h5) or the run.h5 file")
     g.add_argument("--group", default=None, metavar="final|step_<k>",
                    help="field snapshot to draw (default: final, else the newest step_<k>)")
@@ -59,7 +139,11 @@ SERIAL_COMMANDS = ("info", "plot")      # read run.h5 with h5py only; never init
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
-    args, petsc_args = parser.parse_known_args(argv)
+    if argv and argv[0] in OWN_OPTIONS:
+        own, petsc_args = split_arguments(argv[0], argv[1:])
+        args = parser.parse_args([argv[0]] + own)
+    else:
+        args, petsc_args = parser.parse_args(argv), []     # no command: argparse says so
     if args.command in SERIAL_COMMANDS:
         if petsc_args:
             parser.error(f"unrecognized arguments: {' '.join(petsc_args)}")
@@ -80,8 +164,26 @@ def _fail(comm, message: str, code: int) -> int:
     return code
 
 
+def _run_dir_of(ckpt: str) -> str:
+    """The run directory a checkpoint file belongs to (DIR for DIR/checkpoints/ckpt_*.h5)."""
+    folder = os.path.dirname(os.path.abspath(ckpt))
+    return os.path.dirname(folder) if os.path.basename(folder) == "checkpoints" else folder
+
+
+def _same_place(a: str, b: str) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _snapshot_list(steps: list[int]) -> str:
+    names = [f"step_{k}" for k in steps]
+    if len(names) > 6:
+        return f"{', '.join(names[:3])}, ..., {names[-1]} ({len(names)} snapshots)"
+    return ", ".join(names)
+
+
 def _resolve(args):
-    """Rank 0: the configuration, checkpoint to restart from and output directory (or ConfigError)."""
+    """Rank 0: the configuration, checkpoint to restart from, output directory and notes (or a
+    ConfigError).  No file is touched here."""
     from .config import Config, ConfigError
     from .checkpoint import check_compatible, find_checkpoint, validate
     if args.walltime:
@@ -90,7 +192,7 @@ def _resolve(args):
     if args.restart is None:
         if args.config is None:
             raise ConfigError("hmpnm run needs a CONFIG file (or --restart DIR)")
-        return Config.load(args.config, args.overrides), None, args.output or "output", []
+        return Config.load(args.config, args.overrides), None, None, args.output or "output", []
     ckpt, notes = find_checkpoint(args.restart)
     ckpt_cfg = Config.load_text(validate(ckpt)["config"])
     if args.config is not None:
@@ -98,21 +200,77 @@ def _resolve(args):
     else:
         cfg = Config.load_text(ckpt_cfg.to_toml(), args.overrides)
     check_compatible(ckpt_cfg, cfg, ckpt)
-    out = args.output
-    if out is None:
-        out = args.restart if os.path.isdir(args.restart) else os.path.dirname(os.path.dirname(os.path.abspath(ckpt)))
-    return cfg, ckpt, out, notes
+    return cfg, ckpt_cfg, ckpt, args.output or _run_dir_of(ckpt), notes
 
 
-def _load_config(args, comm):
-    """Rank 0 reads and validates; the others receive the result, so every rank agrees on success
-    or failure and nobody hangs."""
+def _resolve_checked(args):
+    """:func:`_resolve`, plus what must hold before any file is made: a preconditioner this PETSc has."""
+    from .flow import resolve_pc
+    resolved = _resolve(args)
+    resolve_pc(resolved[0].solver.flow_pc)
+    return resolved
+
+
+def _claim(args, ckpt_cfg, ckpt, out, notes):
+    """Rank 0: lock the output directory, refuse to replace a run unless --overwrite, and on a
+    restart check run.h5 (moved aside and rebuilt from the checkpoint if a kill damaged it).
+    Returns the lock, held until the process ends."""
+    from .output import OutputError, check_run_file
+    from .rundir import RunDirectoryError, RunLock, clear_run, move_aside, run_contents
+    try:
+        lock = RunLock(out).acquire()
+    except OSError as exc:
+        raise OutputError(f"cannot create output directory {out}: {exc.strerror or exc}") from None
+    try:
+        if lock.previous:
+            notes.append(f"took over the lock of {out} from a job that ended without releasing it "
+                         f"({lock.previous})")
+        continuing = ckpt is not None and _same_place(out, _run_dir_of(ckpt))
+        if not continuing:
+            present = run_contents(out)
+            if present and not args.overwrite:
+                raise RunDirectoryError(
+                    f"output directory {out} already holds a run ({', '.join(present)}); continue it "
+                    f"with 'hmpnm run --restart {out}', or replace it with --overwrite")
+            if present:
+                clear_run(out)
+                notes.append(f"--overwrite: removed the run that was in {out} ({', '.join(present)})")
+            return lock
+        run_h5 = os.path.join(out, "run.h5")
+        reason = check_run_file(run_h5)
+        if reason is not None:
+            import h5py
+            with h5py.File(ckpt, "r", locking=False) as h5:
+                step = int(h5.attrs["step"])
+            every = ckpt_cfg.output.every
+            lost = [k for k in range(every, step + 1, every)] if every else []
+            what = f"snapshots lost: {_snapshot_list(lost)}" if lost else "no snapshot was lost"
+            if os.path.exists(run_h5):
+                moved = move_aside(run_h5, "damaged")
+                notes.append(f"{run_h5} cannot be continued ({reason}); moved aside to {moved} and "
+                             f"rebuilt from {os.path.basename(ckpt)}: series complete, {what}")
+            else:
+                notes.append(f"{run_h5} is missing; rebuilt from {os.path.basename(ckpt)}: series "
+                             f"complete, {what}")
+        return lock
+    except BaseException:
+        lock.release()
+        raise
+
+
+def _load_config(args, comm, claim: bool = True):
+    """Rank 0 reads and validates (and claims the output directory); the others receive the
+    result, so every rank agrees on success or failure and nobody hangs.  Returns
+    ((cfg, ckpt, out, notes), error, lock); the lock is rank 0's, None elsewhere."""
     from .config import Config, ConfigError
+    lock = None
     if comm.Get_rank() == 0:
         try:
-            cfg, ckpt, out, notes = _resolve(args)
+            cfg, ckpt_cfg, ckpt, out, notes = _resolve_checked(args)
+            if claim:
+                lock = _claim(args, ckpt_cfg, ckpt, out, notes)
             msg = ("ok", (cfg.to_toml(), ckpt, out, notes))
-        except ConfigError as exc:
+        except (ConfigError, OSError) as exc:       # OutputError is an OSError
             msg = ("error", str(exc))
         except Exception as exc:          # unreadable file, bad checkpoint attributes, ...: never hang
             msg = ("error", f"{type(exc).__name__}: {exc}")
@@ -120,44 +278,91 @@ def _load_config(args, comm):
         msg = None
     status, payload = comm.bcast(msg, root=0)
     if status != "ok":
-        return None, payload
+        return None, payload, None
     text, ckpt, out, notes = payload
-    return (Config.from_toml(text), ckpt, out, notes), None
+    return (Config.from_toml(text), ckpt, out, notes), None, lock
 
 
 def _run(args, comm) -> int:
-    resolved, err = _load_config(args, comm)
+    from petsc4py import PETSc
+    if PETSc.Options().hasName("help"):
+        return _help(args, comm)
+    resolved, err, lock = _load_config(args, comm)
     if err is not None:
         return _fail(comm, err, EXIT_INPUT)
     cfg, ckpt, outdir, notes = resolved
-    from petsc4py import PETSc
     from .config import ConfigError
     from .lattice import Lattice
     from .output import OutputError
 
-    for note in notes:
-        PETSc.Sys.Print(f"hmpnm: {note}")
+    try:
+        for note in notes:
+            PETSc.Sys.Print(f"hmpnm: {note}")
+        lat = Lattice(cfg, PETSc.COMM_WORLD)
+        try:
+            code = _simulate(cfg, lat, ckpt, outdir, args, comm)
+        except (OutputError, ConfigError) as exc:     # e.g. a flow_pc this PETSc lacks (same on all ranks)
+            code = _fail(comm, str(exc), EXIT_INPUT)
+    except BaseException:
+        if lock is not None:                    # a bug: the job ends; no barrier that could hang
+            lock.release()
+        raise
+    comm.Barrier()                              # nobody writes any more: the directory is free
+    if lock is not None:
+        lock.release()
+    return code
+
+
+def _help(args, comm) -> int:
+    """``-help``: PETSc has printed its general options; build the solvers of the configuration so
+    that they list theirs (prefixes flow_ and mech_), then stop without running or writing."""
+    from petsc4py import PETSc
+    from .config import ConfigError
+    from .flow import PressureSolver
+    from .lattice import Lattice
+    from .mechanics import MechanicsSolver
+    if args.config is None and args.restart is None:
+        from .config import Config
+        try:
+            cfg = Config.load(None, args.overrides)
+        except ConfigError as exc:
+            return _fail(comm, str(exc), EXIT_INPUT)
+    else:
+        resolved, err, _ = _load_config(args, comm, claim=False)
+        if err is not None:
+            return _fail(comm, err, EXIT_INPUT)
+        cfg = resolved[0]
+    if not cfg.mechanics.enabled:                 # list the mech_ options all the same
+        try:
+            cfg = cfg.replace(mechanics__enabled=True)
+        except ConfigError:
+            cfg = cfg.replace(mechanics__enabled=True, mechanics__confining_stress=1e3)
     lat = Lattice(cfg, PETSc.COMM_WORLD)
     try:
-        return _simulate(cfg, lat, ckpt, outdir, args, comm)
-    except (OutputError, ConfigError) as exc:     # e.g. a flow_pc this PETSc lacks (same on all ranks)
+        PressureSolver(lat, cfg)
+        MechanicsSolver(lat, cfg)
+    except ConfigError as exc:
         return _fail(comm, str(exc), EXIT_INPUT)
+    PETSc.Sys.Print("hmpnm: -help: the options of the pressure solver (prefix flow_, a KSP) and of the "
+                    "grain mechanics (prefix mech_, a SNES) are listed above; nothing was run.  "
+                    "hmpnm's own options: hmpnm run --help")
+    return EXIT_OK
 
 
 def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
     from petsc4py import PETSc
-    from .checkpoint import discard_after, load_state
+    from .checkpoint import load_state, restore_flow_memory, set_aside_after
     from .errors import SolverError
     from .jobcontrol import JobControl
     from .output import Writer
     from .simulation import Simulation, State
-    from .flow import resolve_pc
 
-    resolve_pc(cfg.solver.flow_pc)            # a PC this PETSc lacks: exit 2 before any output is written
+    jobs = JobControl(cfg, outdir, args.walltime)
     if ckpt is None:
         writer = Writer(outdir, cfg, lat)
         sim = Simulation(cfg, lat, writer)
         writer.initial(sim)
+        jobs.checkpoint(sim)                  # step 0: a run killed at once can still be restarted
     else:
         state = State.initial(lat)
         restored = load_state(ckpt, lat, state)
@@ -165,23 +370,36 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
         if probe.finished():
             PETSc.Sys.Print(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
                             f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
+            run_h5 = os.path.join(outdir, "run.h5")
+            if not comm.bcast(os.path.isfile(run_h5) if comm.Get_rank() == 0 else None, root=0):
+                # Moved aside as damaged (or deleted): the checkpoint holds the series and the final state.
+                writer = Writer(outdir, cfg, lat)
+                writer.restore_series(restored["series"])
+                probe.writer = writer
+                writer.initial(probe)
+                writer.close(probe)
+                PETSc.Sys.Print(f"hmpnm: rebuilt {run_h5} (series and final fields) from {ckpt}")
             return EXIT_OK
         writer = Writer(outdir, cfg, lat, resume_step=state.step)
         writer.restore_series(restored["series"])
         sim = Simulation(cfg, lat, writer, state=state, series=restored["series"],
                          wall_offset=restored["wall_time"])
         if writer.created:
-            writer.initial(sim)               # a new output directory: the drawn apertures too
+            writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
         # Checkpoints after this one belong to the abandoned continuation: never restart from them.
-        discard_after(os.path.join(outdir, "checkpoints"), state.step, comm)
+        moved = set_aside_after(os.path.join(outdir, "checkpoints"), state.step, comm)
+        if moved:
+            PETSc.Sys.Print(f"hmpnm: moved {len(moved)} later checkpoint(s) of the abandoned continuation "
+                            f"to {os.path.join(outdir, 'checkpoints', 'abandoned')}")
         sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
         sim.flow.x.assemble()
+        restore_flow_memory(sim.flow, lat, restored["flow_memory"])
         PETSc.Sys.Print(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
     PETSc.Sys.Print(f"hmpnm: {cfg.lattice.n} x {cfg.lattice.n} pores on {comm.Get_size()} rank(s), "
                     f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "
                     f"mechanics {'on' if cfg.mechanics.enabled else 'off'}, pressure PC {sim.flow.pc_type}; "
                     f"output {writer.path}")
-    jobs = JobControl(cfg, outdir, args.walltime).install()
+    jobs.install()
     try:
         finished = sim.run(after_step=jobs)
     except SolverError as exc:
@@ -205,8 +423,8 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
         f"wall time {ser['wall_time'][-1]:.2f} s")
     PETSc.Sys.Print(
         f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
-        f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups since the "
-        f"last (re)start); mechanics SNES {sum(ser['mech_iterations'])} Newton / "
+        f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups); "
+        f"mechanics SNES {sum(ser['mech_iterations'])} Newton / "
         f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts {max(ser['n_open_contacts'], default=0)}")
     return EXIT_OK
 

@@ -15,7 +15,7 @@ import os
 import tomllib
 from dataclasses import dataclass, field, fields
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2          #: run.h5 layout (docs/file-format.md); 2 added /mesh and the quadrilateral run.xdmf
 
 
 class ConfigError(ValueError):

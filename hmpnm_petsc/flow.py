@@ -34,6 +34,7 @@ from petsc4py import PETSc
 from .config import Config, ConfigError
 from .errors import SolverError, petsc_reason_name
 from .lattice import FixedPattern, Lattice
+from .solver_options import SolverOptions
 
 _EV_ASSEMBLY = PETSc.Log.Event("hmpnm.flow.assembly")
 _EV_KSP = PETSc.Log.Event("hmpnm.flow.ksp")
@@ -120,6 +121,7 @@ class FlowResult:
     flux_rescale: float
     cycled: bool
     production: float = 0.0       #: invading outflow through full outlet pores [m^3/s]
+    pc_setups: int = 0            #: preconditioner set-ups in this solve
 
 
 class PressureSolver:
@@ -160,6 +162,30 @@ class PressureSolver:
         self._x0 = lat.pore_vec()
         self.step = 0
 
+    def _default_options(self) -> dict:
+        """PETSc options this solver sets unless the user gives them (solver_options.py).
+
+        The preconditioner is kept while the matrix changes (see solve()); a multigrid smoother
+        that depends on eigenvalue estimates of an older matrix (GAMG's default Chebyshev) went
+        DIVERGED_INDEFINITE_PC at step 1062 of a 2-rank reference run.  SOR smoothing is symmetric
+        positive definite for any SPD matrix and always sees the current fine-level matrix, so it is
+        the default for both multigrid preconditioners."""
+        if self.pc_type == "gamg":
+            return {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
+        if self.pc_type == "ml":
+            # One SOR sweep per level, and coarsening stopped at <= 20000 unknowns (3 levels at
+            # N = 1024, solved exactly on the coarsest), were the fastest per step at N = 512 and
+            # 1024 (1 and 2 ranks, docs/performance.md); at most N^2/8 so that a small lattice still
+            # gets a coarse level (with none, ML is plain SOR).  Anorm: damp the prolongator with a
+            # matrix norm instead of ML's eigenvalue estimate, which starts from a random vector whose
+            # seed advances from one set-up to the next in a process, so a restarted run could not
+            # repeat the original.
+            return {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
+                    "mg_levels_ksp_max_it": "1",
+                    "pc_ml_maxCoarseSize": str(min(20000, max(100, self.lat.n ** 2 // 8))),
+                    "pc_ml_SpectralNormScheme_Anorm": "1"}
+        return {}
+
     def _make_ksp(self) -> PETSc.KSP:
         cfg = self.cfg
         ksp = PETSc.KSP().create(comm=self.lat.comm)
@@ -171,41 +197,52 @@ class PressureSolver:
                           max_it=10000)
         ksp.setInitialGuessNonzero(True)
         ksp.setOperators(self.mat)
-        # The preconditioner is kept while the matrix changes (see solve()); a multigrid smoother
-        # that depends on eigenvalue estimates of an older matrix (GAMG's default Chebyshev) went
-        # DIVERGED_INDEFINITE_PC at step 1062 of a 2-rank reference run.  SOR smoothing is symmetric
-        # positive definite for any SPD matrix and always sees the current fine-level matrix, so it is
-        # the default for both multigrid preconditioners; command-line options still take precedence.
-        opts = PETSc.Options()
-        defaults = {"gamg": (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor")),
-                    # ML: one SOR sweep per level, and coarsening stopped at <= 20000 unknowns (3
-                    # levels at N = 1024, solved exactly on the coarsest), were the fastest per
-                    # step at N = 512 and 1024 (1 and 2 ranks, docs/performance.md); at most N^2/8
-                    # so that a small lattice still gets a coarse level (with none, ML is plain SOR).
-                    # Anorm: damp the prolongator with a matrix norm instead of ML's eigenvalue
-                    # estimate, which starts from a random vector whose seed advances from one set-up
-                    # to the next in a process, so a restarted run could not repeat the original.
-                    "ml": (("flow_mg_levels_ksp_type", "richardson"), ("flow_mg_levels_pc_type", "sor"),
-                           ("flow_mg_levels_ksp_max_it", "1"),
-                           ("flow_pc_ml_maxCoarseSize", str(min(20000, max(100, self.lat.n ** 2 // 8)))),
-                           ("flow_pc_ml_SpectralNormScheme_Anorm", "1"))}
-        for key, value in defaults.get(self.pc_type, ()):
-            if not opts.hasName(key):
-                opts.setValue(key, value)
-        ksp.setFromOptions()
+        self.options = SolverOptions("flow_", self._default_options())
+        with self.options.inserted():
+            ksp.setFromOptions()
         self.pc_type = ksp.getPC().getType()     # -flow_pc_type may have overridden it
         self.rtol = ksp.getTolerances()[0]      # solver.flow_rtol unless -flow_ksp_rtol overrides it
         self._rebuild = True                    # set up the preconditioner at the next solve
         self._ref_its = 0
+        self._pc_matrix = None                  # CSR values the preconditioner was built from
+        self._pc_stale = False                  # the live preconditioner is not built from them
         return ksp
 
     def reset_preconditioner(self) -> None:
-        """Start over with a new KSP and no memory of earlier steps: the preconditioner is otherwise
-        built from an earlier matrix, and the open-set guess uses the previous step's full pores,
-        neither of which a restarted run can reproduce."""
+        """Start over with a new KSP and no memory of earlier steps (scripts/bench.py times a
+        first set-up with it)."""
         self.ksp.destroy()
         self.ksp = self._make_ksp()
         self._last_full = None
+
+    # ------------------------------------------------------------ what the next solve remembers
+    def memory(self) -> dict:
+        """Everything besides the state that the next step's solve depends on: the matrix the
+        preconditioner was built from, the rebuild policy's state and the full pores of the previous
+        solve (the open-set guess).  A checkpoint stores it, so that a restart builds the same
+        preconditioner and continues bit for bit; nothing here changes when a checkpoint is written."""
+        return {"pc_matrix": self._pc_matrix, "rebuild": self._rebuild, "ref_its": self._ref_its,
+                "last_full": self._last_full, "pc_setups": self.pc_setups}
+
+    def restore_memory(self, memory: dict) -> None:
+        """Continue as a solver with ``memory`` would (after a restart, or after a failed step):
+        if the preconditioner is to be kept, the next solve first rebuilds it from the stored
+        matrix."""
+        self._pc_matrix = memory["pc_matrix"]
+        self._rebuild = bool(memory["rebuild"]) or self._pc_matrix is None
+        self._ref_its = int(memory["ref_its"])
+        self._last_full = memory["last_full"]
+        self.pc_setups = int(memory.get("pc_setups", self.pc_setups))
+        self._pc_stale = self._pc_matrix is not None
+
+    def _setup_from_memory(self) -> None:
+        current = self.pattern.values.copy()
+        self.pattern.load(self._pc_matrix)
+        self.ksp.getPC().setReusePreconditioner(False)
+        with self.options.inserted():
+            self.ksp.setUp()
+        self.pattern.load(current)
+        self._pc_stale = False
 
     def _setup_inlet(self):
         """The super-node: representative inlet pore and the throats leaving the inlet block."""
@@ -319,12 +356,15 @@ class PressureSolver:
         return its
 
     def _solve_once(self) -> int:
-        self.ksp.getPC().setReusePreconditioner(not self._rebuild)
         if self._rebuild:
             self.pc_setups += 1
-        _EV_KSP.begin()
-        self.ksp.solve(self.b, self.x)
-        _EV_KSP.end()
+            self._pc_matrix = self.pattern.values.copy()
+            self._pc_stale = False
+        elif self._pc_stale:
+            self._setup_from_memory()
+        self.ksp.getPC().setReusePreconditioner(not self._rebuild)
+        with self.options.inserted(), _EV_KSP:
+            self.ksp.solve(self.b, self.x)
         self._rebuild = self.cfg.solver.flow_pc_rebuild == 0
         return self.ksp.getIterationNumber()
 
@@ -351,9 +391,9 @@ class PressureSolver:
         self.step = step
         lat, cfg = self.lat, self.cfg
         q = cfg.injection.rate
-        _EV_ASSEMBLY.begin()
-        th = classify_throats(cfg, s, trapped, r_e, r_n)
-        _EV_ASSEMBLY.end()
+        setups = self.pc_setups
+        with _EV_ASSEMBLY:
+            th = classify_throats(cfg, s, trapped, r_e, r_n)
         dirichlet = lat.outlet | trapped
         value0 = np.where(trapped, frozen_p, 0.0)
 
@@ -382,9 +422,8 @@ class PressureSolver:
                 open_e, open_n = self._open_weakest(th)
                 assemble = True
             if assemble:
-                _EV_ASSEMBLY.begin()
-                self._assemble(th, open_e, open_n, dirichlet, value0, p_guess)
-                _EV_ASSEMBLY.end()
+                with _EV_ASSEMBLY:
+                    self._assemble(th, open_e, open_n, dirichlet, value0, p_guess)
             self.ksp.setTolerances(rtol=self.rtol if tight else max(loose, self.rtol))
             its = self._ksp_solve()
             ksp_its += its
@@ -443,7 +482,7 @@ class PressureSolver:
             raise SolverError("flow active set", step, "no invading inflow", f"total {total:.3e}")
         return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_e=open_e, open_n=open_n,
                           ksp_iterations=ksp_its, active_set_iterations=it, flux_rescale=rescale,
-                          cycled=cycled, production=produced)
+                          cycled=cycled, production=produced, pc_setups=self.pc_setups - setups)
 
     def _production(self, th, p, full):
         """Invading fluid leaving through full outlet pores [m^3/s] (only after breakthrough, when a

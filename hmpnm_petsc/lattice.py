@@ -301,9 +301,29 @@ class FixedPattern:
             vals[dst] = v[rows] if rows is not None and v.size == self.nloc else v
         if len(self._long):
             vals[self._long] = long_values
+        self.load(self.values, mat)
+
+    def load(self, values: np.ndarray, mat: PETSc.Mat | None = None) -> None:
+        """Set and assemble the CSR ``values`` (this rank's, in the pattern's order), e.g. a copy of
+        :attr:`values` taken earlier."""
         mat = self.mat if mat is None else mat
-        mat.setValuesCSR(self.indptr, self.indices, self.values)
+        mat.setValuesCSR(self.indptr, self.indices, values)
         mat.assemble()
+
+    def slot_form(self, values: np.ndarray):
+        """The inverse of :meth:`fill`: (slot_values, long_values) of CSR ``values``, one array of
+        one value per owned row for every slot (0 where a row lacks the slot), in a form that does
+        not depend on the rank layout once mapped to global rows (checkpoints store it)."""
+        ext = np.append(values, 0.0)
+        out = []
+        for dst, rows in self.slots:
+            if rows is None:
+                v = ext[dst]
+            else:
+                v = np.zeros(self.nloc)
+                v[rows] = ext[dst]
+            out.append(v)
+        return out, values[self._long].copy()
 
 
 class _OwnershipMap:

@@ -25,6 +25,7 @@ from petsc4py import PETSc
 from .config import Config
 from .errors import SolverError, petsc_reason_name
 from .lattice import EAST, NORTH, FixedPattern, Lattice
+from .solver_options import SolverOptions
 
 _EV_RES = PETSc.Log.Event("hmpnm.mech.residual")
 _EV_JAC = PETSc.Log.Event("hmpnm.mech.jacobian")
@@ -171,19 +172,14 @@ class MechanicsSolver:
             pc.setASMType(PETSc.PC.ASMType.BASIC)   # symmetric, as CG needs; no overlap anyway
             self._chains = chain_subdomain(lat)
             pc.setASMLocalSubdomains(1, [self._chains])
-        opts = PETSc.Options()
-        if not opts.hasName("mech_sub_pc_type"):
-            opts.setValue("mech_sub_pc_type", "ilu")
-        self.snes.setFromOptions()
+        # The sub-solvers are configured when the preconditioner is first set up, inside a solve:
+        # the default stays in PETSc's database only while this solver configures or solves.
+        self.options = SolverOptions("mech_", {"sub_pc_type": "ilu"})
+        with self.options.inserted():
+            self.snes.setFromOptions()
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
-
-    def reset_preconditioner(self) -> None:
-        ksp = self.snes.getKSP()
-        ksp.reset()
-        if self._chains is not None and ksp.getPC().getType() == PETSc.PC.Type.ASM:   # may drop them
-            ksp.getPC().setASMLocalSubdomains(1, [self._chains])
 
     # ------------------------------------------------------------ contractions from displacements
     def _u_pad(self, X):
@@ -256,9 +252,8 @@ class MechanicsSolver:
         self.u = u
         lat = self.lat
         self._p_pad = lat.padded(lat.da_pore, p)
-        _EV_SNES.begin()
-        self.snes.solve(None, self.u)
-        _EV_SNES.end()
+        with self.options.inserted(), _EV_SNES:
+            self.snes.solve(None, self.u)
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         self.iterations = its

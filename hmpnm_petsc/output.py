@@ -9,6 +9,7 @@ lacks MPI but several ranks run, blocks are gathered to rank 0 (a fallback, anno
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 
 import h5py
 import numpy as np
@@ -58,12 +59,16 @@ def aperture_blocks(lat, rvec, suffix="") -> dict:
 def open_h5(path: str, mode: str, comm):
     """Open an HDF5 file for collective use: mpio driver when several ranks run and h5py has MPI,
     else on rank 0 only (other ranks get None).  Returns (handle, gather) where gather says that
-    blocks must be sent to rank 0."""
+    blocks must be sent to rank 0.
+
+    HDF5's own file locking is off: a reader (``hmpnm info``, ParaView) that holds run.h5 open
+    would otherwise make the job's next write fail, and MPI-IO takes no HDF5 lock anyway.  Two
+    writers are kept apart by the run directory's lock (rundir.py)."""
     size, rank = comm.Get_size(), comm.Get_rank()
     parallel = size > 1 and h5py.get_config().mpi
     if parallel:
-        return h5py.File(path, mode, driver="mpio", comm=comm), False
-    return (h5py.File(path, mode) if rank == 0 else None), size > 1
+        return h5py.File(path, mode, driver="mpio", comm=comm, locking=False), False
+    return (h5py.File(path, mode, locking=False) if rank == 0 else None), size > 1
 
 
 def write_blocks(h5, comm, gather: bool, prefix: str, blocks: dict) -> None:
@@ -75,7 +80,7 @@ def write_blocks(h5, comm, gather: bool, prefix: str, blocks: dict) -> None:
         if gather:
             parts = comm.gather(((r0, r1), (c0, c1), data), root=0)
             if rank == 0:
-                full = np.zeros(shape + data.shape[2:])
+                full = np.zeros(shape + data.shape[2:], dtype=data.dtype)
                 for (a0, a1), (b0, b1), d in parts:
                     full[a0:a1, b0:b1] = d
                 if path in h5:
@@ -84,7 +89,7 @@ def write_blocks(h5, comm, gather: bool, prefix: str, blocks: dict) -> None:
             continue
         if path in h5:           # collective on every rank in mpio mode
             del h5[path]
-        ds = h5.create_dataset(path, shape=shape + data.shape[2:], dtype=np.float64)
+        ds = h5.create_dataset(path, shape=shape + data.shape[2:], dtype=data.dtype)
         if r1 > r0 and c1 > c0:
             ds[r0:r1, c0:c1] = data
 
@@ -119,8 +124,82 @@ def make_directory(path: str, comm) -> None:
         raise OutputError(err)
 
 
+def mesh_blocks(lat) -> dict:
+    """The lattice as an unstructured mesh for ParaView, written once per file: ``nodes_xy``
+    ((N+1), (N+1), 2) the grain centres [m] and ``quadrilaterals`` (N, N, 4) the four node numbers
+    (``i + (N+1) j``, counter-clockwise from the lower left) of each pore cell."""
+    n, l = lat.n, lat.l
+    NI, NJ = lat.owned(lat.NI), lat.owned(lat.NJ)
+    xy = np.stack([NI * l, NJ * l], axis=-1).astype(np.float64)
+    I, J = lat.owned(lat.I), lat.owned(lat.J)
+    node = lambda i, j: i + (n + 1) * j
+    quads = np.stack([node(I, J), node(I + 1, J), node(I + 1, J + 1), node(I, J + 1)], axis=-1).astype(np.int64)
+    return {"nodes_xy": ((n + 1, n + 1), (lat.nys, lat.nye), (lat.nxs, lat.nxe), xy),
+            "quadrilaterals": ((n, n), (lat.ys, lat.ye), (lat.xs, lat.xe), quads)}
+
+
+def xdmf_text(n: int, h5name: str, snapshots) -> str:
+    """``run.xdmf``: a temporal collection with one grid per snapshot ``(group, time)``.
+
+    Every grid is the quadrilateral mesh of /mesh (XY geometry, so ParaView puts the lattice in the
+    x-y plane), with the pores as cells (saturation, pressure) and the grains as points
+    (displacement as a 3-vector (u_x, u_y, 0), so that Warp By Vector keeps the nodes in the plane).
+    Checked with Debian's ParaView 5.11, both its XDMF Reader and Xdmf3ReaderS (tests/test_paraview.py)."""
+    cells, points = n * n, (n + 1) ** 2
+
+    def item(path, dims, number="Float"):
+        return (f'<DataItem Dimensions="{dims}" NumberType="{number}" Precision="8" Format="HDF">'
+                f'{h5name}:{path}</DataItem>')
+    grids = []
+    for group, t in snapshots:
+        f = f"/fields/{group}"
+        grids.append(f'''   <Grid Name="{group}" GridType="Uniform">
+    <Time Value="{t!r}"/>
+    <Topology TopologyType="Quadrilateral" NumberOfElements="{cells}">{item("/mesh/quadrilaterals", f"{cells} 4", "Int")}</Topology>
+    <Geometry GeometryType="XY">{item("/mesh/nodes_xy", f"{points} 2")}</Geometry>
+    <Attribute Name="saturation" AttributeType="Scalar" Center="Cell">{item(f + "/saturation", cells)}</Attribute>
+    <Attribute Name="pressure" AttributeType="Scalar" Center="Cell">{item(f + "/pressure", cells)}</Attribute>
+    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(f + "/displacement_xyz", f"{points} 3")}</Attribute>
+   </Grid>''')
+    return ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n <Domain>\n'
+            '  <Grid Name="hmpnm" GridType="Collection" CollectionType="Temporal">\n'
+            + "\n".join(grids) + "\n  </Grid>\n </Domain>\n</Xdmf>\n")
+
+
+def check_run_file(path: str) -> str | None:
+    """Why ``path`` cannot be continued by a restart (None if it can): unreadable or truncated
+    (a job killed while writing it), of another format version, or lacking a part.  Every dataset's
+    last element is read, so damage in the middle of the file is found too."""
+    if not os.path.isfile(path):
+        return "it does not exist"
+    try:
+        with h5py.File(path, "r", locking=False) as h5:
+            version = h5.attrs.get("format_version")
+            if version is None or int(version) != FORMAT_VERSION:
+                return f"it has format version {version}, this program writes {FORMAT_VERSION}"
+            missing = [name for name in [f"series/{s}" for s in SERIES] + ["mesh/nodes_xy", "fields/initial"]
+                       if name not in h5]
+            if missing:
+                return f"it lacks {', '.join(missing)}"
+
+            def probe(name, obj):
+                if isinstance(obj, h5py.Dataset) and obj.size:
+                    obj[tuple(s - 1 for s in obj.shape)]
+            h5.visititems(probe)
+    except Exception as exc:            # h5py raises OSError, KeyError, RuntimeError, ... on damage
+        return f"it cannot be read ({type(exc).__name__}: {exc})"
+    return None
+
+
 class Writer:
-    """Owns ``DIR/run.h5`` for the duration of a run (all methods are collective)."""
+    """Owns ``DIR/run.h5`` for the duration of a run (all methods are collective).
+
+    The file is opened for each batch of writes (series rows, a snapshot) and closed right after,
+    so that between batches it is complete and consistent on disk: a job killed at a random moment
+    (SIGKILL, a node failure) leaves a readable run.h5 unless the kill falls inside a write, and
+    ``hmpnm info`` or ParaView can read it while the job runs."""
+
+    SERIES_BATCH = 256          #: series rows buffered between writes
 
     def __init__(self, directory: str, sim_cfg, lat, resume_step: int | None = None):
         """Create ``directory/run.h5``, or with ``resume_step`` reopen it to continue a restarted run:
@@ -130,145 +209,126 @@ class Writer:
         self.directory = directory
         make_directory(directory, self.comm)
         self.path = os.path.join(directory, "run.h5")
-        mode = "w" if resume_step is None or not os.path.isfile(self.path) else "a"
-        self.created = mode == "w"
-        self.h5, self.gather = open_h5(self.path, mode, self.comm)
-        if self.gather and self.rank == 0:
-            PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")
+        exists = self.comm.bcast(os.path.isfile(self.path) if self.rank == 0 else None, root=0)
+        self.created = resume_step is None or not exists
         self._pending: list[dict] = []
         self._written = 0
         self._snaps: list[tuple[str, float]] = []     # (group, time) of the step_<k> snapshots
-        if mode == "a":
-            self._truncate(resume_step)
-            self._attrs(n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml())
-        if mode == "w":
-            self._attrs(format_version=np.int64(FORMAT_VERSION), config=sim_cfg.to_toml(),
-                        percolated=False, n_ranks=np.int64(self.size))
-            for name in SERIES:
-                dtype = np.int64 if name in INT_SERIES else np.float64
-                self._call("create_dataset", f"series/{name}", shape=(0,), maxshape=(None,),
-                           chunks=(1024,), dtype=dtype)
+        self.gather = False
+        with self._file("w" if self.created else "a") as h5:
+            if self.gather and self.rank == 0:
+                PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")
+            if self.created:
+                self._attrs(h5, format_version=np.int64(FORMAT_VERSION), config=sim_cfg.to_toml(),
+                            percolated=False, n_ranks=np.int64(self.size))
+                for name in SERIES:
+                    dtype = np.int64 if name in INT_SERIES else np.float64
+                    if h5 is not None:
+                        h5.create_dataset(f"series/{name}", shape=(0,), maxshape=(None,), chunks=(1024,),
+                                          dtype=dtype)
+                write_blocks(h5, self.comm, self.gather, "mesh", mesh_blocks(lat))
+            else:
+                self._truncate(h5, resume_step)
+                self._attrs(h5, n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml())
 
     # ------------------------------------------------------------ primitives
-    def _call(self, method, *args, **kw):
-        if self.h5 is not None:
-            getattr(self.h5, method)(*args, **kw)
+    @contextmanager
+    def _file(self, mode: str = "a"):
+        with _EV_OUTPUT:
+            h5, self.gather = open_h5(self.path, mode, self.comm)
+            try:
+                yield h5
+            finally:
+                if h5 is not None:
+                    h5.close()
 
-    def _attrs(self, **attrs):
-        if self.h5 is not None:
+    @staticmethod
+    def _attrs(h5, **attrs):
+        if h5 is not None:
             for k, v in attrs.items():
-                self.h5.attrs[k] = v
+                h5.attrs[k] = v
 
-    def write_blocks(self, group: str, blocks: dict) -> None:
-        _EV_OUTPUT.begin()
-        write_blocks(self.h5, self.comm, self.gather, f"fields/{group}", blocks)
-        _EV_OUTPUT.end()
-
-    def _truncate(self, step: int) -> None:
-        names = self.comm.bcast(sorted(self.h5["fields"]) if self.h5 is not None and "fields" in self.h5
-                                else [], root=0)
+    def _truncate(self, h5, step: int) -> None:
+        names = self.comm.bcast(sorted(h5["fields"]) if h5 is not None and "fields" in h5 else [], root=0)
         for g in names:
             if g == "final" or (g.startswith("step_") and int(g[5:]) > step):
-                if self.h5 is not None:
-                    del self.h5[f"fields/{g}"]
+                if h5 is not None:
+                    del h5[f"fields/{g}"]
 
     def restore_series(self, series: dict) -> None:
         """Make ``/series`` hold exactly ``series`` (a restarted run's history, from its checkpoint)."""
         n = len(series["step"])
-        if self.rank == 0 and self.h5 is not None and "fields" in self.h5:
-            times = dict(zip(series["step"], series["time"]))
-            kept = sorted((int(g[5:]) for g in self.h5["fields"] if g.startswith("step_")))
-            self._snaps = [(f"step_{k}", float(times[k])) for k in kept if k in times]
-        for name in SERIES:
-            if self.h5 is None:
-                continue
-            if f"series/{name}" not in self.h5:
-                dtype = np.int64 if name in INT_SERIES else np.float64
-                self.h5.create_dataset(f"series/{name}", shape=(0,), maxshape=(None,), chunks=(1024,),
-                                       dtype=dtype)
-            ds = self.h5[f"series/{name}"]
-            ds.resize((n,))
-            if self.rank == 0 and n:
-                ds[:] = np.asarray(series[name], dtype=ds.dtype)
+        with self._file() as h5:
+            if self.rank == 0 and h5 is not None and "fields" in h5:
+                times = dict(zip(series["step"], series["time"]))
+                kept = sorted((int(g[5:]) for g in h5["fields"] if g.startswith("step_")))
+                self._snaps = [(f"step_{k}", float(times[k])) for k in kept if k in times]
+            for name in SERIES:
+                if h5 is None:
+                    continue
+                ds = h5[f"series/{name}"]
+                ds.resize((n,))
+                if self.rank == 0 and n:
+                    ds[:] = np.asarray(series[name], dtype=ds.dtype)
         self._written = n
         self._pending.clear()
 
     # ------------------------------------------------------------ run-level API
     def initial(self, sim) -> None:
-        self.write_blocks("initial", aperture_blocks(sim.lat, sim.state.r0))
+        with self._file() as h5:
+            write_blocks(h5, self.comm, self.gather, "fields/initial", aperture_blocks(sim.lat, sim.state.r0))
 
     def snapshot(self, group: str, sim) -> None:
         blocks = field_blocks(sim)
         blocks.update(aperture_blocks(sim.lat, sim.state.r))
-        self.write_blocks(group, blocks)
-        self.flush()
+        with self._file() as h5:
+            write_blocks(h5, self.comm, self.gather, f"fields/{group}", blocks)
+            self._write_rows(h5)
         if group.startswith("step_"):
             self._snaps = [(g, t) for g, t in self._snaps if g != group] + [(group, sim.state.time)]
         self._write_xdmf(sim, final=group == "final")
 
     def _write_xdmf(self, sim, final: bool) -> None:
-        """``run.xdmf`` beside ``run.h5``: every snapshot as a step of a temporal collection of 2D
-        structured grids (pores = cells with saturation and pressure; nodes with displacement)."""
+        """``run.xdmf`` beside ``run.h5``, rewritten atomically (see :func:`xdmf_text`)."""
         if self.rank != 0:
             return
         snaps = list(self._snaps)
         if final and not (snaps and snaps[-1][1] == sim.state.time):
             snaps.append(("final", sim.state.time))
-        n, l = sim.lat.n, sim.lat.l
-        h5name = os.path.basename(self.path)
-
-        def item(group, name, dims):
-            return (f'<DataItem Dimensions="{dims}" NumberType="Float" Precision="8" Format="HDF">'
-                    f'{h5name}:/fields/{group}/{name}</DataItem>')
-        grids = []
-        for group, t in snaps:
-            grids.append(f'''   <Grid Name="{group}" GridType="Uniform">
-    <Time Value="{t!r}"/>
-    <Topology TopologyType="2DCoRectMesh" Dimensions="{n + 1} {n + 1}"/>
-    <Geometry GeometryType="ORIGIN_DXDY">
-     <DataItem Dimensions="2" NumberType="Float" Format="XML">0 0</DataItem>
-     <DataItem Dimensions="2" NumberType="Float" Format="XML">{l!r} {l!r}</DataItem>
-    </Geometry>
-    <Attribute Name="saturation" AttributeType="Scalar" Center="Cell">{item(group, "saturation", f"{n} {n}")}</Attribute>
-    <Attribute Name="pressure" AttributeType="Scalar" Center="Cell">{item(group, "pressure", f"{n} {n}")}</Attribute>
-    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(group, "displacement_xyz", f"{n + 1} {n + 1} 3")}</Attribute>
-   </Grid>''')
-        text = ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n <Domain>\n'
-                '  <Grid Name="hmpnm" GridType="Collection" CollectionType="Temporal">\n'
-                + "\n".join(grids) + "\n  </Grid>\n </Domain>\n</Xdmf>\n")
         tmp = os.path.join(self.directory, "run.xdmf.tmp")
         with open(tmp, "w") as fh:
-            fh.write(text)
+            fh.write(xdmf_text(sim.lat.n, os.path.basename(self.path), snaps))
         os.replace(tmp, os.path.join(self.directory, "run.xdmf"))
 
     def append_series(self, row: dict) -> None:
         self._pending.append(row)
-        if len(self._pending) >= 256:
+        if len(self._pending) >= self.SERIES_BATCH:
             self.flush()
 
-    def flush(self) -> None:
+    def _write_rows(self, h5) -> None:
         if not self._pending:
             return
-        _EV_OUTPUT.begin()
         n0, n1 = self._written, self._written + len(self._pending)
         for name in SERIES:
-            if self.h5 is None:
+            if h5 is None:
                 continue
-            ds = self.h5[f"series/{name}"]
+            ds = h5[f"series/{name}"]
             ds.resize((n1,))
             if self.rank == 0:
                 ds[n0:n1] = np.array([r[name] for r in self._pending], dtype=ds.dtype)
         self._written = n1
         self._pending.clear()
-        if self.h5 is not None:
-            self.h5.flush()
-        _EV_OUTPUT.end()
+
+    def flush(self) -> None:
+        """Write the buffered series rows."""
+        if self._pending:
+            with self._file() as h5:
+                self._write_rows(h5)
 
     def close(self, sim=None) -> None:
+        """Write what is buffered and, with ``sim``, the final fields and the percolation flag."""
         if sim is not None:
             self.snapshot("final", sim)
-            self._attrs(percolated=bool(sim.state.percolated))
+            with self._file() as h5:
+                self._attrs(h5, percolated=bool(sim.state.percolated))
         self.flush()
-        if self.h5 is not None:
-            self.h5.close()
-            self.h5 = None

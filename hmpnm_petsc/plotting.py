@@ -17,7 +17,8 @@ import tomllib
 
 import numpy as np
 
-FORMAT_VERSION = 1          # the run.h5 layout this module reads (hmpnm_petsc.config.FORMAT_VERSION)
+FORMAT_VERSIONS = (1, 2)    # the run.h5 layouts this module reads (2 = hmpnm_petsc.config.FORMAT_VERSION;
+                            # version 1 lacks only /mesh, which nothing here reads)
 DPI = 100
 PNG_NAMES = ("saturation.png", "aperture_change.png", "p_in.png")
 
@@ -44,13 +45,13 @@ def run_file(path) -> str:
 def _open(path):
     import h5py
     try:
-        h5 = h5py.File(path, "r")
+        h5 = h5py.File(path, "r", locking=False)     # readable while a job writes it
     except OSError as exc:
         raise RunFileError(f"{path}: not a readable HDF5 file ({exc})") from None
     version = h5.attrs.get("format_version")
-    if version is None or int(version) != FORMAT_VERSION or "series" not in h5 or "config" not in h5.attrs:
+    if version is None or int(version) not in FORMAT_VERSIONS or "series" not in h5 or "config" not in h5.attrs:
         h5.close()
-        raise RunFileError(f"{path}: not an hmpnm run file of format version {FORMAT_VERSION} "
+        raise RunFileError(f"{path}: not an hmpnm run file of format version {' or '.join(map(str, FORMAT_VERSIONS))} "
                            f"(format_version = {version})")
     return h5
 

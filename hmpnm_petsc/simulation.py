@@ -21,7 +21,7 @@ from .lattice import EAST, NORTH, Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
 
-INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations",
+INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations", "flow_pc_setups",
               "n_open_contacts", "mech_iterations", "mech_ksp_iterations")
 FLOAT_SERIES = ("time", "p_in", "invaded_volume", "produced_volume", "saturation", "front_radius",
                 "flux_rescale",
@@ -104,14 +104,13 @@ class Simulation:
         res = self.flow.solve(k, s_pad, trapped_pad, p_pad, r_pad[..., EAST], r_pad[..., NORTH], p_pad)
         self.last_flow = res
 
-        _EV_INVASION.begin()
-        s = lat.pores(st.s)
-        any_filled = self._advance(s, res)
-        st.s.assemble()
-        lat.pores(st.p)[:] = lat.owned(res.p)
-        st.p.assemble()
-        full = s >= 1.0
-        _EV_INVASION.end()
+        with _EV_INVASION:
+            s = lat.pores(st.s)
+            any_filled = self._advance(s, res)
+            st.s.assemble()
+            lat.pores(st.p)[:] = lat.owned(res.p)
+            st.p.assemble()
+            full = s >= 1.0
         if any_filled:
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
@@ -161,6 +160,7 @@ class Simulation:
         for name in self._KEPT:
             getattr(self.state, name).copy(self._kept[name])
         self._kept_scalars = {name: getattr(self.state, name) for name in self._KEPT_SCALARS}
+        self._kept_flow = self.flow.memory()
 
     def restore_step_start(self) -> None:
         """Back to the state at the start of the step being taken (after a solver failure)."""
@@ -170,6 +170,9 @@ class Simulation:
             self._kept[name].copy(getattr(self.state, name))
         for name, value in self._kept_scalars.items():
             setattr(self.state, name, value)
+        # The solver's memory too: a checkpoint of this state must restart as the run would have
+        # gone on from it (the failed step may have rebuilt the preconditioner).
+        self.flow.restore_memory(self._kept_flow)
 
     def _advance(self, s, res) -> bool:
         """Time step and saturation update (MODEL.md 2.4); advances the clock.  True if a pore filled."""
@@ -217,6 +220,7 @@ class Simulation:
                    saturation=invaded / (lat.n * lat.n * lat.pore_volume),
                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
+                   flow_pc_setups=res.pc_setups,
                    front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
                    n_open_contacts=self.n_open,
                    mech_iterations=self.mechanics.iterations if self.mechanics else 0,
@@ -231,12 +235,6 @@ class Simulation:
     def wall_time(self) -> float:
         """Seconds since the run started (restarts included), agreed by all ranks."""
         return self.lat.max(_time.perf_counter() - self._t0)
-
-    def reset_preconditioners(self) -> None:
-        """Forget reused preconditioner data (at checkpoints, so that restarts continue exactly)."""
-        self.flow.reset_preconditioner()
-        if self.mechanics is not None:
-            self.mechanics.reset_preconditioner()
 
     # ------------------------------------------------------------ the loop
     def finished(self) -> bool:

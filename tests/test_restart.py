@@ -94,27 +94,168 @@ def test_checkpoint_of_another_configuration_or_version_refused(runs, tmp_path):
     assert proc.returncode == 2 and "format version 99" in proc.stderr
 
 
-def test_sigterm_then_restart_equals_uninterrupted(tmp_path):
-    case = BASE + ["--set", "lattice.n=36"]                  # long enough (~600 steps) to be hit mid-run
-    run_cli(["run", REF, "--output", str(tmp_path / "ref"), *case], np_=2)
-    out = tmp_path / "sig"
+def _all_series_equal(a, b):
+    """Every series but the wall time, bit for bit."""
+    assert sorted(a) == sorted(b)
+    for key in a:
+        if key != "wall_time":
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def _fields_equal(fa, fb, group="final"):
+    assert sorted(fa[group]) == sorted(fb[group])
+    for name in fa[group]:
+        np.testing.assert_array_equal(fa[group][name], fb[group][name], err_msg=f"{group}/{name}")
+
+
+SIGNAL_CASE = BASE + ["--set", "lattice.n=36"]          # ~600 steps: long enough to be hit mid-run
+
+
+@pytest.fixture(scope="module")
+def reference36(tmp_path_factory):
+    """The uninterrupted 2-rank N = 36 run the interrupted ones must reproduce."""
+    out = tmp_path_factory.mktemp("ref36") / "ref"
+    run_cli(["run", REF, "--output", str(out), *SIGNAL_CASE], np_=2)
+    return read_run(out)
+
+
+def _start(out, case, extra=()):
     cmd = MPIRUN + ["-n", "2", sys.executable, "-m", "hmpnm_petsc.cli", "run", REF, "--output", str(out),
-                    *case, "--set", "output.progress_seconds=0.05"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    step = 0
-    for line in proc.stdout:                                  # wait until the run is well under way
-        if line.startswith("step"):
-            step = int(line.split()[1])
-            if step >= 30:
-                break
+                    *case, "--set", "output.progress_seconds=0.05", *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_for_step(proc, step):
+    for line in proc.stdout:
+        if line.startswith("step") and int(line.split()[1]) >= step:
+            return int(line.split()[1])
+    raise AssertionError("the run ended before step %d" % step)
+
+
+def test_sigterm_at_a_random_step_then_restart_is_exact(reference36, tmp_path):
+    rng = np.random.default_rng()
+    target = int(rng.integers(5, 400))
+    out = tmp_path / "sig"
+    proc = _start(out, SIGNAL_CASE)
+    _wait_for_step(proc, target)
     proc.send_signal(signal.SIGTERM)
     rest = proc.communicate(timeout=120)[0]
     assert "stopped by signal" in rest, rest
     s_stop, _, a_stop = read_run(out)
-    full = read_run(tmp_path / "ref")[0]
-    assert not a_stop["percolated"] and 30 <= len(s_stop["step"]) < len(full["step"])
+    full, f_full, _ = reference36
+    assert not a_stop["percolated"] and target <= len(s_stop["step"]) < len(full["step"]), target
     run_cli(["run", "--restart", str(out)], np_=2)
-    _same(full, read_run(out)[0], rtol=1e-8)
+    cont, f_cont, _ = read_run(out)
+    _all_series_equal(full, cont)
+    _fields_equal(f_full, f_cont)
+
+
+def test_checkpoint_times_do_not_change_the_results(tmp_path):
+    """Checkpoints every 7, every 50 steps or never (but the first and last): the same run."""
+    runs = []
+    for every in (7, 50, 0):
+        out = tmp_path / f"every{every}"
+        run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=40", "--set", "lattice.seed=4",
+                 "--set", "output.progress_seconds=0", "--set", "checkpoint.every_seconds=0",
+                 "--set", f"checkpoint.every_steps={every}", "--set", "checkpoint.keep=1000"], np_=2)
+        runs.append(read_run(out))
+        written = [f for f in os.listdir(out / "checkpoints") if f.endswith(".h5")]
+        steps = len(runs[-1][0]["step"])
+        assert len(written) == 2 + ((steps - 1) // every if every else 0), written   # + step 0 and the end
+    assert sum(runs[0][0]["flow_pc_setups"]) > 3        # the kept preconditioner was rebuilt on the way
+    for series, fields, _ in runs[1:]:
+        _all_series_equal(runs[0][0], series)
+        _fields_equal(runs[0][1], fields)
+
+
+def test_restart_after_a_solver_failure_is_exact(reference36, tmp_path):
+    """The checkpoint written after a failed step holds the state and the solver memory at the
+    start of that step (a failed step may have rebuilt the preconditioner): restarted, the run is
+    the uninterrupted one."""
+    full, f_full, _ = reference36
+    setups = np.asarray(full["flow_pc_setups"])
+    fail = int(np.flatnonzero((setups > 0) & (np.asarray(full["step"]) > 20))[0])   # a step with a rebuild
+    out = tmp_path / "fail"
+    cmd = MPIRUN + ["-n", "2", sys.executable, os.path.join(ROOT, "tests", "mpi", "fail_at_step.py"), str(fail),
+                    "run", REF, "--output", str(out), *SIGNAL_CASE]
+    proc = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert f"mechanics SNES failed at step {fail}" in proc.stderr
+    assert f"last good state (step {fail - 1})" in proc.stderr
+    assert len(read_run(out)[0]["step"]) == fail - 1
+    run_cli(["run", "--restart", str(out)], np_=2)
+    cont, f_cont, _ = read_run(out)
+    _all_series_equal(full, cont)
+    _fields_equal(f_full, f_cont)
+
+
+def _ranks_of(proc):
+    """The rank processes mpirun started (its children)."""
+    out = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    return [int(pid) for pid in out]
+
+
+@pytest.mark.parametrize("truncate", [False, True], ids=["file-kept", "file-truncated"])
+def test_sigkill_at_random_moments_then_restart(reference36, tmp_path, truncate):
+    """Ranks killed with SIGKILL (a node failure) twice at random moments; the restart a user types
+    finishes with the uninterrupted run's series, whether or not run.h5 survived."""
+    rng = np.random.default_rng()
+    out = tmp_path / "kill"
+    full, f_full, _ = reference36
+    delays = []
+    proc = _start(out, SIGNAL_CASE, ["--set", "checkpoint.every_steps=10"])
+    for attempt in range(2):
+        _wait_for_step(proc, 1)                  # under way: the step-0 checkpoint exists
+        delays.append(float(rng.uniform(0.0, 1.5)))
+        try:
+            proc.wait(timeout=delays[-1])        # ended already: nothing to kill
+        except subprocess.TimeoutExpired:
+            for pid in _ranks_of(proc):
+                os.kill(pid, signal.SIGKILL)
+        proc.communicate(timeout=60)
+        if truncate and (out / "run.h5").exists():
+            with open(out / "run.h5", "r+b") as fh:
+                fh.truncate(os.path.getsize(out / "run.h5") // 2)
+        cmd = MPIRUN + ["-n", "2", sys.executable, "-m", "hmpnm_petsc.cli", "run", "--restart", str(out),
+                        "--set", "output.progress_seconds=0.05"]
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    text = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 0, (delays, text)
+    cont, f_cont, attrs = read_run(out)
+    _all_series_equal(full, cont)
+    _fields_equal(f_full, f_cont)
+    assert attrs["percolated"]
+    if truncate:                                  # the last restart always follows a truncation
+        assert "moved aside" in text and len(list(out.glob("run.h5.damaged*"))) >= 1, text
+        assert "series complete" in text or "rebuilt" in text, text
+
+
+def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
+    """A truncated run.h5 (deterministic version of the above): one line names where it went and
+    which snapshots were lost; the rebuilt file has the whole series and the later snapshots."""
+    import shutil
+    out = tmp_path / "dmg"
+    proc = _start(out, SIGNAL_CASE)
+    _wait_for_step(proc, 130)
+    proc.send_signal(signal.SIGTERM)
+    text = proc.communicate(timeout=120)[0]
+    stopped = int(text.split("stopped by signal at step ")[1].split(";")[0])
+    with open(out / "run.h5", "r+b") as fh:
+        fh.truncate(os.path.getsize(out / "run.h5") // 2)
+    proc = run_cli(["run", "--restart", str(out)], np_=2)
+    notes = [ln for ln in proc.stdout.splitlines() if "moved aside" in ln]
+    assert len(notes) == 1, proc.stdout
+    assert f"moved aside to {out / 'run.h5.damaged'}" in notes[0]
+    assert "snapshots lost: step_40, step_80, step_120" in notes[0]
+    assert (out / "run.h5.damaged").stat().st_size > 0
+    cont, f_cont, _ = read_run(out)
+    full, f_full, _ = reference36
+    _all_series_equal(full, cont)
+    later = [g for g in f_full if g.startswith("step_") and int(g[5:]) > stopped]
+    assert later and sorted(f_cont) == sorted(["initial", "final"] + later)
+    for group in later + ["final", "initial"]:
+        _fields_equal(f_full, f_cont, group)
+    shutil.rmtree(out)
 
 
 def test_walltime_stop_exit_4_and_continue(tmp_path):
@@ -131,6 +272,8 @@ def test_walltime_stop_exit_4_and_continue(tmp_path):
 
 
 def test_xdmf_references_existing_datasets(runs):
+    """run.xdmf points at datasets that exist with the sizes it declares (what ParaView makes of it
+    is tests/test_paraview.py)."""
     directory = runs / "full"
     root = ET.parse(directory / "run.xdmf").getroot()
     grids = root.findall(".//Grid[@GridType='Uniform']")
@@ -139,11 +282,36 @@ def test_xdmf_references_existing_datasets(runs):
         assert [g.get("Name") for g in grids][:len(steps)] == [f"step_{k}" for k in steps]
         n = 20
         for grid in grids:
-            assert grid.find("Topology").get("Dimensions") == f"{n + 1} {n + 1}"
+            topo = grid.find("Topology")
+            assert topo.get("TopologyType") == "Quadrilateral" and topo.get("NumberOfElements") == str(n * n)
+            assert grid.find("Geometry").get("GeometryType") == "XY"
             for item in grid.findall(".//DataItem[@Format='HDF']"):
                 fname, path = item.text.strip().split(":")
                 assert fname == "run.h5"
                 dims = tuple(int(d) for d in item.get("Dimensions").split())
-                assert h5[path].shape == dims, (path, h5[path].shape, dims)
+                assert h5[path].size == int(np.prod(dims)), (path, h5[path].shape, dims)
             times = float(grid.find("Time").get("Value"))
             assert times > 0
+        quads = h5["mesh/quadrilaterals"][:].reshape(-1, 4)
+        xy = h5["mesh/nodes_xy"][:].reshape(-1, 2)
+        l = 2e-3
+        # Cell i + N j is the pore P(i, j): its corners are the nodes around its centre.
+        centre = xy[quads].mean(axis=1)
+        j, i = np.divmod(np.arange(n * n), n)
+        np.testing.assert_allclose(centre, np.stack([(i + 0.5) * l, (j + 0.5) * l], axis=1), atol=1e-15)
+
+
+def test_finished_run_with_damaged_file_is_rebuilt(runs, tmp_path):
+    import shutil
+    done = tmp_path / "done"
+    shutil.copytree(runs / "full", done)
+    with open(done / "run.h5", "r+b") as fh:
+        fh.truncate(os.path.getsize(done / "run.h5") // 3)
+    proc = run_cli(["run", "--restart", str(done)], np_=2)
+    assert "nothing to do" in proc.stdout and "moved aside" in proc.stdout and "rebuilt" in proc.stdout
+    full, f_full, a_full = read_run(runs / "full")
+    again, f_again, a_again = read_run(done)
+    _all_series_equal(full, again)
+    _fields_equal(f_full, f_again, "final")
+    _fields_equal(f_full, f_again, "initial")
+    assert bool(a_again["percolated"])

@@ -1,0 +1,84 @@
+"""What a user sees in ParaView: a 2-rank coupled run opened with Debian's pvpython (ParaView 5.11)
+under xvfb-run, with both XDMF readers, every snapshot and the final state.  Never skipped: `make
+test` installs paraview and xvfb."""
+import json
+import os
+import shutil
+import subprocess
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import ROOT, small_case
+
+from hmpnm_petsc.plotting import default_magnification
+
+N = 16
+SCRIPT = os.path.join(ROOT, "tests", "paraview", "check_xdmf.py")
+
+
+@pytest.fixture(scope="module")
+def paraview_view(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("pv")
+    small_case(tmp, "run", [f"lattice.n={N}", "output.every=25"], np_=2)
+    directory = tmp / "run"
+    with h5py.File(directory / "run.h5", "r") as h5:
+        groups = sorted((g for g in h5["fields"] if g.startswith("step_")), key=lambda g: int(g[5:]))
+        if h5["series/step"][-1] % 25:
+            groups.append("final")
+        data = {g: {k: h5[f"fields/{g}/{k}"][:] for k in ("saturation", "pressure", "displacement_xyz")}
+                for g in groups}
+        a = tomllib_a(h5.attrs["config"])
+    scale = default_magnification(data[groups[-1]]["displacement_xyz"][..., :2], a)
+    shot = tmp / "saturation_warped.png"
+    for tool in ("xvfb-run", "pvpython"):
+        assert shutil.which(tool), f"{tool} not found: `make test` installs paraview and xvfb"
+    # An absolute path, as ParaView's file dialog gives (Xdmf3ReaderS mis-joins a bare file name).
+    proc = subprocess.run(["xvfb-run", "-a", "pvpython", SCRIPT, str(directory / "run.xdmf"), str(shot),
+                           repr(scale)], capture_output=True, text=True, timeout=300, cwd=str(tmp))
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads(lines[-1][7:]), groups, data, scale, shot, a
+
+
+def tomllib_a(text):
+    import tomllib
+    return float(tomllib.loads(text)["lattice"]["grain_radius"])
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS"])
+def test_paraview_reads_every_snapshot(paraview_view, reader):
+    result, groups, data, scale, _, a = paraview_view
+    steps = result[reader]
+    assert len(steps) == len(groups) >= 3, (len(steps), groups)
+    side = N * 2 * a
+    for step, group in zip(steps, groups):
+        assert step["points"] == (N + 1) ** 2 and step["cells"] == N * N, step
+        assert step["cell_arrays"]["saturation"] == [N * N, 1]
+        assert step["cell_arrays"]["pressure"] == [N * N, 1]
+        assert step["point_arrays"]["displacement"] == [(N + 1) ** 2, 3]
+        np.testing.assert_allclose(step["bounds"], [0, side, 0, side, 0, 0], atol=1e-12)
+        # This snapshot's own data, not another's.
+        d = data[group]
+        np.testing.assert_allclose(step["saturation_sum"], d["saturation"].sum(), rtol=1e-12)
+        np.testing.assert_allclose(step["pressure_sum"], d["pressure"].sum(), rtol=1e-12)
+        np.testing.assert_allclose(step["displacement_sum"], np.abs(d["displacement_xyz"]).sum(), rtol=1e-12)
+        # Warp By Vector moves the nodes within the lattice plane, by scale x displacement.
+        assert step["warp_out_of_plane"] == 0.0
+        assert step["warp_error"] < 1e-12 * side
+        umax = np.abs(d["displacement_xyz"]).max()
+        assert umax > 0 and step["warp_moved"] == pytest.approx(scale * umax, rel=1e-9)
+
+
+@pytest.mark.mpi
+def test_paraview_screenshot_is_not_blank(paraview_view):
+    import matplotlib.image as mpimg
+    shot = paraview_view[4]
+    img = mpimg.imread(shot)[..., :3]
+    background = img[2, 2]
+    lattice = np.any(np.abs(img - background) > 0.02, axis=-1)
+    colours = np.unique((img[lattice] * 255).astype(np.uint8), axis=0)
+    assert lattice.mean() > 0.25, lattice.mean()          # the lattice fills much of the view
+    assert len(colours) >= 8, len(colours)                # coloured by saturation, not one flat colour
