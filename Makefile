@@ -37,7 +37,8 @@ $(VENV)/.installed: pyproject.toml | system-packages
 setup: system-packages $(VENV)/.installed
 
 demo: setup
-	$(MPIRUN) -n $(NP) $(VENV)/bin/hmpnm run runs/reference.toml --output output/reference
+	@# --overwrite: `make demo` again replaces the previous demo run (a plain hmpnm run would refuse)
+	$(MPIRUN) -n $(NP) $(VENV)/bin/hmpnm run runs/reference.toml --output output/reference --overwrite
 
 test: setup
 	$(PY) -m pytest -q tests

@@ -1,7 +1,7 @@
 """Typed, validated run configuration.
 
 A run is described by a TOML file with the sections below; every key has a default equal to the
-paper's Table 1 (MODEL.md section 5), so an empty file is the reference case.  Values are SI.
+paper's Table 1 (docs/model.md section 11), so an empty file is the reference case.  Values are SI.
 ``Config.load(path, overrides)`` reads the file, applies ``section.key=value`` overrides (TOML
 syntax for the value, bare words taken as strings), checks every key, type and range, and returns
 frozen dataclasses.  Any problem raises :class:`ConfigError` with a message naming the key; the CLI
@@ -61,7 +61,7 @@ class RunConfig:
     end_time: float = 0.0           #: stop when t reaches this [s]; 0 = no limit
     end_volume: float = 0.0         #: stop when the injected volume q t reaches this [m^3]; 0 = no limit
     stop_at_percolation: bool = True
-    step_rule: str = "event"        #: "event": one pore fills per step; "batched": many (MODEL.md 2.4)
+    step_rule: str = "event"        #: "event": one pore fills per step; "batched": many (docs/model.md section 4)
     batch_fraction: float = 0.1     #: batched step: dt = fill time of the pore at this rank among the filling
     walltime: str = ""              #: "HH:MM:SS": checkpoint and exit (code 4) before this wall time
     ds_max: float = 1.0             #: cap on the saturation change of any pore in one step

@@ -1,6 +1,6 @@
 """Flow: conductances, interface throats, and the pressure solve with the rate constraint.
 
-MODEL.md section 2.  All per-throat arrays here live on the *padded* owned block (see lattice.py):
+docs/model.md sections 2-3.  All per-throat arrays here live on the *padded* owned block (see lattice.py):
 east throats in an array of shape (ny+2, nx+1), entry ``[jj, k]`` joining padded cells ``k`` and
 ``k+1`` of row ``jj``; north throats in (ny+1, nx+2), entry ``[k, ii]`` joining rows ``k`` and ``k+1``.
 The "lower" cell of a throat is the west (south) one.  Throats in the halo are computed redundantly
@@ -12,7 +12,7 @@ positive-definite system over all pores, with Dirichlet rows (outlet ring p = 0,
 frozen) decoupled by eliminating their columns.  The inlet pores share one pressure, so they are one
 *super-node*: the row of the inlet pore of lowest index carries the mass balance of the whole inlet
 (all throats leaving the inlet block, source q), its unknown is ``P_in``, and the other inlet rows are
-decoupled identities.  This is the constant-rate constraint of MODEL.md 2.3 in one solve per
+decoupled identities.  This is the constant-rate constraint of docs/model.md section 3 in one solve per
 active-set iteration instead of the two of the superposition ``Q0 + P_in Q1`` (same solution: both
 solve the same linear problem exactly).  The active set is then updated from the sign of the
 interface driving force until it is stable.
@@ -453,7 +453,7 @@ class PressureSolver:
             history.append(same)
             assemble = True
             if eq[1:].any():
-                # Cycle: solve once more with the union of the sets in the cycle (MODEL.md 2.3).
+                # Cycle: solve once more with the union of the sets in the cycle (docs/model.md section 3).
                 first = int(np.argmax(eq[1:]))
                 cycled = True
                 open_e, open_n = self._union(new_e, new_n, history[first:], th)

@@ -1,4 +1,4 @@
-"""Invasion: saturation update, time step, trapping and percolation (MODEL.md 2.4-2.6).
+"""Invasion: saturation update, time step, trapping and percolation (docs/model.md sections 4-6).
 
 Everything works on owned numpy blocks plus global reductions; the only exchange is the ghost
 layer of the reachability flags in :func:`find_trapped`.
@@ -135,5 +135,5 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
 
 
 def percolated(lat: Lattice, full: np.ndarray) -> bool:
-    """Breakthrough: some outlet-ring pore is full (MODEL.md 2.6)."""
+    """Breakthrough: some outlet-ring pore is full (docs/model.md section 6)."""
     return lat.any((full & lat.owned(lat.outlet)).any())

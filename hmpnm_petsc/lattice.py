@@ -1,6 +1,6 @@
 """The distributed lattice: PETSc DMDAs, ownership, index maps and the disorder draw.
 
-Geometry (MODEL.md section 1): N x N pores ``P(i,j)`` centred at ``((i+1/2) 2a, (j+1/2) 2a)``,
+Geometry (docs/model.md section 1): N x N pores ``P(i,j)`` centred at ``((i+1/2) 2a, (j+1/2) 2a)``,
 (N+1) x (N+1) grain centres (nodes) ``G(i,j)`` at ``(2a i, 2a j)``.  Every pore owns the data of its
 *east* throat ``P(i,j)-P(i+1,j)`` (the x-throat) and its *north* throat ``P(i,j)-P(i,j+1)`` (the
 y-throat); these ride as the two dof of a companion DMDA with the same decomposition.  The node DMDA
@@ -40,7 +40,7 @@ def philox_uniform(seed: int, start: int, count: int) -> np.ndarray:
 def draw_apertures(n: int, a: float, disorder: float, seed: int, rows_x, rows_y, cols_x, cols_y):
     """Initial throat radii r [m] for the owned part of the x- and y-throat grids.
 
-    Throat k (global numbering of MODEL.md section 1) gets ``r_k = a/2 (1 + lambda (2 u_k - 1))``
+    Throat k (global numbering of docs/model.md section 1) gets ``r_k = a/2 (1 + lambda (2 u_k - 1))``
     with ``u_k`` the k-th number of :func:`philox_uniform`.  x-throats occupy k in [0, N(N-1)),
     y-throats k in [N(N-1), 2N(N-1)).  The owned x-throat block is rows ``rows_x`` by columns
     ``cols_x`` of the (N, N-1) grid; the y block likewise of the (N-1, N) grid.  The loop runs over
@@ -234,7 +234,7 @@ class FixedPattern:
     pressure super-node, which couples to every pore around the inlet); its slots are ignored.
     ``nglob`` is the global number of rows.  The CSR pattern is preallocated exactly and never grows
     (NEW_NONZERO_ALLOCATION_ERR).  mpiaij even on one rank: hypre on seqaij corrupts the heap on
-    re-setup (DESIGN.md pitfalls).
+    re-setup (seen with Debian's PETSc 3.18).
 
     ``fill(slot_values, long_values)`` writes the values straight into the CSR value array: the
     position of every slot entry is computed once here, so an assembly costs one scatter per slot
@@ -343,7 +343,7 @@ class _OwnershipMap:
 
 
 def inlet_indices(n: int):
-    """The i (and j) values of the inlet block (MODEL.md section 1)."""
+    """The i (and j) values of the inlet block (docs/model.md section 1)."""
     if n % 2 == 0:
         c = [n // 2 - 1, n // 2]
     else:

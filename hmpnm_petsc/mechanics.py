@@ -1,4 +1,4 @@
-"""Mechanics: Hertzian block-spring model of the grains, SNES solve, aperture update (MODEL.md 3).
+"""Mechanics: Hertzian block-spring model of the grains, SNES solve, aperture update (docs/model.md section 10).
 
 Grains sit on the (N+1) x (N+1) node DMDA (dof 2: u_x, u_y [m]); the outer ring of nodes is fixed.
 Springs are the grain contacts: horizontal ``hx(i,j)`` joins ``G(i,j)-G(i+1,j)``, vertical ``hy(i,j)``
@@ -61,13 +61,13 @@ def contact_stiffness(h, modulus: float, a: float, k_floor: float):
 
 
 def aperture(h, r_init, h0: float, l: float):
-    """Throat radius [m] at contraction h of the spring it crosses (MODEL.md 3.4, Eq. 3 integrated):
+    """Throat radius [m] at contraction h of the spring it crosses (docs/model.md section 10, aperture update, Eq. 3 integrated):
     ``r = r_init + (sqrt(l^2 + (l - h)^2) - sqrt(l^2 + (l - h0)^2)) / 2``."""
     return r_init + 0.5 * (np.sqrt(l * l + (l - h) ** 2) - math.sqrt(l * l + (l - h0) ** 2))
 
 
 def pore_forces(p_pad: np.ndarray, nny: int, nnx: int, a: float, t: float):
-    """Pore-pressure force (f_x, f_y) [N] on each owned node, MODEL.md 3.2.
+    """Pore-pressure force (f_x, f_y) [N] on each owned node, docs/model.md section 10, pore forces.
 
     ``p_pad`` is the padded pore pressure block (halo 1, zero outside the lattice); node (i, j) of the
     owned node block touches pores (i-1, j-1), (i, j-1), (i-1, j), (i, j).

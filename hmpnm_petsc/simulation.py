@@ -1,6 +1,6 @@
 """The coupled step loop: owns the state, calls flow, invasion (and mechanics) in order.
 
-One step (MODEL.md section 4): classify throats and solve the pressure with the rate constraint,
+One step (docs/model.md section 8): classify throats and solve the pressure with the rate constraint,
 take the event time step and update saturations, detect trapping, check percolation, then let the
 mechanics (when enabled) move the grains and update the apertures for the next step.
 """
@@ -130,7 +130,7 @@ class Simulation:
         limit = self.cfg.mechanics.max_aperture_step
         r = lat.throats(st.r)
         if limit > 0 and self.n_open > 0:
-            # Open contacts make the one-pass coupling chatter (MODEL.md 3.3): let each aperture move
+            # Open contacts make the one-pass coupling chatter (docs/model.md section 10, chatter): let each aperture move
             # by at most `limit` of itself per step, so it follows the mechanics over a few steps.
             target = r + np.clip(target - r, -limit * r, limit * r)
         r[:] = target
@@ -175,7 +175,7 @@ class Simulation:
         self.flow.restore_memory(self._kept_flow)
 
     def _advance(self, s, res) -> bool:
-        """Time step and saturation update (MODEL.md 2.4); advances the clock.  True if a pore filled."""
+        """Time step and saturation update (docs/model.md section 4); advances the clock.  True if a pore filled."""
         lat, st, run = self.lat, self.state, self.cfg.run
         dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max)
         dt, filled = self._cap_to_end(dt, filled)

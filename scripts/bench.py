@@ -301,7 +301,7 @@ def main() -> None:
          f"set-up; pressure preconditioner {', '.join(pcs)}); '*' = percolated during timing. "
          "speedup = total(1 rank) / total(this row).")
     emit()
-    # The batched step (MODEL.md 2.4) at the largest size on 2 ranks: what a long run pays per step.
+    # The batched step (docs/model.md section 4) at the largest size on 2 ranks: what a long run pays per step.
     nb = max(sizes)
     batched_step = None
     if batched_sizes and 2 in args.ranks:

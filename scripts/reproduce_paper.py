@@ -7,7 +7,7 @@ Runs every case of runs/ that the paper's figures need (reference, stiff, low IF
 sweep, the rigid counterpart, the single-phase injection, the fracturing-onset case) with
 ``mpirun -n NP hmpnm run``, then draws docs/figures/*.png in the paper's arrangement and writes
 docs/results.md: the figures, a table of every case's summary, and a discussion of each trend of
-MODEL.md section 5 whose numbers (and verdicts) are computed here from the runs, never typed in.
+docs/model.md section 11 whose numbers (and verdicts) are computed here from the runs, never typed in.
 ``--reuse`` keeps runs that already finished in OUT.  About 5 minutes on 2 ranks of this machine.
 The viscosity sweep is also run for two more seeds, since the saturation at percolation of one
 network is a noisy single event.
@@ -253,12 +253,12 @@ displacement" is the largest grain displacement over the whole run (series `max_
 ## Fig. 5: soft against stiff grains
 ![soft vs stiff](figures/fig5_soft_stiff.png)
 
-Trend 1 (MODEL.md section 5): the same radial invasion pattern, the same inlet pressure at first and a
+Trend 1 (docs/model.md section 11): the same radial invasion pattern, the same inlet pressure at first and a
 lower one later in the soft medium, large deformation only in the soft medium.
 - First step: P_in differs by {first_diff:.1e} (relative) between soft and stiff: the mechanics acts after
   the first pressure solve, so they agree exactly. {verdict(first_diff < 1e-6)}.
 - Second half of the injection: the mean P_in of the soft medium is {100 * (1 - late_ratio):.1f} % below the
-  stiff one (MODEL.md's serial check: about 4.5 %). The pore-opening effect {verdict(late_ratio < 0.98)}.
+  stiff one (the specification's serial check: about 4.5 %). The pore-opening effect {verdict(late_ratio < 0.98)}.
 - Saturation at percolation: {ref[0]['saturation'][-1]:.3f} (soft) and {stiff[0]['saturation'][-1]:.3f}
   (stiff): nearly the same pattern, {verdict(abs(ref[0]['saturation'][-1] - stiff[0]['saturation'][-1]) < 0.05)}.
 - Largest displacement: {disp_ratio:.0f} times larger in the soft medium. {verdict(disp_ratio > 10)}.
@@ -269,12 +269,12 @@ lower one later in the soft medium, large deformation only in the soft medium.
 ![IFT](figures/fig6_ift.png)
 
 Trend 2: the inlet pressure is lower from the very start, the deformation smaller.
-- First step: P_in at 10 mN/m is {ift_first:.2f} of that at 45 mN/m (MODEL.md: about half).
+- First step: P_in at 10 mN/m is {ift_first:.2f} of that at 45 mN/m (specification: about half).
   {verdict(ift_first < 0.7)}.
 - Largest displacement: {ift_disp:.2f} of the reference. {verdict(ift_disp < 1)}.
 - Pattern: saturation at percolation {low[0]['saturation'][-1]:.3f} against {ref[0]['saturation'][-1]:.3f}. The
   paper says the pattern barely changes; under this model the lower capillary disorder stabilises the
-  front (MODEL.md expects about 0.6 against 0.5). This is a difference from the paper.
+  front (the specification expects about 0.6 against 0.5). This is a difference from the paper.
 
 ## Fig. 7: viscosity sweep
 ![viscosity sweep](figures/fig7_viscosity.png)
@@ -290,7 +290,7 @@ Trend 3: from narrow viscous fingers (M = 0.01) to stable displacement (M = 10).
   {verdict(pins[-1] > pins[0])}.
 - Largest displacement: {', '.join(f'{v * 1e6:.0f}' for v in disps)} um. The paper reports little deformation at
   low mu_in; here it is {disps[0] / disps[-1]:.2f} of the M = 10 value: the capillary jump at the front loads the
-  grains whatever the viscosity (MODEL.md section 5), so this part of the trend is a difference from
+  grains whatever the viscosity (docs/model.md section 11), so this part of the trend is a difference from
   the paper at q = 1e-6 (see runs/rate10x.toml for the regime where the viscous drop dominates).
 
 ## Single-phase injection
@@ -306,7 +306,7 @@ and more uniformly than the two-phase reference:
 ## Fracturing onset
 At sigma0 = 250 Pa (E* = 50 kPa) up to {fo[3]['max_open_contacts']} contacts open around the inlet, the onset of
 fluid-driven fracturing; the mean P_in in the second half is {100 * (1 - fo_late):.1f} % below the stiff medium's
-(MODEL.md: 8-16 % with a few open contacts).
+(specification: 8-16 % with a few open contacts).
 """
     with open(out_md, "w") as fh:
         fh.write(text)

@@ -58,6 +58,16 @@ def small_case(tmp_path, name, sets, np_=1, extra=()):
     return read_run(out)
 
 
+def pytest_collection_modifyitems(items):
+    """Mark as ``mpi`` every test parametrized with more than one rank (``np_``), so that
+    ``pytest -m "not mpi"`` is the fast serial subset; modules whose tests all run under mpirun
+    set ``pytestmark = pytest.mark.mpi`` themselves."""
+    for item in items:
+        params = getattr(item, "callspec", None)
+        if params is not None and (params.params.get("np_") or 1) > 1:
+            item.add_marker(pytest.mark.mpi)
+
+
 @pytest.fixture(scope="session")
 def rootdir():
     return ROOT

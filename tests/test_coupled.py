@@ -6,9 +6,11 @@ from hmpnm_petsc.config import Config
 
 from conftest import small_case
 
+pytestmark = pytest.mark.mpi          # every test here runs the code under mpirun
+
 
 def test_very_stiff_grains_reproduce_the_rigid_network(tmp_path):
-    """MODEL.md section 5 trend 4: E* -> infinity is the rigid network."""
+    """docs/model.md section 11 trend 4: E* -> infinity is the rigid network."""
     rigid, _, _ = small_case(tmp_path, "rigid", ["lattice.n=20", "mechanics.enabled=false"])
     stiff, _, _ = small_case(tmp_path, "stiff", ["lattice.n=20", "mechanics.modulus=5e9"])
     assert len(stiff["p_in"]) == len(rigid["p_in"])
@@ -25,7 +27,7 @@ def reference_pair(tmp_path_factory):
 
 
 def test_pore_opening_effect_reference_case(reference_pair):
-    """MODEL.md section 5 trend 1: same P_in at the first step, lower in the soft medium later,
+    """docs/model.md section 11 trend 1: same P_in at the first step, lower in the soft medium later,
     and the throats next to the inlet widen."""
     (soft, fs, attrs), (stiff, _, _) = reference_pair
     assert soft["p_in"][0] == pytest.approx(stiff["p_in"][0], rel=1e-6)
@@ -102,7 +104,7 @@ def test_rigid_run_has_zero_mechanics_fields(tmp_path):
 
 
 def test_batched_step_keeps_mass_and_saturation_at_percolation(reference_pair, tmp_path):
-    """MODEL.md 2.4: the batched step places many pores per step; the volume balance stays exact and
+    """docs/model.md section 4: the batched step places many pores per step; the volume balance stays exact and
     the saturation at percolation of the reference case moves by less than 2 % against the event step."""
     (event, _, attrs), _ = reference_pair
     batched, _, battrs = small_case(tmp_path, "batched", ["run.step_rule=batched"], np_=2)

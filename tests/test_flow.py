@@ -108,7 +108,7 @@ def test_volume_balance_past_breakthrough(tmp_path):
 
 
 def test_viscous_fingering_vs_stable_displacement(tmp_path):
-    """MODEL.md section 5 trend 3: M = 0.01 fingers (low saturation at percolation), M = 10 does not."""
+    """docs/model.md section 11 trend 3: M = 0.01 fingers (low saturation at percolation), M = 10 does not."""
     sat = {}
     for mu in (1e-5, 1e-2):
         sat[mu] = np.mean([small_case(tmp_path, f"m{mu}_{seed}", ["lattice.n=24", f"lattice.seed={seed}",

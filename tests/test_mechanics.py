@@ -20,7 +20,7 @@ def make(n=10, sets=()):
 def test_contact_law_and_h0():
     E, a = 5e4, 1e-3
     h0 = initial_contraction(1e3, E, a, 2e-3, 2e-3)
-    assert h0 == pytest.approx(1.9e-4, rel=0.02)                    # MODEL.md 3.1: 0.19 mm
+    assert h0 == pytest.approx(1.9e-4, rel=0.02)                    # docs/model.md section 10: 0.19 mm
     assert initial_contraction(1e3, 5e6, a, 2e-3, 2e-3) == pytest.approx(9e-6, rel=0.03)
     assert hertz_force(h0, E, a) == pytest.approx(1e3 * 2e-3 * 2e-3, rel=1e-12)
     h = np.linspace(1e-6, 1e-4, 7)

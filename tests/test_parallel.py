@@ -6,6 +6,8 @@ import pytest
 
 from conftest import run_cli, run_mpi_script, small_case
 
+pytestmark = pytest.mark.mpi          # every test here runs the code under mpirun
+
 CASE = ["lattice.n=24", "lattice.seed=5", "mechanics.enabled=false"]   # rigid lattice
 
 

@@ -14,6 +14,8 @@ from conftest import ROOT, small_case
 
 from hmpnm_petsc.plotting import default_magnification
 
+pytestmark = pytest.mark.mpi          # every test here runs the code under mpirun
+
 N = 16
 SCRIPT = os.path.join(ROOT, "tests", "paraview", "check_xdmf.py")
 

@@ -11,6 +11,8 @@ import pytest
 
 from conftest import ENV, MPIRUN, ROOT, read_run, run_cli
 
+pytestmark = pytest.mark.mpi          # every test here runs the code under mpirun
+
 BASE = ["--set", "lattice.n=20", "--set", "lattice.seed=4", "--set", "output.progress_seconds=0",
         "--set", "checkpoint.every_steps=25", "--set", "output.every=40"]
 REF = os.path.join(ROOT, "runs", "reference.toml")

@@ -41,6 +41,7 @@ def test_fixed_pattern_fill_matches_dense():
         np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.mpi
 @pytest.mark.parametrize("np_", [2, 3, 4])
 def test_chain_subdomains_hold_whole_chains_and_solve_exactly(np_):
     """Every unknown in exactly one subdomain, every chain on one rank, and so one CG iteration

@@ -1,4 +1,4 @@
-"""The paper's trends (MODEL.md section 5) on a CI-sized lattice: N = 24, seeds 1-3, run files of runs/.
+"""The paper's trends (docs/model.md section 11) on a CI-sized lattice: N = 24, seeds 1-3, run files of runs/.
 
 Each case is run in-process (serially) from its run file with only the lattice size and seed changed.
 """
