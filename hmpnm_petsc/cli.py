@@ -452,7 +452,10 @@ def _info(args) -> int:
         table = format_summary(summary(args.directory))
     except RunFileError as exc:
         return _serial_fail(str(exc))
-    print(table, flush=True)
+    try:
+        print(table, flush=True)
+    except BrokenPipeError:                     # `hmpnm info DIR | head`: the reader left, fine
+        sys.stderr.close()
     return EXIT_OK
 
 

@@ -53,6 +53,8 @@ class MechanicsConfig:
     r_max: float = 1.0              #: aperture ceiling, as a fraction of a
     k_min: float = 1.0e-6           #: floor stiffness of open contacts, as a fraction of K(h0)
     max_aperture_step: float = 0.01  #: while contacts are open, |dr| <= this * r per step; 0 = no limit
+    warn_displacement: float = 0.5  #: warn (once) when a grain has moved by more than this many spacings l
+    warn_contraction: float = 0.5   #: warn (once) when a contact overlaps by more than this fraction of a
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,7 @@ class CheckpointConfig:
 @dataclass(frozen=True)
 class OutputConfig:
     every: int = 0                  #: snapshot every this many steps; 0 = none (final fields always)
+    precision: str = "double"       #: snapshot fields: "double" (float64) or "single" (float32); checkpoints are always double
     progress_seconds: float = 5.0   #: seconds between rank-0 progress lines; 0 = silent
 
 
@@ -318,6 +321,9 @@ def _validate(cfg: Config) -> None:
     need(0 < cfg.solver.mech_atol < 1, "solver.mech_atol", "must be in (0, 1)")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
+    need(cfg.output.precision in ("double", "single"), "output.precision", "must be 'double' or 'single'")
+    need(cfg.mechanics.warn_displacement > 0, "mechanics.warn_displacement", "must be > 0")
+    need(cfg.mechanics.warn_contraction > 0, "mechanics.warn_contraction", "must be > 0")
     need(cfg.output.progress_seconds >= 0, "output.progress_seconds", "must be >= 0")
 
 

@@ -140,6 +140,7 @@ class MechanicsSolver:
         self._p_pad = None
         self._forces_of = self._forces = None
         self._n_open = 0
+        self.max_contraction = self.h0      #: largest contraction h [m] of the last solve
         self.snes = PETSc.SNES().create(comm=lat.comm)
         self.snes.setOptionsPrefix("mech_")
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
@@ -266,10 +267,18 @@ class MechanicsSolver:
         # not on |u|: on a long chain the displacements of closed contacts add up, so |u| > l/2 is
         # legitimate at N = 256 (batched reference run, 0 open contacts, |u| = 1.0 mm at step 321).
         hx, hy = self.spring_fields()
-        self._n_open = lat.isum((hx <= 0).sum() + (hy <= 0).sum())
         mins = [h.min() for h in (hx, hy) if h.size]
+        maxs = [h.max() for h in (hx, hy) if h.size]
         local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
-        gap = lat.max(local if np.isfinite(local) else np.inf)
+        # One reduction for the open contacts, the widest gap and the largest contraction.
+        packed = np.array([(hx <= 0).sum() + (hy <= 0).sum(), local if np.isfinite(local) else np.inf,
+                           max(maxs) if maxs else 0.0])
+        total = np.empty(3)
+        lat.mpi.Allreduce(packed[:1].copy(), total[:1])
+        lat.mpi.Allreduce(packed[1:].copy(), total[1:], op=_MAX())
+        self._n_open = int(total[0])
+        gap = total[1]
+        self.max_contraction = float(total[2])
         if not np.isfinite(gap) or gap > 0.5 * self.l:
             raise SolverError("mechanics SNES", step, "floating chain segment",
                               f"an open contact gapes by {gap:.3e} m > l/2: a segment between two open "
@@ -307,3 +316,8 @@ class MechanicsSolver:
         exists_e = r0[..., EAST] > 0
         exists_n = r0[..., NORTH] > 0
         return np.where(exists_e, r_e, 0.0), np.where(exists_n, r_n, 0.0)
+
+
+def _MAX():
+    from mpi4py import MPI
+    return MPI.MAX

@@ -139,7 +139,8 @@ def mesh_blocks(lat) -> dict:
 
 
 def xdmf_text(n: int, h5name: str, snapshots) -> str:
-    """``run.xdmf``: a temporal collection with one grid per snapshot ``(group, time)``.
+    """``run.xdmf``: a temporal collection with one grid per snapshot ``(group, time, bytes)``,
+    ``bytes`` the size of its floats (8 or 4, ``output.precision``).
 
     Every grid is the quadrilateral mesh of /mesh (XY geometry, so ParaView puts the lattice in the
     x-y plane), with the pores as cells (saturation, pressure) and the grains as points
@@ -147,19 +148,19 @@ def xdmf_text(n: int, h5name: str, snapshots) -> str:
     Checked with Debian's ParaView 5.11, both its XDMF Reader and Xdmf3ReaderS (tests/test_paraview.py)."""
     cells, points = n * n, (n + 1) ** 2
 
-    def item(path, dims, number="Float"):
-        return (f'<DataItem Dimensions="{dims}" NumberType="{number}" Precision="8" Format="HDF">'
+    def item(path, dims, number="Float", precision=8):
+        return (f'<DataItem Dimensions="{dims}" NumberType="{number}" Precision="{precision}" Format="HDF">'
                 f'{h5name}:{path}</DataItem>')
     grids = []
-    for group, t in snapshots:
+    for group, t, b in snapshots:
         f = f"/fields/{group}"
         grids.append(f'''   <Grid Name="{group}" GridType="Uniform">
     <Time Value="{t!r}"/>
     <Topology TopologyType="Quadrilateral" NumberOfElements="{cells}">{item("/mesh/quadrilaterals", f"{cells} 4", "Int")}</Topology>
     <Geometry GeometryType="XY">{item("/mesh/nodes_xy", f"{points} 2")}</Geometry>
-    <Attribute Name="saturation" AttributeType="Scalar" Center="Cell">{item(f + "/saturation", cells)}</Attribute>
-    <Attribute Name="pressure" AttributeType="Scalar" Center="Cell">{item(f + "/pressure", cells)}</Attribute>
-    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(f + "/displacement_xyz", f"{points} 3")}</Attribute>
+    <Attribute Name="saturation" AttributeType="Scalar" Center="Cell">{item(f + "/saturation", cells, precision=b)}</Attribute>
+    <Attribute Name="pressure" AttributeType="Scalar" Center="Cell">{item(f + "/pressure", cells, precision=b)}</Attribute>
+    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(f + "/displacement_xyz", f"{points} 3", precision=b)}</Attribute>
    </Grid>''')
     return ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n <Domain>\n'
             '  <Grid Name="hmpnm" GridType="Collection" CollectionType="Temporal">\n'
@@ -213,7 +214,9 @@ class Writer:
         self.created = resume_step is None or not exists
         self._pending: list[dict] = []
         self._written = 0
-        self._snaps: list[tuple[str, float]] = []     # (group, time) of the step_<k> snapshots
+        self._snaps: list[tuple[str, float, int]] = []     # (group, time, float bytes) of the step_<k> snapshots
+        # Snapshot fields in float32 halve the output (output.precision); checkpoints stay float64.
+        self.float_type = np.float32 if sim_cfg.output.precision == "single" else np.float64
         self.gather = False
         with self._file("w" if self.created else "a") as h5:
             if self.gather and self.rank == 0:
@@ -262,7 +265,8 @@ class Writer:
             if self.rank == 0 and h5 is not None and "fields" in h5:
                 times = dict(zip(series["step"], series["time"]))
                 kept = sorted((int(g[5:]) for g in h5["fields"] if g.startswith("step_")))
-                self._snaps = [(f"step_{k}", float(times[k])) for k in kept if k in times]
+                self._snaps = [(f"step_{k}", float(times[k]), h5[f"fields/step_{k}/saturation"].dtype.itemsize)
+                               for k in kept if k in times]
             for name in SERIES:
                 if h5 is None:
                     continue
@@ -274,18 +278,25 @@ class Writer:
         self._pending.clear()
 
     # ------------------------------------------------------------ run-level API
+    def _cast(self, blocks: dict) -> dict:
+        return {name: (shape, rows, cols, data.astype(self.float_type, copy=False))
+                for name, (shape, rows, cols, data) in blocks.items()}
+
     def initial(self, sim) -> None:
         with self._file() as h5:
-            write_blocks(h5, self.comm, self.gather, "fields/initial", aperture_blocks(sim.lat, sim.state.r0))
+            write_blocks(h5, self.comm, self.gather, "fields/initial",
+                         self._cast(aperture_blocks(sim.lat, sim.state.r0)))
 
     def snapshot(self, group: str, sim) -> None:
         blocks = field_blocks(sim)
         blocks.update(aperture_blocks(sim.lat, sim.state.r))
+        blocks = self._cast(blocks)
         with self._file() as h5:
             write_blocks(h5, self.comm, self.gather, f"fields/{group}", blocks)
             self._write_rows(h5)
         if group.startswith("step_"):
-            self._snaps = [(g, t) for g, t in self._snaps if g != group] + [(group, sim.state.time)]
+            self._snaps = [sn for sn in self._snaps if sn[0] != group] + \
+                [(group, sim.state.time, np.dtype(self.float_type).itemsize)]
         self._write_xdmf(sim, final=group == "final")
 
     def _write_xdmf(self, sim, final: bool) -> None:
@@ -294,7 +305,7 @@ class Writer:
             return
         snaps = list(self._snaps)
         if final and not (snaps and snaps[-1][1] == sim.state.time):
-            snaps.append(("final", sim.state.time))
+            snaps.append(("final", sim.state.time, np.dtype(self.float_type).itemsize))
         tmp = os.path.join(self.directory, "run.xdmf.tmp")
         with open(tmp, "w") as fh:
             fh.write(xdmf_text(sim.lat.n, os.path.basename(self.path), snaps))

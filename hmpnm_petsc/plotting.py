@@ -86,7 +86,8 @@ def summary(path) -> dict:
       percolation time when ``percolated``); ``percolation_time`` the same, or None if not
       percolated; ``saturation`` last row of ``series/saturation`` (at percolation when percolated);
       ``injected_volume`` q * time [m^3]; ``p_in_final``, ``p_in_max`` [Pa]; ``max_displacement``
-      max of ``series/max_displacement`` [m]; ``max_aperture_change`` max of
+      max of ``series/max_displacement`` [m]; ``max_contraction`` max of ``series/max_contraction``
+      [m] (None for format version 1); ``max_aperture_change`` max of
       ``series/max_aperture_change`` [m]; ``max_open_contacts`` max of ``series/n_open_contacts``;
       ``wall_time`` last row of ``series/wall_time`` [s]; ``n_ranks``; ``n`` pores per side;
       ``config`` the resolved configuration as a dict (``tomllib.loads`` of the ``config`` attribute);
@@ -111,6 +112,7 @@ def summary(path) -> dict:
             "p_in_final": _last(s, "p_in"),
             "p_in_max": _max(s, "p_in"),
             "max_displacement": _max(s, "max_displacement"),
+            "max_contraction": _max(s, "max_contraction") if "max_contraction" in s else None,
             "max_aperture_change": _max(s, "max_aperture_change"),
             "max_open_contacts": int(opened.max()) if len(opened) else None,
             "wall_time": _last(s, "wall_time"),
@@ -150,6 +152,7 @@ def format_summary(s: dict) -> str:
         ("final P_in [Pa]", _num(s["p_in_final"], ".6g")),
         ("max P_in [Pa]", _num(s["p_in_max"], ".6g")),
         ("max displacement [m]", _num(s["max_displacement"], ".4g")),
+        ("max contraction [m]", _num(s["max_contraction"], ".4g")),
         ("max aperture change [m]", _num(s["max_aperture_change"], ".4g")),
         ("max open contacts", _num(s["max_open_contacts"], "d")),
         ("wall time [s]", _num(s["wall_time"], ".2f")),

@@ -25,7 +25,7 @@ INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iter
               "n_open_contacts", "mech_iterations", "mech_ksp_iterations")
 FLOAT_SERIES = ("time", "p_in", "invaded_volume", "produced_volume", "saturation", "front_radius",
                 "flux_rescale",
-                "max_displacement", "mean_aperture_change", "max_aperture_change", "wall_time")
+                "max_displacement", "max_contraction", "mean_aperture_change", "max_aperture_change", "wall_time")
 SERIES = INT_SERIES + FLOAT_SERIES
 
 
@@ -226,11 +226,35 @@ class Simulation:
                    mech_iterations=self.mechanics.iterations if self.mechanics else 0,
                    mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
                    **self.deformation_measures(),
+                   max_contraction=self.mechanics.max_contraction if self.mechanics else 0.0,
                    wall_time=self.wall_time())
+        self._warn_large_deformation(row)
         for key in SERIES:
             self.series[key].append(row[key])
         if self.writer is not None:
             self.writer.append_series(row)
+
+    def _warn_large_deformation(self, row: dict) -> None:
+        """Say once, in the run's output, where the small-displacement lattice strains: the lattice
+        stays topologically fixed and contacts follow Hertz whatever the displacement, so grain
+        displacements of a sizeable part of a spacing (long chains at large N) or overlaps of a
+        sizeable part of a grain radius are outside what the model describes (docs/model.md 10)."""
+        m = self.cfg.mechanics
+        if self.mechanics is None:
+            return
+        warned = self.__dict__.setdefault("_warned", set())
+        checks = (("displacement", row["max_displacement"], m.warn_displacement * self.lat.l,
+                   f"{m.warn_displacement:g} grain spacings", self.lat.l, "l"),
+                  ("contraction", row["max_contraction"], m.warn_contraction * self.lat.a,
+                   f"{m.warn_contraction:g} a", self.lat.a, "a"))
+        for name, value, limit, text, unit, label in checks:
+            if name not in warned and value > limit:
+                warned.add(name)
+                what = "a grain has moved by" if name == "displacement" else "a contact overlaps by"
+                PETSc.Sys.Print(f"hmpnm: warning: at step {row['step']} {what} {value:.3g} m = "
+                                f"{value / unit:.2f} {label}, more than {text} (mechanics.warn_{name}): the "
+                                f"lattice stays topologically fixed and contacts stay Hertzian, so the model's "
+                                f"small-displacement assumptions strain here")
 
     def wall_time(self) -> float:
         """Seconds since the run started (restarts included), agreed by all ranks."""

@@ -157,3 +157,25 @@ def test_floating_segment_is_a_solver_error():
     p[4, 3:7] = 1e3 * np.array([1.0, 2.0, 3.0, 1.0])
     with pytest.raises(SolverError, match="floating chain segment.*gapes by"):
         _solve_with(mech, lat, p)
+
+
+def test_large_deformation_warns_once(tmp_path):
+    """The run says, once and at the right step, when grains move by more than the stated part of a
+    spacing or contacts overlap by more than the stated part of a radius."""
+    import os
+    from conftest import ROOT, read_run, run_cli
+    out = tmp_path / "warn"
+    text = run_cli(["run", os.path.join(ROOT, "runs", "reference.toml"), "--output", str(out),
+                    "--set", "lattice.n=16", "--set", "output.progress_seconds=0",
+                    "--set", "mechanics.warn_displacement=0.02", "--set", "mechanics.warn_contraction=0.2"]).stdout
+    series = read_run(out)[0]
+    l, a = 2e-3, 1e-3
+    u, h = np.asarray(series["max_displacement"]), np.asarray(series["max_contraction"])
+    k_u = int(np.argmax(u > 0.02 * l))
+    k_h = int(np.argmax(h > 0.2 * a))
+    assert u[k_u] > 0.02 * l and h[k_h] > 0.2 * a and h[0] > 0.19 * a    # h0 = 0.19 mm at the reference
+    assert k_h > 0 and k_u > 0
+    lines = [ln for ln in text.splitlines() if "warning" in ln]
+    assert len(lines) == 2, text
+    assert f"at step {series['step'][k_u]} a grain has moved by" in text
+    assert f"at step {series['step'][k_h]} a contact overlaps by" in text

@@ -20,10 +20,11 @@ N = 16
 SCRIPT = os.path.join(ROOT, "tests", "paraview", "check_xdmf.py")
 
 
-@pytest.fixture(scope="module")
-def paraview_view(tmp_path_factory):
+@pytest.fixture(scope="module", params=["double", "single"])
+def paraview_view(tmp_path_factory, request):
+    """A run in each output precision (single: float32 snapshot fields, XDMF Precision 4)."""
     tmp = tmp_path_factory.mktemp("pv")
-    small_case(tmp, "run", [f"lattice.n={N}", "output.every=25"], np_=2)
+    small_case(tmp, "run", [f"lattice.n={N}", "output.every=25", f"output.precision={request.param}"], np_=2)
     directory = tmp / "run"
     with h5py.File(directory / "run.h5", "r") as h5:
         groups = sorted((g for g in h5["fields"] if g.startswith("step_")), key=lambda g: int(g[5:]))
@@ -41,6 +42,9 @@ def paraview_view(tmp_path_factory):
                            repr(scale)], capture_output=True, text=True, timeout=300, cwd=str(tmp))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+    with h5py.File(directory / "checkpoints" / sorted(os.listdir(directory / "checkpoints"))[-2], "r") as ck:
+        assert ck["state/pressure"].dtype == np.float64               # checkpoints always in double
+    assert data[groups[0]]["saturation"].dtype == (np.float32 if request.param == "single" else np.float64)
     return json.loads(lines[-1][7:]), groups, data, scale, shot, a
 
 
@@ -64,14 +68,16 @@ def test_paraview_reads_every_snapshot(paraview_view, reader):
         np.testing.assert_allclose(step["bounds"], [0, side, 0, side, 0, 0], atol=1e-12)
         # This snapshot's own data, not another's.
         d = data[group]
-        np.testing.assert_allclose(step["saturation_sum"], d["saturation"].sum(), rtol=1e-12)
-        np.testing.assert_allclose(step["pressure_sum"], d["pressure"].sum(), rtol=1e-12)
-        np.testing.assert_allclose(step["displacement_sum"], np.abs(d["displacement_xyz"]).sum(), rtol=1e-12)
+        eps = np.finfo(d["saturation"].dtype).eps
+        np.testing.assert_allclose(step["saturation_sum"], d["saturation"].sum(dtype=float), rtol=1e3 * eps)
+        np.testing.assert_allclose(step["pressure_sum"], d["pressure"].sum(dtype=float), rtol=1e3 * eps)
+        np.testing.assert_allclose(step["displacement_sum"], np.abs(d["displacement_xyz"]).sum(dtype=float),
+                                   rtol=1e3 * eps)
         # Warp By Vector moves the nodes within the lattice plane, by scale x displacement.
         assert step["warp_out_of_plane"] == 0.0
-        assert step["warp_error"] < 1e-12 * side
-        umax = np.abs(d["displacement_xyz"]).max()
-        assert umax > 0 and step["warp_moved"] == pytest.approx(scale * umax, rel=1e-9)
+        assert step["warp_error"] < 10 * eps * side
+        umax = float(np.abs(d["displacement_xyz"]).max())
+        assert umax > 0 and step["warp_moved"] == pytest.approx(scale * umax, rel=100 * eps)
 
 
 @pytest.mark.mpi
