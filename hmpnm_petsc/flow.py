@@ -198,6 +198,8 @@ class PressureSolver:
         ksp.setInitialGuessNonzero(True)
         ksp.setOperators(self.mat)
         self.options = SolverOptions("flow_", self._default_options())
+        #: -flow_active_set_monitor: one line per active-set iteration (its set changes), PETSc-style
+        self.monitor = PETSc.Options().getBool("flow_active_set_monitor", False)
         with self.options.inserted():
             ksp.setFromOptions()
         self.pc_type = ksp.getPC().getType()     # -flow_pc_type may have overridden it
@@ -408,11 +410,14 @@ class PressureSolver:
         self._last_full = full
         rebuilt = self._rebuild
         first_tight = None
-        history = []
+        history, loose_history = [], []
         ksp_its, cycled = 0, False
         # Inexact active set: while the set is being found only the signs of the driving forces
         # matter, so those solves stop at a loose tolerance; once a set reproduces itself it is
-        # re-solved (same matrix, warm start) at the full tolerance and checked again.
+        # re-solved (same matrix, warm start) at the full tolerance and checked again.  A set that
+        # the full-tolerance solve changes goes back to loose solves (the changes are then a few
+        # throats, cheap to settle), and a loose set that recurs is a cycle: its union is solved
+        # at the full tolerance at once (a throat at the kink of max(0, .) toggles for ever).
         loose = cfg.solver.flow_inexact_rtol
         tight, assemble, n_loose = not loose > 0, True, 0
         breakthrough = lat.any((lat.outlet & full).any())
@@ -437,14 +442,25 @@ class PressureSolver:
                 break
             cur = self._owned_bits(new_e, new_n)
             same = self._owned_bits(open_e, open_n)
+            if self.monitor:
+                opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
+                PETSc.Sys.Print(f"  flow active set step {step} solve {it} ({'full' if tight else 'loose'} "
+                                f"tolerance): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
+                                f"{opened} to open, {closed} to close")
             if not tight:
-                # Loose solves only propose sets; cycles are judged on full-tolerance solves alone.
                 n_loose += 1
-                settled = lat.all_of(np.array([np.array_equal(cur, same)]))[0]
-                tight = settled or n_loose >= 10
-                if settled:
+                eq = lat.all_of(np.array([np.array_equal(cur, same)]
+                                         + [np.array_equal(cur, h) for h in loose_history]))
+                tight = bool(eq[0]) or n_loose >= 10
+                if eq[0]:
                     assemble = False          # the same matrix, now solved to the full tolerance
+                elif eq[1:].any():
+                    # A loose cycle: solve the union of its sets at the full tolerance.
+                    first = int(np.argmax(eq[1:]))
+                    open_e, open_n = self._union(new_e, new_n, loose_history[first:], th)
+                    tight, assemble = True, True
                 else:
+                    loose_history.append(same)
                     open_e, open_n, assemble = new_e, new_n, True
                 continue
             eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]))
@@ -459,6 +475,8 @@ class PressureSolver:
                 open_e, open_n = self._union(new_e, new_n, history[first:], th)
                 continue
             open_e, open_n = new_e, new_n
+            if loose > 0 and n_loose < 10:
+                tight, loose_history = False, []     # settle the few remaining changes loosely
         else:
             raise SolverError("flow active set", step, "DIVERGED_ITS",
                               f"no stable set of open interface throats after {it} iterations")
