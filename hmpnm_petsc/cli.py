@@ -409,13 +409,13 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
         return _fail(comm, str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""),
                      EXIT_SOLVER)
     if not finished:
-        writer.close(sim)
+        writer.close(sim, peak_memory=_peak_memory(comm))
         PETSc.Sys.Print(f"hmpnm: stopped by {jobs.stop_reason} at step {sim.state.step}; checkpoint "
                         f"{jobs.last_path}; continue with: hmpnm run --restart {outdir}")
         return EXIT_STOPPED
     if cfg.checkpoint.at_end:
         jobs.checkpoint(sim)
-    writer.close(sim)
+    writer.close(sim, peak_memory=_peak_memory(comm))
     st, ser = sim.state, sim.series
     PETSc.Sys.Print(
         f"hmpnm: {st.step} steps, {'percolated' if st.percolated else 'stopped'} at t = {st.time:.6g} s, "
@@ -425,8 +425,15 @@ def _simulate(cfg, lat, ckpt, outdir, args, comm) -> int:
         f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
         f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups); "
         f"mechanics SNES {sum(ser['mech_iterations'])} Newton / "
-        f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts {max(ser['n_open_contacts'], default=0)}")
+        f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts {max(ser['n_open_contacts'], default=0)}; "
+        f"peak memory {writer.peak_memory / 2**20:.0f} MiB (all ranks)")
     return EXIT_OK
+
+
+def _peak_memory(comm) -> int:
+    """Peak resident memory [bytes] of this process, summed over the ranks (Linux: ru_maxrss in KiB)."""
+    import resource
+    return int(comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
 
 
 def _launcher_rank() -> int:

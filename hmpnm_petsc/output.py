@@ -336,10 +336,14 @@ class Writer:
             with self._file() as h5:
                 self._write_rows(h5)
 
-    def close(self, sim=None) -> None:
-        """Write what is buffered and, with ``sim``, the final fields and the percolation flag."""
+    def close(self, sim=None, peak_memory: int = 0) -> None:
+        """Write what is buffered and, with ``sim``, the final fields, the percolation flag and the
+        peak resident memory [bytes, all ranks] (the largest of the run's parts, after restarts)."""
         if sim is not None:
             self.snapshot("final", sim)
             with self._file() as h5:
-                self._attrs(h5, percolated=bool(sim.state.percolated))
+                before = self.comm.bcast(int(h5.attrs.get("peak_memory", 0)) if h5 is not None and self.rank == 0
+                                         else None, root=0)
+                self.peak_memory = max(before, int(peak_memory))
+                self._attrs(h5, percolated=bool(sim.state.percolated), peak_memory=np.int64(self.peak_memory))
         self.flush()

@@ -89,7 +89,8 @@ def summary(path) -> dict:
       max of ``series/max_displacement`` [m]; ``max_contraction`` max of ``series/max_contraction``
       [m] (None for format version 1); ``max_aperture_change`` max of
       ``series/max_aperture_change`` [m]; ``max_open_contacts`` max of ``series/n_open_contacts``;
-      ``wall_time`` last row of ``series/wall_time`` [s]; ``n_ranks``; ``n`` pores per side;
+      ``wall_time`` last row of ``series/wall_time`` [s]; ``peak_memory`` [bytes, all ranks] or
+      None; ``n_ranks``; ``n`` pores per side;
       ``config`` the resolved configuration as a dict (``tomllib.loads`` of the ``config`` attribute);
       ``path`` the file read.
     """
@@ -116,6 +117,7 @@ def summary(path) -> dict:
             "max_aperture_change": _max(s, "max_aperture_change"),
             "max_open_contacts": int(opened.max()) if len(opened) else None,
             "wall_time": _last(s, "wall_time"),
+            "peak_memory": int(h5.attrs["peak_memory"]) if "peak_memory" in h5.attrs else None,
             "n_ranks": int(h5.attrs["n_ranks"]),
             "n": int(cfg["lattice"]["n"]),
             "config": cfg,
@@ -155,6 +157,7 @@ def format_summary(s: dict) -> str:
         ("max contraction [m]", _num(s["max_contraction"], ".4g")),
         ("max aperture change [m]", _num(s["max_aperture_change"], ".4g")),
         ("max open contacts", _num(s["max_open_contacts"], "d")),
+        ("peak memory [MiB, all ranks]", _num(None if s["peak_memory"] is None else s["peak_memory"] / 2**20, ".0f")),
         ("wall time [s]", _num(s["wall_time"], ".2f")),
         ("ranks", s["n_ranks"]),
     ]
@@ -241,8 +244,10 @@ def plot_saturation(S, disp, a, magnify, path, title=""):
                    interpolation="nearest")
     X, Y = deformed_nodes(disp, a, magnify)
     X, Y = X * mm, Y * mm
-    rows = [np.column_stack([X[j], Y[j]]) for j in range(n + 1)]
-    cols = [np.column_stack([X[:, i], Y[:, i]]) for i in range(n + 1)]
+    # Beyond 64 pores a side every k-th grain row and column, so that the lattice stays readable.
+    k = max(1, n // 64)
+    rows = [np.column_stack([X[j], Y[j]]) for j in range(0, n + 1, k)]
+    cols = [np.column_stack([X[:, i], Y[:, i]]) for i in range(0, n + 1, k)]
     lw = 0.8 if n <= 20 else 0.5 if n <= 60 else 0.25
     ax.add_collection(LineCollection(rows + cols, colors="0.25", linewidths=lw))
     if n <= 20:     # grain outlines (radius a) at the magnified positions

@@ -1,0 +1,274 @@
+"""Large domains: coupled reference-physics injections at N = 50 ... 512 to percolation, and
+docs/large-domain.md from them.
+
+    /usr/bin/python3 scripts/large_domain.py                 # N = 50 128 256 512 on 2 ranks
+    /usr/bin/python3 scripts/large_domain.py --sizes 50 128 --np 2 --work output/large
+    /usr/bin/python3 scripts/large_domain.py --doc-only      # redo the document from the runs
+
+Every run is `hmpnm run runs/reference.toml --set lattice.n=N --set run.step_rule=batched` (the
+batched step of docs/model.md section 4, the reference physics otherwise).  The largest one is run
+as a batch job would be: started with `--walltime` (`--first-part`, default 00:30:00) so that it
+stops at least once, then continued with `hmpnm run --restart DIR` until it percolates; the
+document reports the parts.  Finished runs in the work folder are reused, and an unfinished one is
+continued, so the script itself can be stopped and started again.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+PY = os.path.join(ROOT, ".venv", "bin", "python") if os.path.exists(os.path.join(ROOT, ".venv")) else sys.executable
+MPIRUN = ["mpirun", "--allow-run-as-root", "--oversubscribe"]
+
+
+def log(msg):
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def percolated(directory) -> bool:
+    try:
+        with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
+            return bool(h5.attrs["percolated"])
+    except (OSError, KeyError):
+        return False
+
+
+def run(n: int, np_: int, work: str, first_part: str | None) -> dict:
+    """Run (or continue) the N x N case to percolation; returns the parts' exit codes and times."""
+    directory = os.path.join(work, f"n{n}")
+    parts = []
+    case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched", "--set", "output.progress_seconds=60",
+            "--set", "checkpoint.every_seconds=600"]
+    while not percolated(directory):
+        started = os.path.isdir(os.path.join(directory, "checkpoints"))
+        args = ["--restart", directory] if started else [os.path.join(ROOT, "runs", "reference.toml"),
+                                                          "--output", directory, *case]
+        if first_part and not parts and not started:
+            args += ["--walltime", first_part]
+        cmd = MPIRUN + ["-n", str(np_), PY, "-m", "hmpnm_petsc.cli", "run", *args]
+        log(f"N = {n}: {' '.join(cmd[3:])}")
+        t = time.perf_counter()
+        with open(os.path.join(work, f"n{n}.log"), "a") as fh:
+            code = subprocess.call(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
+        parts.append({"exit": code, "seconds": time.perf_counter() - t})
+        log(f"N = {n}: exit {code} after {parts[-1]['seconds']:.0f} s")
+        if code not in (0, 4):
+            sys.exit(f"N = {n} failed (exit {code}); see {work}/n{n}.log")
+    return {"directory": directory, "parts": parts}
+
+
+# ------------------------------------------------------------------------------------ reading
+def load(directory: str) -> dict:
+    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
+        s = {k: h5["series"][k][:] for k in h5["series"]}
+        f = {k: h5["fields/final"][k][:] for k in h5["fields/final"]}
+        f0 = {k: h5["fields/initial"][k][:] for k in h5["fields/initial"]}
+        attrs = dict(h5.attrs)
+    size = sum(os.path.getsize(os.path.join(dp, name)) for dp, _, names in os.walk(directory) for name in names)
+    return {"series": s, "final": f, "initial": f0, "attrs": attrs, "bytes": size,
+            "run_h5": os.path.getsize(os.path.join(directory, "run.h5"))}
+
+
+def parts_of(log_path: str) -> list[tuple[str, str]]:
+    """(how it started, how it ended) of every part, from the run's log."""
+    out = []
+    if not os.path.exists(log_path):
+        return out
+    start = None
+    for line in open(log_path):
+        if line.startswith("hmpnm: restarted from"):
+            start = line.split(" at ")[1].split(",")[0]
+        elif line.startswith("hmpnm: ") and " pores on " in line and start is None:
+            start = "step 0"
+        elif line.startswith("hmpnm: stopped by"):
+            out.append((start, line.split(";")[0][len("hmpnm: "):]))
+            start = None
+        elif line.startswith("hmpnm: ") and " steps, percolated" in line:
+            out.append((start, "percolated"))
+            start = None
+    return out
+
+
+# ------------------------------------------------------------------------------------ figures
+def figures(run: dict, n: int, out: str) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from hmpnm_petsc import plotting
+    a = 1e-3
+    l, mm = 2 * a, 1e3
+    f, f0, s = run["final"], run["initial"], run["series"]
+    disp = f["displacement"].astype(float)
+    paths = []
+    mag = plotting.default_magnification(disp, a)
+    p = os.path.join(out, f"large_n{n}_saturation.png")
+    plotting.plot_saturation(f["saturation"], disp, a, mag, p,
+                             title=f"{n} x {n} at percolation: saturation; grain lattice (every "
+                                   f"{max(1, n // 64)}th line), displacement x {mag:g}")
+    paths.append(p)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
+    L = n * l * mm
+    umag = np.hypot(disp[..., 0], disp[..., 1]) * mm
+    im = axes[0].imshow(umag, origin="lower", extent=(0, L, 0, L), cmap="magma")
+    fig.colorbar(im, ax=axes[0], label="|u| [mm]")
+    axes[0].set_title(f"displacement magnitude (max {umag.max():.2f} mm = {umag.max() / (l * mm):.2f} l)", fontsize=9)
+    rel = np.zeros((n, n))
+    rel[:, :-1] += (f["aperture_x"] - f0["aperture_x"]) / f0["aperture_x"]
+    rel[:-1, :] += (f["aperture_y"] - f0["aperture_y"]) / f0["aperture_y"]
+    count = np.full((n, n), 2.0)
+    count[:, -1] -= 1
+    count[-1, :] -= 1
+    rel /= np.maximum(count, 1)
+    lim = np.percentile(np.abs(rel), 99.5)
+    im = axes[1].imshow(rel * 100, origin="lower", extent=(0, L, 0, L), cmap="RdBu_r", vmin=-lim * 100, vmax=lim * 100)
+    fig.colorbar(im, ax=axes[1], label="(r - r0) / r0 [%], mean of a pore's east and north throats")
+    axes[1].set_title("aperture change", fontsize=9)
+    for ax in axes:
+        ax.set_xlabel("x [mm]")
+        ax.set_ylabel("y [mm]")
+    p = os.path.join(out, f"large_n{n}_deformation.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
+    q = float(run["attrs"]["config"].split("rate = ")[1].split()[0])
+    axes[0].plot(s["time"] * q * 1e6, s["p_in"], lw=0.6)
+    axes[0].set_xlabel("injected volume [cm^3]")
+    axes[0].set_ylabel("P_in [Pa]")
+    axes[0].set_title("inlet pressure", fontsize=9)
+    axes[1].plot(s["time"], s["front_radius"] / a, lw=0.8)
+    axes[1].set_xlabel("time [s]")
+    axes[1].set_ylabel("front radius [a]")
+    axes[1].set_title("front radius (largest distance of a full pore from the centre)", fontsize=9)
+    for ax in axes:
+        ax.grid(alpha=0.3, lw=0.5)
+    p = os.path.join(out, f"large_n{n}_series.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def size_figure(runs: dict, out: str) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    ns = sorted(runs)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), layout="constrained")
+    sat = [runs[n]["series"]["saturation"][-1] for n in ns]
+    pin = [runs[n]["series"]["p_in"][-1] for n in ns]
+    umax = [runs[n]["series"]["max_displacement"].max() / 2e-3 for n in ns]
+    hmax = [runs[n]["series"]["max_contraction"].max() / 1e-3 for n in ns]
+    axes[0].plot(ns, sat, "o-")
+    axes[0].set_ylabel("saturation at percolation")
+    axes[1].plot(ns, pin, "o-")
+    axes[1].set_ylabel("P_in at percolation [Pa]")
+    axes[2].plot(ns, umax, "o-", label="largest |u| [l]")
+    axes[2].plot(ns, hmax, "s-", label="largest contraction [a]")
+    axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_xlabel("N")
+        ax.grid(alpha=0.3, lw=0.5)
+    p = os.path.join(out, "large_vs_n.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+# ------------------------------------------------------------------------------------ document
+def document(work: str, sizes: list[int], np_: int, doc: str) -> None:
+    runs = {n: load(os.path.join(work, f"n{n}")) for n in sizes if percolated(os.path.join(work, f"n{n}"))}
+    if not runs:
+        sys.exit("no finished run to document")
+    figdir = os.path.join(os.path.dirname(doc), "figures")
+    os.makedirs(figdir, exist_ok=True)
+    big = max(runs)
+    rel = lambda p: os.path.relpath(p, os.path.dirname(doc))
+    figs = figures(runs[big], big, figdir)
+    vs_n = size_figure(runs, figdir)
+    lines = [
+        "# Large domains",
+        "",
+        f"Generated by `scripts/large_domain.py` ({time.strftime('%Y-%m-%d')}, {np_} ranks, this project's "
+        "2-core machine). Every run is the reference physics (Table 1: E* = 50 kPa, sigma0 = 1 kPa, "
+        "mu_in = 10 mPa s, sigma = 45 mN/m, lambda = 0.3, seed 0) with the batched step "
+        "(`run.step_rule = \"batched\"`, theta = 0.1, docs/model.md section 4), to percolation.",
+        "",
+        "## Runs",
+        "",
+        "| N | pores | steps | wall time | s per step | peak memory (all ranks) | B per pore | run.h5 | run dir (with checkpoints) | parts |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n, r in sorted(runs.items()):
+        s, at = r["series"], r["attrs"]
+        wall = float(s["wall_time"][-1])
+        mem = int(at.get("peak_memory", 0))
+        parts = parts_of(os.path.join(work, f"n{n}.log"))
+        took = f"{wall / 60:.1f} min" if wall >= 120 else f"{wall:.1f} s"
+        lines.append(f"| {n} | {n * n} | {len(s['step'])} | {took} | {wall / len(s['step']):.3f} | "
+                     f"{mem / 2**20:.0f} MiB | {mem / n / n:.0f} | {r['run_h5'] / 2**20:.1f} MiB | "
+                     f"{r['bytes'] / 2**20:.1f} MiB | {len(parts)} |")
+    parts = parts_of(os.path.join(work, f"n{big}.log"))
+    lines += ["", f"The {big} x {big} run in parts, as a batch job runs it (`--walltime` on the first part, "
+              "then `hmpnm run --restart DIR`): " + "; ".join(f"from {a} to {b}" for a, b in parts) + ".",
+              "The wall time is the run's own (`series/wall_time`, summed over the parts; start-up of each part "
+              "not included). Peak memory is the largest part's sum of the ranks' peak resident set sizes "
+              "(the `peak_memory` attribute).", ""]
+    lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
+              f"![series]({rel(figs[2])})", ""]
+    lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "",
+              "| N | saturation at percolation | P_in at percolation [Pa] | max P_in [Pa] | largest displacement | "
+              "largest contraction | max aperture change | trapped pores |",
+              "|---|---|---|---|---|---|---|---|"]
+    for n, r in sorted(runs.items()):
+        s = r["series"]
+        lines.append(f"| {n} | {s['saturation'][-1]:.4f} | {s['p_in'][-1]:.1f} | {s['p_in'].max():.1f} | "
+                     f"{s['max_displacement'].max() * 1e3:.3f} mm = {s['max_displacement'].max() / 2e-3:.2f} l | "
+                     f"{s['max_contraction'].max() * 1e3:.3f} mm = {s['max_contraction'].max() / 1e-3:.2f} a | "
+                     f"{s['max_aperture_change'].max() * 1e6:.1f} um | {s['n_trapped'][-1]} |")
+    u = {n: r["series"]["max_displacement"].max() / 2e-3 for n, r in runs.items()}
+    strained = [n for n in sorted(u) if u[n] >= 0.5]
+    lines += ["",
+              "Where the model's assumptions strain: the lattice is topologically fixed and the contacts stay "
+              "Hertzian whatever the displacement, but the grain displacements grow with the lattice, because "
+              "a pressurised region pushes on chains of contacts that reach to the fixed outer ring and their "
+              "compressions add up. " + (
+                  f"From N = {strained[0]} on, grains move by half a grain spacing or more (largest "
+                  f"{max(u.values()):.2f} l at N = {max(u, key=u.get)}); the run warns when that happens "
+                  "(`mechanics.warn_displacement`), and results there are outside the small-displacement model."
+                  if strained else "No run here moved a grain by half a spacing."),
+              ""]
+    with open(doc, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    log(f"wrote {doc}")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 128, 256, 512])
+    ap.add_argument("--np", dest="np_", type=int, default=2)
+    ap.add_argument("--work", default=os.path.join(ROOT, "output", "large"))
+    ap.add_argument("--first-part", default="00:30:00", help="--walltime of the largest run's first part")
+    ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "large-domain.md"))
+    ap.add_argument("--doc-only", action="store_true")
+    args = ap.parse_args()
+    os.makedirs(args.work, exist_ok=True)
+    if not args.doc_only:
+        for n in sorted(args.sizes):
+            run(n, args.np_, args.work, args.first_part if n == max(args.sizes) else None)
+    document(args.work, sorted(args.sizes), args.np_, args.doc)
+
+
+if __name__ == "__main__":
+    main()
