@@ -210,6 +210,10 @@ class PressureSolver:
         self._pc_stale = False                  # the live preconditioner is not built from them
         return ksp
 
+    def destroy(self) -> None:
+        for obj in (self.ksp, self.mat, self.b, self.x, self._x0):
+            obj.destroy()
+
     def reset_preconditioner(self) -> None:
         """Start over with a new KSP and no memory of earlier steps (scripts/bench.py times a
         first set-up with it)."""
@@ -446,7 +450,7 @@ class PressureSolver:
                 opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
                 PETSc.Sys.Print(f"  flow active set step {step} solve {it} ({'full' if tight else 'loose'} "
                                 f"tolerance): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
-                                f"{opened} to open, {closed} to close")
+                                f"{opened} to open, {closed} to close", comm=lat.comm)
             if not tight:
                 n_loose += 1
                 eq = lat.all_of(np.array([np.array_equal(cur, same)]

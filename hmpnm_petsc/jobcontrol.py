@@ -15,29 +15,45 @@ from .checkpoint import write_checkpoint
 from .config import parse_walltime
 
 
-class JobControl:
-    """``after_step(sim)`` hook of :meth:`Simulation.run`; returns True to stop the run."""
+class Signals:
+    """The process-wide stop request: SIGTERM and SIGUSR1 only set :attr:`name`, which every job
+    of the process (one run, or the cases of a sweep one after another) consults at its next step
+    boundary.  A second SIGTERM ends the process at once."""
+    name: str | None = None
+    _installed = False
 
-    def __init__(self, cfg, directory: str, walltime: str = ""):
+    @classmethod
+    def install(cls) -> None:
+        if not cls._installed:
+            for sig in (signal.SIGTERM, signal.SIGUSR1):
+                signal.signal(sig, cls._handler)
+            cls._installed = True
+
+    @classmethod
+    def _handler(cls, signum, frame):
+        if cls.name is not None and signum == signal.SIGTERM:
+            os._exit(128 + signum)                       # second SIGTERM: leave now
+        cls.name = signal.Signals(signum).name
+
+
+class JobControl:
+    """``after_step(sim)`` hook of :meth:`Simulation.run`; returns True to stop the run.
+
+    ``start`` (``time.perf_counter``) is when the wall-time limit started counting (default now;
+    a sweep passes its own start, so that its last cases stop in time)."""
+
+    def __init__(self, cfg, directory: str, walltime: str = "", start: float | None = None):
         self.cfg = cfg.checkpoint
         self.directory = os.path.join(directory, "checkpoints")
         self.limit = parse_walltime(walltime or cfg.run.walltime)
-        self.start = time.perf_counter()
-        self.last_ckpt = self.start
+        now = time.perf_counter()
+        self.start = now if start is None else start
+        self.case_start = now
+        self.last_ckpt = now
         self.steps = 0
-        self.signalled = None
         self.stop_reason = ""
         self.last_path = None
-
-    def install(self):
-        for sig in (signal.SIGTERM, signal.SIGUSR1):
-            signal.signal(sig, self._handler)
-        return self
-
-    def _handler(self, signum, frame):
-        if self.signalled is not None and signum == signal.SIGTERM:
-            os._exit(128 + signum)                       # second SIGTERM: leave now
-        self.signalled = signal.Signals(signum).name
+        Signals.install()
 
     def checkpoint(self, sim) -> str:
         self.last_path = write_checkpoint(sim, self.directory, self.cfg.keep)
@@ -49,9 +65,10 @@ class JobControl:
         lat = sim.lat
         now = time.perf_counter()
         elapsed = now - self.start
-        signalled = lat.any(self.signalled is not None)
+        signalled = lat.any(Signals.name is not None)
         # elapsed + 2 x mean step time would cross the limit: stop while there is time to write.
-        late = self.limit > 0 and lat.any(elapsed + 2.0 * elapsed / self.steps > self.limit)
+        mean_step = (now - self.case_start) / self.steps
+        late = self.limit > 0 and lat.any(elapsed + 2.0 * mean_step > self.limit)
         if signalled or late:
             self.stop_reason = "signal" if signalled else "wall-time limit"
             self.checkpoint(sim)

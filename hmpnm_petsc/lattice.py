@@ -127,6 +127,13 @@ class Lattice:
                       id(self.da_throat): self.da_throat.createLocalVec(),
                       id(self.da_node): self.da_node.createLocalVec()}
 
+    def destroy(self) -> None:
+        """Free the PETSc objects (a process that runs many cases, e.g. a sweep, must)."""
+        for vec in self._lvec.values():
+            vec.destroy()
+        for da in (self.da_node, self.da_throat, self.da_pore):
+            da.destroy()
+
     # ---------------------------------------------------------------- index helpers
     def _petsc_index(self, i, j):
         """PETSc global index of pores (i, j) (arrays of global indices inside the lattice)."""

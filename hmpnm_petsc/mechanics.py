@@ -182,6 +182,10 @@ class MechanicsSolver:
         self.iterations = 0
         self.ksp_iterations = 0
 
+    def destroy(self) -> None:
+        for obj in (self.snes, self.J, self.F) + ((self._chains,) if self._chains is not None else ()):
+            obj.destroy()
+
     # ------------------------------------------------------------ contractions from displacements
     def _u_pad(self, X):
         return self.lat.padded(self.lat.da_node, X)

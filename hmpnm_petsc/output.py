@@ -220,7 +220,7 @@ class Writer:
         self.gather = False
         with self._file("w" if self.created else "a") as h5:
             if self.gather and self.rank == 0:
-                PETSc.Sys.Print("note: h5py without MPI; fields are gathered to rank 0 for output")
+                print("note: h5py without MPI; fields are gathered to rank 0 for output", flush=True)
             if self.created:
                 self._attrs(h5, format_version=np.int64(FORMAT_VERSION), config=sim_cfg.to_toml(),
                             percolated=False, n_ranks=np.int64(self.size))

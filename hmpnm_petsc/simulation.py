@@ -45,6 +45,10 @@ class State:
     percolated: bool = False
     produced_volume: float = 0.0   #: invading fluid that left through full outlet pores [m^3]
 
+    def destroy(self) -> None:
+        for vec in (self.s, self.trapped, self.p, self.r, self.r0, self.u):
+            vec.destroy()
+
     @classmethod
     def initial(cls, lat: Lattice) -> "State":
         s = lat.pore_vec(lat.owned(lat.inlet).astype(float))
@@ -59,8 +63,11 @@ class Simulation:
     """Runs the step loop of one configuration on one lattice, writing through ``writer``."""
 
     def __init__(self, cfg: Config, lat: Lattice, writer=None, state: State | None = None,
-                 series: dict | None = None, wall_offset: float = 0.0):
+                 series: dict | None = None, wall_offset: float = 0.0, say=None):
+        """``say(text)`` prints a progress line or warning (default: rank 0 of the lattice's
+        communicator, on the terminal)."""
         self.cfg, self.lat, self.writer = cfg, lat, writer
+        self.say = say or (lambda text: PETSc.Sys.Print(text, comm=lat.comm))
         self.state = state or State.initial(lat)
         self.flow = PressureSolver(lat, cfg)
         self.mechanics = None
@@ -74,6 +81,16 @@ class Simulation:
         radius = self.series["front_radius"][-1] if self.series["front_radius"] else 0.0
         self._last_print = (_time.perf_counter(), self.state.step, radius)
         self.last_flow = None
+
+    def destroy(self, state_too: bool = True) -> None:
+        """Free the PETSc objects of the solvers (and of the state, unless ``state_too`` is False)."""
+        self.flow.destroy()
+        if self.mechanics is not None:
+            self.mechanics.destroy()
+        for vec in getattr(self, "_kept", {}).values():
+            vec.destroy()
+        if state_too:
+            self.state.destroy()
 
     # ------------------------------------------------------------ measures
     def n_full(self) -> int:
@@ -251,7 +268,7 @@ class Simulation:
             if name not in warned and value > limit:
                 warned.add(name)
                 what = "a grain has moved by" if name == "displacement" else "a contact overlaps by"
-                PETSc.Sys.Print(f"hmpnm: warning: at step {row['step']} {what} {value:.3g} m = "
+                self.say(f"hmpnm: warning: at step {row['step']} {what} {value:.3g} m = "
                                 f"{value / unit:.2f} {label}, more than {text} (mechanics.warn_{name}): the "
                                 f"lattice stays topologically fixed and contacts stay Hertzian, so the model's "
                                 f"small-displacement assumptions strain here")
@@ -303,7 +320,7 @@ class Simulation:
         r_perc = (self.lat.n - 1) * self.lat.a
         speed = (radius - r_last) / max(now - t_last, 1e-12)
         eta = (r_perc - radius) / speed if speed > 0 else math.inf
-        PETSc.Sys.Print(f"step {st.step:7d}  t {st.time:10.4e} s  P_in {st.p_in:10.4e} Pa  "
+        self.say(f"step {st.step:7d}  t {st.time:10.4e} s  P_in {st.p_in:10.4e} Pa  "
                         f"S {self.series['saturation'][-1]:6.4f}  front {radius / self.lat.a:6.1f} a  "
                         f"{rate:7.1f} steps/s  ETA {eta:7.0f} s" + ("  percolated" if st.percolated else ""))
         self._last_print = (now, st.step, radius)

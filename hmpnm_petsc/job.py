@@ -1,0 +1,300 @@
+"""One run as a batch job, on any communicator: from what the user asked (a configuration or a
+checkpoint to restart from, an output directory) to an exit code.
+
+``hmpnm run`` runs one job on COMM_WORLD; ``hmpnm sweep`` runs many, each on a sub-communicator of
+its own, and gets from each exactly what ``hmpnm run`` on that many ranks would write.  Rank 0 of
+the job's communicator reads and validates everything and claims the output directory
+(rundir.py), then tells the others, so that every rank agrees on success or failure and nobody
+hangs.  Messages go through a :class:`Console` (the terminal, or a case's log file in a sweep).
+
+Exit codes: 0 finished, 2 bad input, 3 a solver failed (last good state checkpointed), 4 stopped
+by a signal or the wall-time limit after a checkpoint.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+
+EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
+
+
+class Console:
+    """Where a job's messages go: printed by rank 0 of ``comm`` to the terminal, or appended to
+    ``log`` (a path) when given.  Errors go to stderr (or the log)."""
+
+    def __init__(self, comm, log: str | None = None):
+        self.comm, self.log = comm, log
+        self.rank = comm.Get_rank()
+
+    def _write(self, text: str, stream) -> None:
+        if self.rank != 0:
+            return
+        if self.log is not None:
+            with open(self.log, "a") as fh:
+                fh.write(text + "\n")
+        else:
+            print(text, file=stream, flush=True)
+
+    def say(self, text: str) -> None:
+        self._write(text, sys.stdout)
+
+    def error(self, text: str) -> None:
+        self._write(f"hmpnm: error: {text}", sys.stderr)
+
+
+@dataclass
+class Request:
+    """What a job is asked to do (the options of ``hmpnm run``)."""
+    config: str | None = None               #: TOML run file
+    overrides: list = field(default_factory=list)   #: "section.key=value" strings
+    output: str | None = None               #: output directory
+    restart: str | None = None              #: run directory or checkpoint file to continue from
+    walltime: str = ""                      #: "HH:MM:SS"
+    overwrite: bool = False                 #: replace a run already in the output directory
+
+
+@dataclass
+class Plan:
+    """A validated job: the configuration, the checkpoint to continue from (None for a new run),
+    the output directory and notes for the user (e.g. a file moved aside)."""
+    cfg: object
+    ckpt: str | None
+    outdir: str
+    notes: list
+
+
+def run_dir_of(ckpt: str) -> str:
+    """The run directory a checkpoint file belongs to (DIR for DIR/checkpoints/ckpt_*.h5)."""
+    folder = os.path.dirname(os.path.abspath(ckpt))
+    return os.path.dirname(folder) if os.path.basename(folder) == "checkpoints" else folder
+
+
+def _same_place(a: str, b: str) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _snapshot_list(steps: list[int]) -> str:
+    names = [f"step_{k}" for k in steps]
+    if len(names) > 6:
+        return f"{', '.join(names[:3])}, ..., {names[-1]} ({len(names)} snapshots)"
+    return ", ".join(names)
+
+
+def resolve(req: Request):
+    """Rank 0: the configuration, the checkpoint's own configuration, the checkpoint, the output
+    directory and notes; raises ConfigError.  No file is touched here."""
+    from .checkpoint import check_compatible, find_checkpoint, validate
+    from .config import Config, ConfigError, parse_walltime
+    from .flow import resolve_pc
+    if req.walltime:
+        parse_walltime(req.walltime)
+    if req.restart is None:
+        if req.config is None:
+            raise ConfigError("hmpnm run needs a CONFIG file (or --restart DIR)")
+        cfg, ckpt_cfg, ckpt, out, notes = Config.load(req.config, req.overrides), None, None, req.output or "output", []
+    else:
+        ckpt, notes = find_checkpoint(req.restart)
+        ckpt_cfg = Config.load_text(validate(ckpt)["config"])
+        if req.config is not None:
+            cfg = Config.load(req.config, req.overrides)
+        else:
+            cfg = Config.load_text(ckpt_cfg.to_toml(), req.overrides)
+        check_compatible(ckpt_cfg, cfg, ckpt)
+        out = req.output or run_dir_of(ckpt)
+    resolve_pc(cfg.solver.flow_pc)          # a PC this PETSc lacks: an input error before any file is made
+    return cfg, ckpt_cfg, ckpt, out, notes
+
+
+def claim(req: Request, ckpt_cfg, ckpt, out: str, notes: list):
+    """Rank 0: lock the output directory, refuse to replace a run unless ``overwrite``, and on a
+    restart check run.h5 (moved aside and rebuilt from the checkpoint if a kill damaged it).
+    Returns the lock, held until the job ends."""
+    from .output import OutputError, check_run_file
+    from .rundir import RunDirectoryError, RunLock, clear_run, move_aside, run_contents
+    try:
+        lock = RunLock(out).acquire()
+    except OSError as exc:
+        raise OutputError(f"cannot create output directory {out}: {exc.strerror or exc}") from None
+    try:
+        if lock.previous:
+            notes.append(f"took over the lock of {out} from a job that ended without releasing it "
+                         f"({lock.previous})")
+        continuing = ckpt is not None and _same_place(out, run_dir_of(ckpt))
+        if not continuing:
+            present = run_contents(out)
+            if present and not req.overwrite:
+                raise RunDirectoryError(
+                    f"output directory {out} already holds a run ({', '.join(present)}); continue it "
+                    f"with 'hmpnm run --restart {out}', or replace it with --overwrite")
+            if present:
+                clear_run(out)
+                notes.append(f"--overwrite: removed the run that was in {out} ({', '.join(present)})")
+            return lock
+        run_h5 = os.path.join(out, "run.h5")
+        reason = check_run_file(run_h5)
+        if reason is not None:
+            import h5py
+            with h5py.File(ckpt, "r", locking=False) as h5:
+                step = int(h5.attrs["step"])
+            every = ckpt_cfg.output.every
+            lost = [k for k in range(every, step + 1, every)] if every else []
+            what = f"snapshots lost: {_snapshot_list(lost)}" if lost else "no snapshot was lost"
+            if os.path.exists(run_h5):
+                moved = move_aside(run_h5, "damaged")
+                notes.append(f"{run_h5} cannot be continued ({reason}); moved aside to {moved} and "
+                             f"rebuilt from {os.path.basename(ckpt)}: series complete, {what}")
+            else:
+                notes.append(f"{run_h5} is missing; rebuilt from {os.path.basename(ckpt)}: series "
+                             f"complete, {what}")
+        return lock
+    except BaseException:
+        lock.release()
+        raise
+
+
+def prepare(req: Request, comm, claim_directory: bool = True):
+    """Collective: rank 0 resolves (and claims the directory), the others receive the outcome.
+    Returns (plan, error message, lock); the lock is rank 0's, None elsewhere."""
+    from .config import Config, ConfigError
+    lock = None
+    if comm.Get_rank() == 0:
+        try:
+            cfg, ckpt_cfg, ckpt, out, notes = resolve(req)
+            if claim_directory:
+                lock = claim(req, ckpt_cfg, ckpt, out, notes)
+            msg = ("ok", (cfg.to_toml(), ckpt, out, notes))
+        except (ConfigError, OSError) as exc:       # OutputError is an OSError
+            msg = ("error", str(exc))
+        except Exception as exc:          # unreadable file, bad checkpoint attributes, ...: never hang
+            msg = ("error", f"{type(exc).__name__}: {exc}")
+    else:
+        msg = None
+    status, payload = comm.bcast(msg, root=0)
+    if status != "ok":
+        return None, payload, None
+    text, ckpt, out, notes = payload
+    return Plan(Config.from_toml(text), ckpt, out, notes), None, lock
+
+
+def run(req: Request, comm, console: Console | None = None, start: float | None = None) -> int:
+    """The whole job on ``comm`` (an mpi4py communicator): prepare, simulate, release the
+    directory.  ``start`` is the time (``time.perf_counter``) the wall-time limit counts from."""
+    from petsc4py import PETSc
+    from .config import ConfigError
+    from .lattice import Lattice
+    from .output import OutputError
+    console = console or Console(comm)
+    plan, err, lock = prepare(req, comm)
+    if err is not None:
+        console.error(err)
+        return EXIT_INPUT
+    try:
+        for note in plan.notes:
+            console.say(f"hmpnm: {note}")
+        lat = Lattice(plan.cfg, PETSc.Comm(comm))
+        try:
+            code = simulate(plan, lat, req.walltime, console, start)
+        except (OutputError, ConfigError) as exc:     # the same on all ranks
+            console.error(str(exc))
+            code = EXIT_INPUT
+        lat.destroy()
+    except BaseException:
+        if lock is not None:                    # a bug: the job ends; no barrier that could hang
+            lock.release()
+        raise
+    comm.Barrier()                              # nobody writes any more: the directory is free
+    if lock is not None:
+        lock.release()
+    return code
+
+
+def _peak_memory(comm) -> int:
+    """Peak resident memory [bytes] of this process, summed over the ranks (Linux: ru_maxrss in KiB)."""
+    import resource
+    return int(comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
+
+
+def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None) -> int:
+    """Run (or continue) the simulation of ``plan`` on ``lat``; returns the exit code."""
+    from .checkpoint import load_state, restore_flow_memory, set_aside_after
+    from .errors import SolverError
+    from .jobcontrol import JobControl
+    from .output import Writer
+    from .simulation import Simulation, State
+    cfg, ckpt, outdir = plan.cfg, plan.ckpt, plan.outdir
+    comm = lat.mpi
+    say = console.say
+    jobs = JobControl(cfg, outdir, walltime, start=start)
+    if ckpt is None:
+        writer = Writer(outdir, cfg, lat)
+        sim = Simulation(cfg, lat, writer, say=say)
+        writer.initial(sim)
+        jobs.checkpoint(sim)                  # step 0: a run killed at once can still be restarted
+    else:
+        state = State.initial(lat)
+        restored = load_state(ckpt, lat, state)
+        probe = Simulation(cfg, lat, None, state=state, series=restored["series"], say=say)
+        if probe.finished():
+            say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
+                f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
+            run_h5 = os.path.join(outdir, "run.h5")
+            if not comm.bcast(os.path.isfile(run_h5) if comm.Get_rank() == 0 else None, root=0):
+                # Moved aside as damaged (or deleted): the checkpoint holds the series and the final state.
+                writer = Writer(outdir, cfg, lat)
+                writer.restore_series(restored["series"])
+                probe.writer = writer
+                writer.initial(probe)
+                writer.close(probe)
+                say(f"hmpnm: rebuilt {run_h5} (series and final fields) from {ckpt}")
+            probe.destroy()
+            return EXIT_OK
+        probe.destroy(state_too=False)           # the state goes on in the simulation below
+        writer = Writer(outdir, cfg, lat, resume_step=state.step)
+        writer.restore_series(restored["series"])
+        sim = Simulation(cfg, lat, writer, state=state, series=restored["series"],
+                         wall_offset=restored["wall_time"], say=say)
+        if writer.created:
+            writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
+        # Checkpoints after this one belong to the abandoned continuation: never restart from them.
+        moved = set_aside_after(os.path.join(outdir, "checkpoints"), state.step, comm)
+        if moved:
+            say(f"hmpnm: moved {len(moved)} later checkpoint(s) of the abandoned continuation "
+                f"to {os.path.join(outdir, 'checkpoints', 'abandoned')}")
+        sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
+        sim.flow.x.assemble()
+        restore_flow_memory(sim.flow, lat, restored["flow_memory"])
+        say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
+    say(f"hmpnm: {cfg.lattice.n} x {cfg.lattice.n} pores on {comm.Get_size()} rank(s), "
+        f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "
+        f"mechanics {'on' if cfg.mechanics.enabled else 'off'}, pressure PC {sim.flow.pc_type}; "
+        f"output {writer.path}")
+    try:
+        try:
+            finished = sim.run(after_step=jobs)
+        except SolverError as exc:
+            sim.restore_step_start()              # the last good state: the end of the previous step
+            saved = jobs.checkpoint(sim) if sim.state.step > 0 else None
+            writer.close()          # series and snapshots so far; no half-finished step as "final"
+            console.error(str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""))
+            return EXIT_SOLVER
+        if not finished:
+            writer.close(sim, peak_memory=_peak_memory(comm))
+            say(f"hmpnm: stopped by {jobs.stop_reason} at step {sim.state.step}; checkpoint "
+                f"{jobs.last_path}; continue with: hmpnm run --restart {outdir}")
+            return EXIT_STOPPED
+        if cfg.checkpoint.at_end:
+            jobs.checkpoint(sim)
+        writer.close(sim, peak_memory=_peak_memory(comm))
+        st, ser = sim.state, sim.series
+        say(f"hmpnm: {st.step} steps, {'percolated' if st.percolated else 'stopped'} at t = {st.time:.6g} s, "
+            f"final P_in = {st.p_in:.6g} Pa, saturation = {ser['saturation'][-1]:.4f}, "
+            f"wall time {ser['wall_time'][-1]:.2f} s")
+        say(f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
+            f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups); "
+            f"mechanics SNES {sum(ser['mech_iterations'])} Newton / "
+            f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts "
+            f"{max(ser['n_open_contacts'], default=0)}; peak memory {writer.peak_memory / 2**20:.0f} MiB (all ranks)")
+        return EXIT_OK
+    finally:
+        sim.destroy()
