@@ -33,6 +33,7 @@ class _Parser(argparse.ArgumentParser):
 #: is PETSc's and reaches PETSc unchanged, with its value (see :func:`split_arguments`).
 OWN_OPTIONS = {
     "run": ({"--set", "--output", "--restart", "--walltime"}, {"--overwrite", "--help", "-h"}),
+    "sweep": ({"--output", "--walltime"}, {"--help", "-h"}),
     "info": (set(), {"--help", "-h"}),
     "plot": ({"--group", "--magnify", "--out"}, {"--help", "-h"}),
 }
@@ -107,9 +108,21 @@ def _parser():
                    "run directory, or from one checkpoint file")
     r.add_argument("--walltime", metavar="HH:MM:SS", default="",
                    help="checkpoint and exit with code 4 before this wall-clock time")
-    i = sub.add_parser("info", help="print the summary table of a run (no MPI/PETSc needed)", add_help=False)
+    w = sub.add_parser("sweep", help="run a study of many cases in one mpirun (see hmpnm_petsc/sweep.py)",
+                       add_help=False,
+                       epilog="Under mpirun -n P the ranks form P / ranks_per_case groups; each takes the "
+                              "next case.  Calling the same command again continues the sweep.  Options "
+                              "with one dash go to PETSc, for every case.")
+    w.add_argument("-h", "--help", action="help", help="show this help and exit")
+    w.add_argument("sweep_file", help="sweep file (TOML: base, ranks_per_case, seeds, zip, [set], [vary])")
+    w.add_argument("--output", required=True, metavar="DIR",
+                   help="sweep directory: cases/<case>/ (one run each), summary.csv, sweep.toml")
+    w.add_argument("--walltime", metavar="HH:MM:SS", default="",
+                   help="checkpoint every running case and exit with code 4 before this wall-clock time")
+    i = sub.add_parser("info", help="print the summary table of a run or a sweep (no MPI/PETSc needed)",
+                       add_help=False)
     i.add_argument("-h", "--help", action="help", help="show this help and exit")
-    i.add_argument("directory", help="run directory (holding run.h5) or the run.h5 file")
+    i.add_argument("directory", help="run directory (holding run.h5), the run.h5 file, or a sweep directory")
     g = sub.add_parser("plot", help="write PNG figures of a run: saturation with the deformed lattice, "
                        "aperture change, P_in (no MPI/PETSc needed)", add_help=False)
     g.add_argument("-h", "--help", action="help", help="show this help and exit")
@@ -155,6 +168,9 @@ def main(argv=None) -> int:
     comm = MPI.COMM_WORLD
     if args.command == "run":
         return _run(args, comm)
+    if args.command == "sweep":
+        from . import sweep
+        return sweep.run(args.sweep_file, args.output, args.walltime, comm)
     return EXIT_INPUT  # pragma: no cover
 
 
@@ -228,7 +244,12 @@ def _info(args) -> int:
         return EXIT_OK
     from .plotting import RunFileError, format_summary, summary
     try:
-        table = format_summary(summary(args.directory))
+        if os.path.isfile(os.path.join(args.directory, "summary.csv")) and \
+                os.path.isfile(os.path.join(args.directory, "sweep.toml")):
+            from .sweep import format_sweep
+            table = format_sweep(args.directory)
+        else:
+            table = format_summary(summary(args.directory))
     except RunFileError as exc:
         return _serial_fail(str(exc))
     try:

@@ -26,6 +26,7 @@ class Console:
     def __init__(self, comm, log: str | None = None):
         self.comm, self.log = comm, log
         self.rank = comm.Get_rank()
+        self.last_error = None          #: the last error message (a sweep records it)
 
     def _write(self, text: str, stream) -> None:
         if self.rank != 0:
@@ -40,6 +41,7 @@ class Console:
         self._write(text, sys.stdout)
 
     def error(self, text: str) -> None:
+        self.last_error = text
         self._write(f"hmpnm: error: {text}", sys.stderr)
 
 
@@ -177,9 +179,10 @@ def prepare(req: Request, comm, claim_directory: bool = True):
     return Plan(Config.from_toml(text), ckpt, out, notes), None, lock
 
 
-def run(req: Request, comm, console: Console | None = None, start: float | None = None) -> int:
+def run(req: Request, comm, console: Console | None = None, start: float | None = None, tick=None) -> int:
     """The whole job on ``comm`` (an mpi4py communicator): prepare, simulate, release the
-    directory.  ``start`` is the time (``time.perf_counter``) the wall-time limit counts from."""
+    directory.  ``start`` is the time (``time.perf_counter``) the wall-time limit counts from;
+    ``tick()`` is called after every step (a sweep's progress line)."""
     from petsc4py import PETSc
     from .config import ConfigError
     from .lattice import Lattice
@@ -194,7 +197,7 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
             console.say(f"hmpnm: {note}")
         lat = Lattice(plan.cfg, PETSc.Comm(comm))
         try:
-            code = simulate(plan, lat, req.walltime, console, start)
+            code = simulate(plan, lat, req.walltime, console, start, tick)
         except (OutputError, ConfigError) as exc:     # the same on all ranks
             console.error(str(exc))
             code = EXIT_INPUT
@@ -215,7 +218,7 @@ def _peak_memory(comm) -> int:
     return int(comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
 
 
-def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None) -> int:
+def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None, tick=None) -> int:
     """Run (or continue) the simulation of ``plan`` on ``lat``; returns the exit code."""
     from .checkpoint import load_state, restore_flow_memory, set_aside_after
     from .errors import SolverError
@@ -225,7 +228,7 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
     cfg, ckpt, outdir = plan.cfg, plan.ckpt, plan.outdir
     comm = lat.mpi
     say = console.say
-    jobs = JobControl(cfg, outdir, walltime, start=start)
+    jobs = JobControl(cfg, outdir, walltime, start=start, tick=tick)
     if ckpt is None:
         writer = Writer(outdir, cfg, lat)
         sim = Simulation(cfg, lat, writer, say=say)

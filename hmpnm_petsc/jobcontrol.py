@@ -42,7 +42,7 @@ class JobControl:
     ``start`` (``time.perf_counter``) is when the wall-time limit started counting (default now;
     a sweep passes its own start, so that its last cases stop in time)."""
 
-    def __init__(self, cfg, directory: str, walltime: str = "", start: float | None = None):
+    def __init__(self, cfg, directory: str, walltime: str = "", start: float | None = None, tick=None):
         self.cfg = cfg.checkpoint
         self.directory = os.path.join(directory, "checkpoints")
         self.limit = parse_walltime(walltime or cfg.run.walltime)
@@ -53,6 +53,7 @@ class JobControl:
         self.steps = 0
         self.stop_reason = ""
         self.last_path = None
+        self.tick = tick
         Signals.install()
 
     def checkpoint(self, sim) -> str:
@@ -62,6 +63,8 @@ class JobControl:
 
     def __call__(self, sim) -> bool:
         self.steps += 1
+        if self.tick is not None:
+            self.tick()
         lat = sim.lat
         now = time.perf_counter()
         elapsed = now - self.start

@@ -90,7 +90,9 @@ def summary(path) -> dict:
       [m] (None for format version 1); ``max_aperture_change`` max of
       ``series/max_aperture_change`` [m]; ``max_open_contacts`` max of ``series/n_open_contacts``;
       ``wall_time`` last row of ``series/wall_time`` [s]; ``peak_memory`` [bytes, all ranks] or
-      None; ``n_ranks``; ``n`` pores per side;
+      None; ``fractal_dimension`` and ``fractal_dimension_mass_radius`` of the full pores of the
+      final field (box counting and mass against radius, hmpnm_petsc.patterns; None below N = 64 or
+      without a final field); ``n_ranks``; ``n`` pores per side;
       ``config`` the resolved configuration as a dict (``tomllib.loads`` of the ``config`` attribute);
       ``path`` the file read.
     """
@@ -103,6 +105,8 @@ def summary(path) -> dict:
         t = _last(s, "time")
         q = float(cfg["injection"]["rate"])
         opened = s["n_open_contacts"][:]
+        from .patterns import box_counting_dimension, invaded, mass_radius_dimension
+        pattern = invaded(h5["fields/final/saturation"][:]) if "fields/final/saturation" in h5 else None
         return {
             "steps": steps,
             "percolated": percolated,
@@ -118,6 +122,8 @@ def summary(path) -> dict:
             "max_open_contacts": int(opened.max()) if len(opened) else None,
             "wall_time": _last(s, "wall_time"),
             "peak_memory": int(h5.attrs["peak_memory"]) if "peak_memory" in h5.attrs else None,
+            "fractal_dimension": None if pattern is None else box_counting_dimension(pattern),
+            "fractal_dimension_mass_radius": None if pattern is None else mass_radius_dimension(pattern),
             "n_ranks": int(h5.attrs["n_ranks"]),
             "n": int(cfg["lattice"]["n"]),
             "config": cfg,
@@ -157,6 +163,8 @@ def format_summary(s: dict) -> str:
         ("max contraction [m]", _num(s["max_contraction"], ".4g")),
         ("max aperture change [m]", _num(s["max_aperture_change"], ".4g")),
         ("max open contacts", _num(s["max_open_contacts"], "d")),
+        ("fractal dimension (box, mass-radius)", f"{_num(s['fractal_dimension'], '.3f')}, "
+                                                 f"{_num(s['fractal_dimension_mass_radius'], '.3f')}"),
         ("peak memory [MiB, all ranks]", _num(None if s["peak_memory"] is None else s["peak_memory"] / 2**20, ".0f")),
         ("wall time [s]", _num(s["wall_time"], ".2f")),
         ("ranks", s["n_ranks"]),

@@ -94,3 +94,13 @@ def test_every_case_file_is_valid():
     for path in files:
         Config.load(path)
     assert Config.load(os.path.join(ROOT, "runs", "large_1024.toml")).run.step_rule == "batched"
+
+
+def test_every_sweep_file_is_valid():
+    """runs/sweeps/*.toml load with every case validated."""
+    import glob
+    from hmpnm_petsc.sweep import load
+    files = sorted(glob.glob(os.path.join(ROOT, "runs", "sweeps", "*.toml")))
+    assert files
+    for path in files:
+        assert load(path).cases
