@@ -3,6 +3,7 @@
 The sweep file (TOML)::
 
     base = "../runs/reference.toml"      # the case every run starts from, relative to this file
+                                         # (or a list of run files: the cases then vary over them)
     ranks_per_case = 1                   # k: COMM_WORLD is split into P / k groups of k ranks
     seeds = [1, 2, 3]                    # shorthand for a varied lattice.seed
     zip = false                          # true: pair the [vary] lists instead of their product
@@ -54,6 +55,8 @@ class Case:
     name: str               #: directory name under DIR/cases
     values: tuple           #: ((dotted key, value), ...) of the varied keys, lattice.seed included
     n: int                  #: lattice size, for largest-first order
+    base: str               #: the run file it starts from
+    stem: str | None = None  #: the run file's name when the sweep varies over several
 
     @property
     def overrides(self) -> list[str]:
@@ -62,7 +65,7 @@ class Case:
 
 @dataclass(frozen=True)
 class Sweep:
-    base: str               #: absolute path of the base run file
+    bases: tuple            #: absolute paths of the base run files
     ranks_per_case: int
     fixed: tuple            #: ((dotted key, value), ...) of [set]
     varied: tuple           #: the varied dotted keys, in order (lattice.seed last when seeds given)
@@ -93,11 +96,18 @@ def load(path: str) -> Sweep:
     unknown = [k for k in data if k not in SWEEP_KEYS]
     if unknown:
         raise SweepError(f"{path}: unknown key {unknown[0]!r} (known: {', '.join(SWEEP_KEYS)})")
-    if "base" not in data or not isinstance(data["base"], str):
-        raise SweepError(f"{path}: 'base' (the run file every case starts from) must be given as a string")
-    base = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)), data["base"]))
-    if not os.path.isfile(base):
-        raise SweepError(f"{path}: base run file not found: {base}")
+    given = data.get("base")
+    bases = [given] if isinstance(given, str) else given
+    if not isinstance(bases, list) or not bases or not all(isinstance(b, str) for b in bases):
+        raise SweepError(f"{path}: 'base' (the run file every case starts from, or a list of them) must be "
+                         f"given as a string or a list of strings")
+    bases = [os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)), b)) for b in bases]
+    for b in bases:
+        if not os.path.isfile(b):
+            raise SweepError(f"{path}: base run file not found: {b}")
+    stems = [os.path.splitext(os.path.basename(b))[0] for b in bases]
+    if len(set(stems)) != len(stems):
+        raise SweepError(f"{path}: two base run files of one name: {', '.join(stems)}")
     k = data.get("ranks_per_case", 1)
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise SweepError(f"{path}: ranks_per_case must be an integer >= 1, got {k!r}")
@@ -138,18 +148,27 @@ def load(path: str) -> Sweep:
         keys.append("lattice.seed")
     fixed_items = tuple(fixed.items())
     cases = []
-    for index, combo in enumerate(combos):
-        values = tuple(zip(keys, combo))
-        name = f"{index:03d}" + "".join(f"_{key.split('.')[1]}={_label(v)}" for key, v in values)
-        overrides = [f"{key}={_toml_value(v)}" for key, v in fixed_items + values]
-        try:
-            cfg = Config.load(base, overrides)
-        except ConfigError as exc:
-            raise SweepError(f"{path}: case {name}: {exc}") from None
-        except TypeError as exc:
-            raise SweepError(f"{path}: case {name}: a value that is no TOML scalar ({exc})") from None
-        cases.append(Case(index, name, values, cfg.lattice.n))
-    return Sweep(base, k, fixed_items, tuple(keys), tuple(cases), text)
+    index = 0
+    for base, stem in zip(bases, stems):
+        for combo in combos:
+            values = tuple(zip(keys, combo))
+            name = f"{index:03d}" + (f"_{stem}" if len(bases) > 1 else "") + \
+                "".join(f"_{key.split('.')[1]}={_label(v)}" for key, v in values)
+            overrides = [f"{key}={_toml_value(v)}" for key, v in fixed_items + values]
+            cases.append(_case(path, index, name, base, stem if len(bases) > 1 else None, values, overrides))
+            index += 1
+    varied = (("base",) if len(bases) > 1 else ()) + tuple(keys)
+    return Sweep(tuple(bases), k, fixed_items, varied, tuple(cases), text)
+
+
+def _case(path, index, name, base, stem, values, overrides) -> Case:
+    try:
+        cfg = Config.load(base, overrides)
+    except ConfigError as exc:
+        raise SweepError(f"{path}: case {name}: {exc}") from None
+    except TypeError as exc:
+        raise SweepError(f"{path}: case {name}: a value that is no TOML scalar ({exc})") from None
+    return Case(index, name, values, cfg.lattice.n, base, stem)
 
 
 # ---------------------------------------------------------------- the sweep directory
@@ -219,6 +238,8 @@ def summary_rows(out: str, sweep: Sweep) -> list[dict]:
     for case in sweep.cases:
         directory = case_dir(out, case)
         row = {"case": case.name, "directory": os.path.relpath(directory, out)}
+        if case.stem is not None:
+            row["base"] = case.stem
         row.update({k: v for k, v in case.values})
         row["status"] = case_state(out, case)
         values = dict.fromkeys(SUMMARY_COLUMNS)
@@ -372,7 +393,7 @@ def run(path: str, out: str, walltime: str, comm) -> int:
             os.makedirs(directory, exist_ok=True)
             write_status(out, case, {"status": "running", "host": socket.gethostname(), "pid": os.getpid()})
         restartable = group.bcast(case_state(out, case) == "stopped" if group.Get_rank() == 0 else None, root=0)
-        req = job.Request(config=None if restartable else sweep.base,
+        req = job.Request(config=None if restartable else case.base,
                           overrides=[] if restartable else sweep.overrides(case), output=directory,
                           restart=directory if restartable else None, walltime=walltime,
                           overwrite=not restartable)     # a pending case's partial output is the sweep's own

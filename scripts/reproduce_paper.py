@@ -4,13 +4,12 @@
     python scripts/reproduce_paper.py [--np 2] [--out out/paper] [--reuse]
 
 Runs every case of runs/ that the paper's figures need (reference, stiff, low IFT, the viscosity
-sweep, the rigid counterpart, the single-phase injection, the fracturing-onset case) with
-``mpirun -n NP hmpnm run``, then draws docs/figures/*.png in the paper's arrangement and writes
-docs/results.md: the figures, a table of every case's summary, and a discussion of each trend of
-docs/model.md section 11 whose numbers (and verdicts) are computed here from the runs, never typed in.
-``--reuse`` keeps runs that already finished in OUT.  About 5 minutes on 2 ranks of this machine.
-The viscosity sweep is also run for two more seeds, since the saturation at percolation of one
-network is a noisy single event.
+sweep, the rigid counterpart, the single-phase injection, the fracturing-onset case), each for seeds
+1, 2 and 3, as one ``mpirun -n NP hmpnm sweep`` (cases on one rank each, NP at a time), then draws
+docs/figures/*.png in the paper's arrangement from seed 1 and writes docs/results.md: the figures, a
+table of every case's summary with the mean and standard deviation over the seeds, and a discussion
+of each trend of docs/model.md section 11 whose numbers (and verdicts) are computed here from the
+runs, never typed in.  ``--reuse`` continues the sweep in OUT instead of starting it afresh.
 """
 from __future__ import annotations
 
@@ -45,28 +44,34 @@ CASES = {   # name: label
     "fracturing_onset": "sigma0 = 250 Pa",
 }
 SWEEP = ["viscosity_0.01mPas", "viscosity_0.1mPas", "viscosity_1mPas", "viscosity_10mPas"]
-SWEEP_SEEDS = (2, 3)       # extra seeds of the sweep: one network's percolation is a noisy event
+SWEEP_SEEDS = (2, 3)       # the seeds besides seed 1, whose runs the figures show
 DPI = 90
 
 
-def run_case(case, out, np_, reuse, seed=None):
-    directory = os.path.join(out, case if seed is None else f"{case}_seed{seed}")
-    h5 = os.path.join(directory, "run.h5")
-    if reuse and os.path.isfile(h5):
-        with h5py.File(h5, "r") as f:
-            if bool(f.attrs["percolated"]):
-                return directory
-    shutil.rmtree(directory, ignore_errors=True)
+SEEDS = (1, 2, 3)           # one network's percolation is a noisy single event: means over seeds
+
+
+def run_sweep(out, np_, reuse):
+    """All cases x seeds as one hmpnm sweep; returns {(case, seed): run directory}."""
+    directory = os.path.join(out, "sweep")
+    if not reuse:
+        shutil.rmtree(directory, ignore_errors=True)
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, "paper_sweep.toml")
+    bases = ", ".join(f'"{os.path.join(ROOT, "runs", c + ".toml")}"' for c in CASES)
+    with open(path, "w") as fh:
+        fh.write(f"# written by scripts/reproduce_paper.py\nbase = [{bases}]\nranks_per_case = 1\n"
+                 f"seeds = [{', '.join(map(str, SEEDS))}]\n[set]\n\"output.progress_seconds\" = 0\n")
     cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(np_), sys.executable, "-m",
-           "hmpnm_petsc.cli", "run", os.path.join(ROOT, "runs", f"{case}.toml"), "--output", directory,
-           "--set", "output.progress_seconds=0"] + ([] if seed is None else ["--set", f"lattice.seed={seed}"])
+           "hmpnm_petsc.cli", "sweep", path, "--output", directory]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
-                          env=dict(os.environ, PYTHONPATH=ROOT))
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT))
     if proc.returncode != 0:
-        sys.exit(f"{case} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    print(f"{os.path.basename(directory):28s} {time.perf_counter() - t0:6.1f} s  {proc.stdout.strip().splitlines()[-2]}", flush=True)
-    return directory
+        sys.exit(f"the sweep failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    print(f"sweep of {len(CASES) * len(SEEDS)} cases: {time.perf_counter() - t0:.0f} s", flush=True)
+    from hmpnm_petsc.sweep import read_summary
+    _, rows = read_summary(os.path.join(directory, "summary.csv"))
+    return {(r["base"], int(r["lattice.seed"])): os.path.join(directory, r["directory"]) for r in rows}
 
 
 def load(directory):
@@ -230,18 +235,26 @@ def write_results(runs, seeds, out_md, np_, wall, reused=False):
     fo = runs["fracturing_onset"]
     fo_late = late_mean(fo[0]) / late_mean(stiff[0])
 
-    rows = []
+    rows, mean_rows = [], []
     for name, label in CASES.items():
         sm = runs[name][3]
         rows.append(f"| {label} | {sm['steps']} | {sm['time']:.4g} | {sm['saturation']:.3f} | "
                     f"{sm['p_in_final']:.1f} | {sm['p_in_max']:.1f} | {sm['max_displacement'] * 1e6:.1f} | "
                     f"{sm['max_aperture_change'] * 1e6:.2f} | {sm['max_open_contacts']} | {sm['wall_time']:.1f} |")
-    took = (f"{wall / 60:.1f} minutes on {np_} ranks of the development machine" if not reused
-            else f"reusing earlier runs; {wall / 60:.1f} minutes for the rest")
+        every = [runs[name][3]] + [seeds[(name, k)][3] for k in SWEEP_SEEDS]
+
+        def ms(key, scale=1.0, fmt=".3f"):
+            v = np.array([e[key] for e in every], dtype=float) * scale
+            return f"{v.mean():{fmt}} +- {v.std(ddof=1):{fmt}}"
+        mean_rows.append(f"| {label} | {ms('steps', fmt='.0f')} | {ms('time', fmt='.3f')} | {ms('saturation')} | "
+                         f"{ms('p_in_final', fmt='.1f')} | {ms('max_displacement', 1e6, '.1f')} |")
+    took = (f"{wall / 60:.1f} minutes: one `hmpnm sweep` of {len(CASES) * (1 + len(SWEEP_SEEDS))} cases on "
+            f"{np_} ranks of the development machine, one rank per case" if not reused
+            else f"continuing an earlier sweep; {wall / 60:.1f} minutes for the rest")
     text = f"""# Results: the paper's numerical study, reproduced
 
 Generated by `python scripts/reproduce_paper.py --np {np_}` ({took}); every number below is computed by that script from the runs, and the verdicts
-follow from them. Lattice 50 x 50, a = 1 mm, q = 1e-6 m^3/s, lambda = 0.3, seed 1 (runs/*.toml); the
+follow from them. Lattice 50 x 50, a = 1 mm, q = 1e-6 m^3/s, lambda = 0.3, figures and first table from seed 1 (runs/*.toml); the
 model is docs/model.md. Maps: the state at percolation (the first full outlet pore). "Largest
 displacement" is the largest grain displacement over the whole run (series `max_displacement`).
 
@@ -249,6 +262,12 @@ displacement" is the largest grain displacement over the whole run (series `max_
 | case | steps | percolation time [s] | saturation at percolation | final P_in [Pa] | max P_in [Pa] | max displacement [um] | max aperture change [um] | max open contacts | wall time [s] |
 |---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
+
+Mean and standard deviation over seeds {', '.join(map(str, (1, *SWEEP_SEEDS)))} (three networks of the same statistics):
+
+| case | steps | percolation time [s] | saturation at percolation | final P_in [Pa] | max displacement [um] |
+|---|---|---|---|---|---|
+{chr(10).join(mean_rows)}
 
 ## Fig. 5: soft against stiff grains
 ![soft vs stiff](figures/fig5_soft_stiff.png)
@@ -319,8 +338,9 @@ def main():
     p.add_argument("--reuse", action="store_true", help="keep runs that already finished")
     args = p.parse_args()
     t0 = time.perf_counter()
-    runs = {c: load(run_case(c, args.out, args.np, args.reuse)) for c in CASES}
-    seeds = {(c, k): load(run_case(c, args.out, args.np, args.reuse, seed=k)) for c in SWEEP for k in SWEEP_SEEDS}
+    dirs = run_sweep(args.out, args.np, args.reuse)
+    runs = {c: load(dirs[(c, 1)]) for c in CASES}
+    seeds = {(c, k): load(dirs[(c, k)]) for c in CASES for k in SWEEP_SEEDS}
     fig_dir = os.path.join(ROOT, "docs", "figures")
     os.makedirs(fig_dir, exist_ok=True)
     figure_pair(runs, ["reference", "stiff"], os.path.join(fig_dir, "fig5_soft_stiff.png"),

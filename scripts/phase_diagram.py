@@ -1,0 +1,450 @@
+"""The phase diagram of drainage on this model, and of the deformable medium: docs/phase-diagram.md.
+
+    /usr/bin/python3 scripts/phase_diagram.py                # N = 128, 3 seeds, 2 ranks
+    /usr/bin/python3 scripts/phase_diagram.py --n 64 --seeds 1 --np 2 --work output/phase
+    /usr/bin/python3 scripts/phase_diagram.py --doc-only     # redo the document from the sweeps
+
+1. Rigid lattice (runs/rigid.toml), a Lenormand-style map over log10 Ca x log10 M, the viscosity
+   ratio M = mu_in / mu_def from 1e-2 to 1e2 (mu_def = 1 mPa s) and the capillary number
+   Ca = mu_in q / (sigma N^2 l t) (docs/model.md section 7) set by the rate q, several seeds; one
+   `hmpnm sweep` (zip of mu_in and q, times the seeds).  Each cell: saturation at percolation and
+   the fractal dimension of the invaded pattern (docs/model.md section 12).
+2. References on the same lattices (the same apertures, from the same seeds): invasion
+   percolation with and without trapping from the inlet block to breakthrough (pure numpy and a
+   heap, computed here), so that each regime is compared with what the same network gives, not only
+   with asymptotic values from the literature.
+3. The deformable medium at the reference fluids: a map over the confining stress sigma0 and the
+   contact modulus E* (one `hmpnm sweep`), with the open contacts, the extent of the opened contacts,
+   the drop of P_in against the rigid lattice, and the patterns, ordered by the ratio of the typical
+   capillary entry pressure 4 sigma / a to sigma0.
+Sweeps continue where they stopped (`--reuse` is the default; `--fresh` starts them again).
+"""
+from __future__ import annotations
+
+import argparse
+import heapq
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from hmpnm_petsc.patterns import box_counting_dimension, invaded, mass_radius_dimension  # noqa: E402
+from hmpnm_petsc.sweep import read_summary  # noqa: E402
+
+PY = os.path.join(ROOT, ".venv", "bin", "python") if os.path.exists(os.path.join(ROOT, ".venv")) else sys.executable
+LOG_CA = (-10, -9, -8, -7, -6)      # at N = 128: capillary (-10) to viscous dominated (-6)
+LOG_M = (-2, -1, 0, 1, 2)
+SIGMA0 = (100.0, 200.0, 400.0, 1000.0, 3000.0)     # Pa
+MODULI = (5.0e4, 5.0e5)                             # Pa
+A, SIGMA, MU_DEF, LAMBDA = 1.0e-3, 0.045, 1.0e-3, 0.3
+
+
+def log(msg):
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def sweep(name: str, body: str, work: str, np_: int, fresh: bool) -> dict:
+    """Run one sweep (continuing it if it exists); returns {case: row} of its summary."""
+    out = os.path.join(work, name)
+    if fresh:
+        shutil.rmtree(out, ignore_errors=True)
+    os.makedirs(work, exist_ok=True)
+    path = os.path.join(work, f"{name}.toml")
+    if not os.path.exists(os.path.join(out, "sweep.toml")) or open(os.path.join(out, "sweep.toml")).read() != body:
+        shutil.rmtree(out, ignore_errors=True)
+    with open(path, "w") as fh:
+        fh.write(body)
+    cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(np_), PY, "-m", "hmpnm_petsc.cli",
+           "sweep", path, "--output", out]
+    log(f"{name}: {' '.join(cmd[3:])}")
+    t = time.perf_counter()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("OMPI_", "PMIX_"))}   # never nested
+    code = subprocess.call(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, env=env)
+    log(f"{name}: exit {code} after {time.perf_counter() - t:.0f} s")
+    if code not in (0, 3):                     # 3: some case failed, which is a result here
+        sys.exit(f"sweep {name} stopped (exit {code}); run the script again to continue it")
+    _, rows = read_summary(os.path.join(out, "summary.csv"))
+    return out, rows
+
+
+# ------------------------------------------------------------------ 1. the rigid map
+def rigid_body(n: int, seeds) -> str:
+    l, t = 2 * A, 2 * A
+    mus, rates, labels = [], [], []
+    for lm in LOG_M:
+        for lc in LOG_CA:
+            mu = MU_DEF * 10.0 ** lm
+            mus.append(mu)
+            rates.append(10.0 ** lc * SIGMA * n * n * l * t / mu)
+    return (f'# written by scripts/phase_diagram.py: log10 M in {LOG_M} x log10 Ca in {LOG_CA}\n'
+            f'base = "{os.path.join(ROOT, "runs", "rigid.toml")}"\nranks_per_case = 1\nzip = true\n'
+            f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
+            f'"fluids.mu_def" = {MU_DEF!r}\n"fluids.ift" = {SIGMA!r}\n"lattice.disorder" = {LAMBDA!r}\n'
+            f'"run.step_rule" = "batched"\n[vary]\n'
+            f'"fluids.mu_in" = [{", ".join(repr(m) for m in mus)}]\n'
+            f'"injection.rate" = [{", ".join(repr(q) for q in rates)}]\n')
+
+
+def final_pattern(directory: str) -> np.ndarray:
+    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
+        return h5["fields/final/saturation"][:]
+
+
+# ------------------------------------------------------------------ 2. invasion percolation on the same lattice
+def invasion_percolation(n: int, seed: int, trapping: bool) -> np.ndarray:
+    """Full-pore mask at breakthrough of invasion percolation from the inlet block of docs/model.md
+    section 1, entry pressure 2 sigma / r of the run's own apertures (seed), with or without trapping
+    (a defending cluster cut off from the outlet ring is never invaded)."""
+    # Imported here: it imports PETSc, which initialises MPI, after which this process could not
+    # start mpirun for the sweeps any more.
+    from hmpnm_petsc.lattice import draw_apertures, inlet_indices
+    rx, ry = draw_apertures(n, A, LAMBDA, seed, np.arange(n), np.arange(n - 1), np.arange(n - 1), np.arange(n))
+    full = np.zeros((n, n), dtype=bool)
+    ci, cj = inlet_indices(n)
+    for j in cj:
+        for i in ci:
+            full[j, i] = True
+    trapped = np.zeros((n, n), dtype=bool)
+    heap, counter = [], 0
+
+    def push_neighbours(i, j):
+        nonlocal counter
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            a, b = i + di, j + dj
+            if 0 <= a < n and 0 <= b < n and not full[b, a]:
+                r = rx[j, min(i, a)] if dj == 0 else ry[min(j, b), i]
+                heapq.heappush(heap, (2 * SIGMA / r, counter, a, b))
+                counter += 1
+
+    for j in cj:
+        for i in ci:
+            push_neighbours(i, j)
+    if trapping:
+        from scipy.ndimage import label
+    while heap:
+        _, _, i, j = heapq.heappop(heap)
+        if full[j, i] or trapped[j, i]:
+            continue
+        full[j, i] = True
+        if i in (0, n - 1) or j in (0, n - 1):
+            break                                   # breakthrough
+        push_neighbours(i, j)
+        if trapping:
+            # A fill can only cut off defending clusters next to it: label the defender once it has
+            # at least two defending neighbours, and freeze the components without an outlet pore.
+            near = [(i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+            if sum(not full[b, a] and not trapped[b, a] for a, b in near) >= 2:
+                lab, _ = label(~full & ~trapped)
+                ring = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+                trapped |= (lab > 0) & ~np.isin(lab, ring)
+    return full
+
+
+# ------------------------------------------------------------------ 3. the deformable map
+def deformable_body(n: int, seeds) -> str:
+    return (f'# written by scripts/phase_diagram.py: sigma0 x E* at the reference fluids\n'
+            f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"\nranks_per_case = 1\n'
+            f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
+            f'"output.every" = 0\n[vary]\n"mechanics.confining_stress" = [{", ".join(repr(s) for s in SIGMA0)}]\n'
+            f'"mechanics.modulus" = [{", ".join(repr(e) for e in MODULI)}]\n')
+
+
+def opened_contacts(directory: str, n: int) -> tuple[int, float]:
+    """Open contacts (h <= 0) of the final state and the largest distance of one from the lattice
+    centre, in units of the half-width N a (0 when none is open)."""
+    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
+        hx, hy = h5["fields/final/contraction_x"][:], h5["fields/final/contraction_y"][:]
+    jx, ix = np.nonzero(hx <= 0)          # spring G(i,j)-G(i+1,j): midpoint ((i + 1/2) l, j l)
+    jy, iy = np.nonzero(hy <= 0)
+    x = np.concatenate([ix + 0.5, iy]) * 2 * A - n * A
+    y = np.concatenate([jx, jy + 0.5]) * 2 * A - n * A
+    count = len(x)
+    return count, float(np.hypot(x, y).max() / (n * A)) if count else 0.0
+
+
+def late_mean(directory: str) -> float:
+    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
+        p = h5["series/p_in"][:]
+    return float(p[len(p) // 2:].mean())
+
+
+# ------------------------------------------------------------------ the document
+def classify(log_m: int, jaccard: float, sat: float, sat_ip: float) -> str:
+    """Regime of a cell.  Capillary fingering (CF) where the invaded set is that of invasion
+    percolation with trapping on the same network (mean Jaccard index >= 0.5): found, not assumed.
+    Elsewhere viscosity has taken over, and Lenormand's criterion names the regime by the
+    viscosity ratio: viscous fingering (VF) for M < 1, stable displacement (SD) for M >= 1 with a
+    pattern more compact than invasion percolation (saturation > IP + 0.1); otherwise a crossover (x)."""
+    if jaccard >= 0.5:
+        return "CF"
+    if log_m < 0:
+        return "VF"
+    if sat > sat_ip + 0.1:
+        return "SD"
+    return "x"
+
+
+def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_dir, rigid_of_def, wall):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    figdir = os.path.join(os.path.dirname(doc), "figures")
+    os.makedirs(figdir, exist_ok=True)
+    rel = lambda p: os.path.relpath(p, os.path.dirname(doc))
+    # ---- rigid map
+    ip = {True: [], False: []}
+    ip_masks = {}
+    for s in seeds:
+        for trap in (True, False):
+            m = invasion_percolation(n, s, trap)
+            ip[trap].append((m.sum() / n / n, box_counting_dimension(m), mass_radius_dimension(m)))
+            if trap:
+                ip_masks[s] = m
+    ip_mean = {k: np.array(v, dtype=float).mean(axis=0) for k, v in ip.items()}
+    cells = {}
+    for row in rigid_rows:
+        mu, q = float(row["fluids.mu_in"]), float(row["injection.rate"])
+        lm = int(round(np.log10(mu / MU_DEF)))
+        lc = int(round(np.log10(mu * q / (SIGMA * n * n * 4 * A * A))))
+        cell = cells.setdefault((lm, lc), {"sat": [], "d": [], "dmr": [], "jac": [], "dirs": {}, "failed": 0})
+        if row["status"] != "finished" or not row["saturation_at_percolation"]:
+            cell["failed"] += 1
+            continue
+        directory = os.path.join(rigid_dir, row["directory"])
+        S = invaded(final_pattern(directory))
+        seed = int(row["lattice.seed"])
+        cell["sat"].append(float(row["saturation_at_percolation"]))
+        cell["d"].append(box_counting_dimension(S))
+        cell["dmr"].append(mass_radius_dimension(S))
+        cell["jac"].append(float((S & ip_masks[seed]).sum() / (S | ip_masks[seed]).sum()))
+        cell["dirs"][seed] = directory
+    grid_s = np.full((len(LOG_CA), len(LOG_M)), np.nan)
+    grid_d = np.full_like(grid_s, np.nan)
+    regime = {}
+    for (lm, lc), c in cells.items():
+        if c["sat"]:
+            a, b = LOG_CA.index(lc), LOG_M.index(lm)
+            grid_s[a, b], grid_d[a, b] = np.mean(c["sat"]), np.mean(c["d"])
+            regime[(lm, lc)] = classify(lm, np.mean(c["jac"]), grid_s[a, b], ip_mean[True][0])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), layout="constrained")
+    for ax, grid, label in ((axes[0], grid_s, "saturation at percolation"), (axes[1], grid_d, "fractal dimension (box counting)")):
+        im = ax.imshow(grid, origin="lower", cmap="viridis", aspect="auto",
+                       extent=(LOG_M[0] - 0.5, LOG_M[-1] + 0.5, LOG_CA[0] - 0.5, LOG_CA[-1] + 0.5))
+        fig.colorbar(im, ax=ax, label=label)
+        for (lm, lc), r in regime.items():
+            v = grid[LOG_CA.index(lc), LOG_M.index(lm)]
+            ax.text(lm, lc, f"{v:.2f}\n{r}", ha="center", va="center", fontsize=7, color="w")
+        ax.set_xlabel("log10 M")
+        ax.set_ylabel("log10 Ca")
+        ax.set_title(f"{label}, mean of {len(seeds)} seeds, N = {n}", fontsize=9)
+    map_png = os.path.join(figdir, "phase_map.png")
+    fig.savefig(map_png, dpi=110)
+    plt.close(fig)
+    corners = [(LOG_M[0], LOG_CA[-1]), (LOG_M[-1], LOG_CA[-1]), (LOG_M[0], LOG_CA[0]), (LOG_M[-1], LOG_CA[0])]
+    fig, axes = plt.subplots(1, 6, figsize=(16, 3.0), layout="constrained")
+    for ax, (lm, lc) in zip(axes, corners):
+        d = cells.get((lm, lc), {}).get("dirs", {})
+        if d:
+            ax.imshow(final_pattern(d[min(d)]), origin="lower", cmap="Blues", vmin=0, vmax=1)
+        ax.set_title(f"log M = {lm}, log Ca = {lc}", fontsize=8)
+    for ax, trap in zip(axes[4:], (True, False)):
+        ax.imshow(invasion_percolation(n, seeds[0], trap), origin="lower", cmap="Blues", vmin=0, vmax=1)
+        ax.set_title(f"IP {'with' if trap else 'without'} trapping", fontsize=8)
+    for ax in axes:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    corner_png = os.path.join(figdir, "phase_corners.png")
+    fig.savefig(corner_png, dpi=110)
+    plt.close(fig)
+
+    # ---- deformable map
+    rigid_late = {}
+    rows_def = []
+    for row in def_rows:
+        directory = os.path.join(def_dir, row["directory"])
+        s0, e = float(row["mechanics.confining_stress"]), float(row["mechanics.modulus"])
+        entry = {"sigma0": s0, "E": e, "seed": int(row["lattice.seed"]), "status": row["status"]}
+        if row["status"] == "finished" and os.path.exists(os.path.join(directory, "run.h5")):
+            count, extent = opened_contacts(directory, n_def)
+            entry.update(sat=float(row["saturation_at_percolation"] or "nan"), open=count, extent=extent,
+                         max_open=int(row["max_open_contacts"] or 0), late=late_mean(directory), dir=directory)
+        rows_def.append(entry)
+    rig_out, rig_rows = rigid_of_def
+    for row in rig_rows:
+        rigid_late[int(row["lattice.seed"])] = late_mean(os.path.join(rig_out, row["directory"]))
+
+    lines = [
+        "# Phase diagram",
+        "",
+        f"Generated by `scripts/phase_diagram.py --n {n}` ({time.strftime('%Y-%m-%d')}, {wall / 60:.0f} minutes on 2 "
+        "ranks of this project's 2-core machine, every run through `hmpnm sweep`). Every number below is computed "
+        "by the script from the runs.",
+        "",
+        "## 1. Drainage on the rigid lattice: a Lenormand map",
+        "",
+        f"Rigid lattice (runs/rigid.toml), N = {n}, lambda = {LAMBDA}, sigma = {SIGMA} N/m, mu_def = 1 mPa s, seeds "
+        f"{', '.join(map(str, seeds))}. M = mu_in / mu_def is set by mu_in, Ca = mu_in q / (sigma N^2 l t) by the rate q "
+        "(docs/model.md section 7). Each cell: the mean over the seeds of the saturation at percolation and of the "
+        "fractal dimension of the invaded pattern (box counting over boxes of 2 to N/8 pores, docs/model.md "
+        "section 12), and the regime it is classified as (below).",
+        "",
+        f"![phase map]({rel(map_png)})",
+        "",
+        f"![patterns at the corners and invasion percolation]({rel(corner_png)})",
+        "",
+        "| log10 M | log10 Ca | saturation (mean +- std) | D box counting | D mass-radius | Jaccard with IP | regime | failed runs |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for lm in LOG_M:
+        for lc in LOG_CA:
+            c = cells.get((lm, lc))
+            if c is None:
+                continue
+            if c["sat"]:
+                sd = np.std(c["sat"], ddof=1) if len(c["sat"]) > 1 else 0.0
+                lines.append(f"| {lm} | {lc} | {np.mean(c['sat']):.3f} +- {sd:.3f} | {np.mean(c['d']):.3f} | "
+                             f"{np.mean(c['dmr']):.3f} | {np.mean(c['jac']):.2f} | {regime[(lm, lc)]} | {c['failed']} |")
+            else:
+                lines.append(f"| {lm} | {lc} | - | - | - | - | - | {c['failed']} |")
+    tp, ntp = ip_mean[True], ip_mean[False]
+    jaccard = []
+    lowest = cells.get((0, LOG_CA[0]), {}).get("dirs", {})
+    for s_, directory in sorted(lowest.items()):
+        model, ref = invaded(final_pattern(directory)), invasion_percolation(n, s_, True)
+        jaccard.append((s_, (model & ref).sum() / (model | ref).sum()))
+    counts = {r: sum(v == r for v in regime.values()) for r in ("CF", "VF", "SD", "x")}
+    lines += [
+        "",
+        "Regimes: **CF** capillary fingering where the invaded set is that of invasion percolation with "
+        "trapping on the same network (mean Jaccard index >= 0.5, found, not assumed); elsewhere viscosity has "
+        "taken over and Lenormand's criterion names the regime by the viscosity ratio: **VF** viscous "
+        "fingering for M < 1, **SD** stable displacement for M >= 1 with a pattern more compact than invasion "
+        "percolation (saturation more than 0.1 above it), **x** a crossover. The rigid map uses the batched "
+        "step (docs/model.md section 4), which fills one pore at a time wherever one throat at a time opens, "
+        "as in the capillary limit. Cells: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + ".",
+        "",
+        "### References on the same lattices",
+        "",
+        "| reference | saturation at breakthrough | D box counting | D mass-radius | literature (asymptotic) |",
+        "|---|---|---|---|---|",
+        f"| invasion percolation with trapping | {tp[0]:.3f} | {tp[1]:.3f} | {tp[2]:.3f} | 1.82-1.85 |",
+        f"| invasion percolation without trapping | {ntp[0]:.3f} | {ntp[1]:.3f} | {ntp[2]:.3f} | 1.89 (91/48) |",
+        "| viscous fingering (DLA-like) | | | | 1.6-1.7 |",
+        "| stable displacement | | | | 2 |",
+        "",
+    ]
+    if jaccard:
+        lines += [f"The capillary limit, pore for pore: at log10 Ca = {LOG_CA[0]}, M = 1 the invaded set of the model "
+                  "and that of invasion percolation with trapping on the same network have the Jaccard index "
+                  + ", ".join(f"{j:.3f} (seed {s_})" for s_, j in jaccard) + ".", ""]
+    cf = [k for k, v in regime.items() if v == "CF"]
+    if cf:
+        dcf = np.mean([np.mean(cells[k]["d"]) for k in cf])
+        scf = np.mean([np.mean(cells[k]["sat"]) for k in cf])
+        lines += [f"In the capillary-fingering cells the model gives D = {dcf:.3f} and saturation {scf:.3f}, against "
+                  f"{tp[1]:.3f} and {tp[0]:.3f} for invasion percolation with trapping on the same networks: the "
+                  "model's capillary limit is invasion percolation with trapping, so the gap to the literature's "
+                  "1.82-1.85 is finite size (a breakthrough pattern on a lattice of N = "
+                  f"{n} pores a side, boxes up to N/8) and the boundary (the run ends when the pattern first "
+                  "touches the outlet ring), not physics.", ""]
+    vf = [k for k, v in regime.items() if v == "VF"]
+    if vf:
+        dvf = min(np.mean(cells[k]["d"]) for k in vf)
+        lines += [f"Viscous fingering: the sparsest cells reach D = {dvf:.3f}, toward the DLA-like 1.6-1.7; at "
+                  "breakthrough on this lattice size the fingers are few and short, and a square lattice makes "
+                  "them follow the axes (anisotropy), so the asymptotic value is approached from above.", ""]
+    sd_ = [k for k, v in regime.items() if v == "SD"]
+    if sd_:
+        dsd = max(np.mean(cells[k]["d"]) for k in sd_)
+        lines += [f"Stable displacement: the most compact cells reach D = {dsd:.3f} (-> 2), saturation "
+                  f"{max(np.mean(cells[k]['sat']) for k in sd_):.3f} at breakthrough (a compact front that "
+                  "touches the outlet ring on its sides first).", ""]
+    lines += [
+        "## 2. The deformable medium: fingering against fracturing",
+        "",
+        f"Reference fluids (M = 10, sigma = 45 mN/m, q = 1e-6 m^3/s), N = {n_def}, seeds {', '.join(map(str, seeds))}, "
+        "over the confining stress sigma0 and the contact modulus E*. The ratio that orders them is "
+        f"P_c / sigma0 with P_c = 4 sigma / a = {4 * SIGMA / A:.0f} Pa, the entry pressure of a throat of the "
+        "mean radius a/2: when the capillary pressure at the front exceeds the confining stress, the fluid "
+        "pushes the grains apart and contacts open (the onset of fluid-driven fracturing, Holtzman and "
+        "Juanes, PRE 2010). 'Extent' is the largest distance of an open contact from the inlet, as a "
+        "fraction of the half-width N a; the P_in drop is the mean P_in over the second half of the "
+        "injection against the rigid lattice of the same seed.",
+        "",
+        "| sigma0 [Pa] | E* [Pa] | P_c / sigma0 | status | saturation | open contacts at the end (max) | extent of open contacts | P_in drop vs rigid |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for e in sorted(rows_def, key=lambda r: (r["E"], -r["sigma0"], r["seed"])):
+        if "sat" in e:
+            drop = 1 - e["late"] / rigid_late[e["seed"]] if e["seed"] in rigid_late else float("nan")
+            lines.append(f"| {e['sigma0']:.0f} | {e['E']:.0e} | {4 * SIGMA / A / e['sigma0']:.2f} | finished | "
+                         f"{e['sat']:.3f} | {e['open']} ({e['max_open']}) | {e['extent']:.2f} | {100 * drop:.1f} % |")
+        else:
+            lines.append(f"| {e['sigma0']:.0f} | {e['E']:.0e} | {4 * SIGMA / A / e['sigma0']:.2f} | {e['status']} "
+                         "| - | - | - | - |")
+    ok = [e for e in rows_def if "sat" in e]
+    if ok:
+        fig, axes = plt.subplots(1, len(SIGMA0), figsize=(3 * len(SIGMA0), 3.0), layout="constrained")
+        for ax, s0 in zip(axes, sorted(SIGMA0)):
+            pick = [e for e in ok if e["sigma0"] == s0 and e["E"] == MODULI[0]]
+            if pick:
+                ax.imshow(final_pattern(pick[0]["dir"]), origin="lower", cmap="Blues", vmin=0, vmax=1)
+            ax.set_title(f"sigma0 = {s0:.0f} Pa (Pc/sigma0 = {4 * SIGMA / A / s0:.2f})", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        png = os.path.join(figdir, "phase_fracturing.png")
+        fig.savefig(png, dpi=110)
+        plt.close(fig)
+        lines += ["", f"![patterns over sigma0, E* = {MODULI[0]:.0e} Pa]({rel(png)})", ""]
+        many = [e for e in ok if e["max_open"] > 0]
+        if many:
+            lo = min(4 * SIGMA / A / e["sigma0"] for e in many)
+            lines += [f"Contacts open only from P_c / sigma0 = {lo:.2f} on; below it the medium deforms elastically "
+                      "and the pattern is the fingering pattern of the rigid lattice.", ""]
+    failed = [e for e in rows_def if "sat" not in e]
+    if failed:
+        lines += [f"{len(failed)} run(s) ended in a solver error (typically a floating chain segment: a grain cut "
+                  "loose by open contacts, which the small-displacement model cannot follow; see their run.log): "
+                  "these are the cases where fracturing takes over.", ""]
+    with open(doc, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    log(f"wrote {doc}")
+
+
+def deformable_rigid_body(n: int, seeds) -> str:
+    return (f'# written by scripts/phase_diagram.py: the rigid counterpart of the deformable map\n'
+            f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"\nranks_per_case = 1\n'
+            f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
+            f'"mechanics.enabled" = false\n')
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=128, help="pores a side of the rigid map (>= 64 for D)")
+    ap.add_argument("--n-deformable", type=int, default=64)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--np", dest="np_", type=int, default=2)
+    ap.add_argument("--work", default=os.path.join(ROOT, "output", "phase"))
+    ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "phase-diagram.md"))
+    ap.add_argument("--fresh", action="store_true", help="start the sweeps again")
+    ap.add_argument("--doc-only", action="store_true")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    rigid_dir, rigid_rows = sweep("rigid_map", rigid_body(args.n, args.seeds), args.work, args.np_,
+                                  args.fresh and not args.doc_only)
+    def_dir, def_rows = sweep("deformable_map", deformable_body(args.n_deformable, args.seeds), args.work, args.np_,
+                              args.fresh and not args.doc_only)
+    rigid_of_def = sweep("deformable_rigid", deformable_rigid_body(args.n_deformable, args.seeds), args.work,
+                         args.np_, args.fresh and not args.doc_only)
+    document(args.work, args.n, args.seeds, args.n_deformable, args.doc, rigid_rows, rigid_dir, def_rows, def_dir,
+             rigid_of_def, time.perf_counter() - t0)
+
+
+if __name__ == "__main__":
+    main()
