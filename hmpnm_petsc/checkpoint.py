@@ -116,7 +116,8 @@ def write_checkpoint(sim, directory: str, keep: int) -> str:
             h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
                                  step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
                                  produced_volume=st.produced_volume, wall_time=wall,
-                                 n_ranks=np.int64(comm.Get_size()), **solver_attrs))
+                                 n_ranks=np.int64(comm.Get_size()), steady=sim.flags()["steady"],
+                                 warned=",".join(sim.flags()["warned"]), **solver_attrs))
             if long_values is not None:
                 ds = h5.create_dataset("solver/flow_pc_long", shape=long_values.shape, dtype=np.float64)
                 if rank == 0:
@@ -255,6 +256,8 @@ def load_state(path: str, lat, state) -> dict:
         for name in SERIES:                   # a series added since the checkpoint was written
             series.setdefault(name, [0] * k if name in INT_SERIES else [float("nan")] * k)
         wall = float(a["wall_time"])
+        flags = {"steady": bool(a.get("steady", False)),
+                 "warned": [w for w in str(a.get("warned", "")).split(",") if w]}
         memory = None
         if int(a["checkpoint_version"]) >= 2:
             memory = {"rebuild": bool(a["flow_rebuild"]), "ref_its": int(a["flow_ref_its"]),
@@ -265,7 +268,7 @@ def load_state(path: str, lat, state) -> dict:
         names = [k for k, has in (("flow_last_full", memory["has_last_full"]),
                                   ("flow_pc_matrix", memory["has_pc"])) if has]
         memory.update(read_blocks(path, "solver", {k: (rows, cols) for k in names}))
-    return {"series": series, "wall_time": wall, "flow_memory": memory}
+    return {"series": series, "wall_time": wall, "flow_memory": memory, "flags": flags}
 
 
 def restore_flow_memory(flow, lat, stored: dict | None) -> None:

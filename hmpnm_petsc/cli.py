@@ -77,12 +77,21 @@ def split_arguments(command: str, words: list[str]) -> tuple[list[str], list[str
         elif word in flags or word.startswith("--") or not _is_option(word):
             own.append(word)
         else:
+            if "-" + word in valued or ("-" + word in flags and word != "-help"):     # -help is PETSc's
+                raise ArgumentError(f"{word} is not an option; hmpnm's own options have two dashes: -{word}")
             petsc.append(word)
             if k + 1 < len(words) and not _is_option(words[k + 1]):
+                if words[k + 1].endswith(".toml") and not word.startswith("-options_file"):
+                    raise ArgumentError(f"{words[k + 1]} follows the PETSc option {word} and would be its value; "
+                                        f"put the CONFIG file before the PETSc options")
                 petsc.append(words[k + 1])
                 k += 1
         k += 1
     return own, petsc
+
+
+class ArgumentError(ValueError):
+    """A command line that would send one of hmpnm's arguments to PETSc (exit code 2)."""
 
 
 def _parser():
@@ -153,7 +162,10 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     if argv and argv[0] in OWN_OPTIONS:
-        own, petsc_args = split_arguments(argv[0], argv[1:])
+        try:
+            own, petsc_args = split_arguments(argv[0], argv[1:])
+        except ArgumentError as exc:
+            parser.error(str(exc))
         args = parser.parse_args([argv[0]] + own)
     else:
         args, petsc_args = parser.parse_args(argv), []     # no command: argparse says so
@@ -166,12 +178,33 @@ def main(argv=None) -> int:
     petsc4py.init([sys.argv[0]] + petsc_args + ["-no_signal_handler"])
     from mpi4py import MPI
     comm = MPI.COMM_WORLD
+    _abort_on_uncaught(comm)
     if args.command == "run":
         return _run(args, comm)
     if args.command == "sweep":
+        from petsc4py import PETSc
+        if PETSc.Options().hasName("help"):
+            if comm.Get_rank() == 0:
+                print("hmpnm sweep: -help: the solver options of a case are listed by "
+                      "'hmpnm run CASE.toml -help'; nothing was run", flush=True)
+            return EXIT_OK
         from . import sweep
         return sweep.run(args.sweep_file, args.output, args.walltime, comm)
     return EXIT_INPUT  # pragma: no cover
+
+
+def _abort_on_uncaught(comm) -> None:
+    """An exception that reaches the top on one rank only would leave the others waiting in a
+    collective call for ever: print it, then abort the whole job (exit code 1 from mpirun)."""
+    if comm.Get_size() == 1:
+        return
+    previous = sys.excepthook
+
+    def hook(kind, value, tb):
+        previous(kind, value, tb)
+        sys.stderr.flush()
+        comm.Abort(1)
+    sys.excepthook = hook
 
 
 def _request(args):

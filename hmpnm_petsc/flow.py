@@ -153,7 +153,8 @@ class PressureSolver:
 
         # Dirichlet rows get a reference conductance on the diagonal so that every row is in flux units.
         self.g_ref = float(conductance(0.5 * cfg.a, cfg.fluids.mu_def, cfg.a))
-        self.pc_type = resolve_pc(cfg.solver.flow_pc)
+        # The defaults below follow the PC that will run: -flow_pc_type, when given, wins over the config.
+        self.pc_type = PETSc.Options().getString("flow_pc_type", resolve_pc(cfg.solver.flow_pc))
         self.pc_setups = 0                        #: solves allowed to set up the preconditioner
         self._last_full = None                    # padded full mask of the previous solve
         self.ksp = self._make_ksp()
@@ -171,7 +172,10 @@ class PressureSolver:
         positive definite for any SPD matrix and always sees the current fine-level matrix, so it is
         the default for both multigrid preconditioners."""
         if self.pc_type == "gamg":
-            return {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor"}
+            # Without the interpolation of its first set-up (which PETSc 3.18 reuses by default): every
+            # set-up then depends on its own matrix only, so a restart rebuilds the same one.
+            return {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
+                    "pc_gamg_reuse_interpolation": "false"}
         if self.pc_type == "ml":
             # One SOR sweep per level, and coarsening stopped at <= 20000 unknowns (3 levels at
             # N = 1024, solved exactly on the coarsest), were the fastest per step at N = 512 and

@@ -108,20 +108,28 @@ def resolve(req: Request):
     return cfg, ckpt_cfg, ckpt, out, notes
 
 
-def claim(req: Request, ckpt_cfg, ckpt, out: str, notes: list):
-    """Rank 0: lock the output directory, refuse to replace a run unless ``overwrite``, and on a
-    restart check run.h5 (moved aside and rebuilt from the checkpoint if a kill damaged it).
-    Returns the lock, held until the job ends."""
-    from .output import OutputError, check_run_file
-    from .rundir import RunDirectoryError, RunLock, clear_run, move_aside, run_contents
+def take_lock(out: str, notes: list):
+    """Rank 0: the output directory's lock (rundir.py), held until the job ends."""
+    from .output import OutputError
+    from .rundir import RunLock
     try:
         lock = RunLock(out).acquire()
     except OSError as exc:
         raise OutputError(f"cannot create output directory {out}: {exc.strerror or exc}") from None
+    if lock.previous:
+        notes.append(f"took over the lock of {out} from a job that ended without releasing it "
+                     f"({lock.previous})")
+    return lock
+
+
+def claim(req: Request, ckpt_cfg, ckpt, out: str, notes: list, lock=None):
+    """Rank 0: lock the output directory (unless ``lock`` is held already), refuse to replace a
+    run unless ``overwrite``, and on a restart check run.h5 (moved aside and rebuilt from the
+    checkpoint if a kill damaged it).  Returns the lock, held until the job ends."""
+    from .output import check_run_file
+    from .rundir import RunDirectoryError, clear_run, move_aside, run_contents
+    lock = lock or take_lock(out, notes)
     try:
-        if lock.previous:
-            notes.append(f"took over the lock of {out} from a job that ended without releasing it "
-                         f"({lock.previous})")
         continuing = ckpt is not None and _same_place(out, run_dir_of(ckpt))
         if not continuing:
             present = run_contents(out)
@@ -162,9 +170,24 @@ def prepare(req: Request, comm, claim_directory: bool = True):
     lock = None
     if comm.Get_rank() == 0:
         try:
-            cfg, ckpt_cfg, ckpt, out, notes = resolve(req)
-            if claim_directory:
-                lock = claim(req, ckpt_cfg, ckpt, out, notes)
+            if req.restart is not None and claim_directory:
+                # Lock first, then choose the checkpoint: no other job can write a newer one meanwhile.
+                out = req.output or (req.restart if os.path.isdir(req.restart) else run_dir_of(req.restart))
+                early = []
+                lock = take_lock(out, early) if os.path.isdir(out) else None
+                try:
+                    cfg, ckpt_cfg, ckpt, out, notes = resolve(req)
+                    notes = early + notes
+                    lock = claim(req, ckpt_cfg, ckpt, out, notes, lock)
+                except BaseException:
+                    if lock is not None:
+                        lock.release()
+                    lock = None
+                    raise
+            else:
+                cfg, ckpt_cfg, ckpt, out, notes = resolve(req)      # validated before any file is made
+                if claim_directory:
+                    lock = claim(req, ckpt_cfg, ckpt, out, notes)
             msg = ("ok", (cfg.to_toml(), ckpt, out, notes))
         except (ConfigError, OSError) as exc:       # OutputError is an OSError
             msg = ("error", str(exc))
@@ -212,6 +235,16 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
     return code
 
 
+def _completeness(run_h5: str, step: int) -> str:
+    """"missing", "incomplete" (no final fields or fewer series rows than ``step``) or "complete"."""
+    import h5py
+    if not os.path.isfile(run_h5):
+        return "missing"
+    with h5py.File(run_h5, "r", locking=False) as h5:
+        rows = len(h5["series/step"]) if "series/step" in h5 else 0
+        return "complete" if "fields/final" in h5 and rows == step else "incomplete"
+
+
 def _peak_memory(comm) -> int:
     """Peak resident memory [bytes] of this process, summed over the ranks (Linux: ru_maxrss in KiB)."""
     import resource
@@ -238,18 +271,23 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
         state = State.initial(lat)
         restored = load_state(ckpt, lat, state)
         probe = Simulation(cfg, lat, None, state=state, series=restored["series"], say=say)
+        probe.restore_flags(restored["flags"])
         if probe.finished():
             say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
                 f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
             run_h5 = os.path.join(outdir, "run.h5")
-            if not comm.bcast(os.path.isfile(run_h5) if comm.Get_rank() == 0 else None, root=0):
-                # Moved aside as damaged (or deleted): the checkpoint holds the series and the final state.
-                writer = Writer(outdir, cfg, lat)
+            state_of_file = comm.bcast(_completeness(run_h5, state.step) if comm.Get_rank() == 0 else None, root=0)
+            if state_of_file != "complete":
+                # Moved aside as damaged, deleted, or cut short between the last checkpoint and its
+                # end: the checkpoint holds the series and the final state.
+                writer = Writer(outdir, cfg, lat, resume_step=None if state_of_file == "missing" else state.step)
                 writer.restore_series(restored["series"])
                 probe.writer = writer
-                writer.initial(probe)
+                if writer.created:
+                    writer.initial(probe)
                 writer.close(probe)
-                say(f"hmpnm: rebuilt {run_h5} (series and final fields) from {ckpt}")
+                say(f"hmpnm: {'rebuilt' if writer.created else 'completed'} {run_h5} (series and final fields) "
+                    f"from {ckpt}")
             probe.destroy()
             return EXIT_OK
         probe.destroy(state_too=False)           # the state goes on in the simulation below
@@ -257,6 +295,7 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
         writer.restore_series(restored["series"])
         sim = Simulation(cfg, lat, writer, state=state, series=restored["series"],
                          wall_offset=restored["wall_time"], say=say)
+        sim.restore_flags(restored["flags"])
         if writer.created:
             writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
         # Checkpoints after this one belong to the abandoned continuation: never restart from them.

@@ -276,6 +276,7 @@ class Writer:
                     ds[:] = np.asarray(series[name], dtype=ds.dtype)
         self._written = n
         self._pending.clear()
+        self._write_xdmf(None)              # the snapshots kept, and no group the restart dropped
 
     # ------------------------------------------------------------ run-level API
     def _cast(self, blocks: dict) -> dict:
@@ -297,18 +298,19 @@ class Writer:
         if group.startswith("step_"):
             self._snaps = [sn for sn in self._snaps if sn[0] != group] + \
                 [(group, sim.state.time, np.dtype(self.float_type).itemsize)]
-        self._write_xdmf(sim, final=group == "final")
+        self._write_xdmf(sim.state.time if group == "final" else None)
 
-    def _write_xdmf(self, sim, final: bool) -> None:
-        """``run.xdmf`` beside ``run.h5``, rewritten atomically (see :func:`xdmf_text`)."""
+    def _write_xdmf(self, final_time: float | None) -> None:
+        """``run.xdmf`` beside ``run.h5``, rewritten atomically (see :func:`xdmf_text`), with the
+        final fields (at ``final_time``) when they differ from the last snapshot."""
         if self.rank != 0:
             return
         snaps = list(self._snaps)
-        if final and not (snaps and snaps[-1][1] == sim.state.time):
-            snaps.append(("final", sim.state.time, np.dtype(self.float_type).itemsize))
+        if final_time is not None and not (snaps and snaps[-1][1] == final_time):
+            snaps.append(("final", final_time, np.dtype(self.float_type).itemsize))
         tmp = os.path.join(self.directory, "run.xdmf.tmp")
         with open(tmp, "w") as fh:
-            fh.write(xdmf_text(sim.lat.n, os.path.basename(self.path), snaps))
+            fh.write(xdmf_text(self.lat.n, os.path.basename(self.path), snaps))
         os.replace(tmp, os.path.join(self.directory, "run.xdmf"))
 
     def append_series(self, row: dict) -> None:

@@ -82,10 +82,26 @@ class RunLock:
         """Take the lock or raise RunDirectoryError naming the job that holds it."""
         import fcntl
         os.makedirs(self.directory, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                failure = exc
+                break
+            # A job that ended between our open and our lock removed the file: the lock we hold is
+            # then on an unlinked inode, and a third job could lock a new file of that name.
+            mine = os.fstat(fd)
+            try:
+                named = os.stat(self.path)
+            except FileNotFoundError:
+                named = None
+            if named is not None and (mine.st_ino, mine.st_dev) == (named.st_ino, named.st_dev):
+                failure = None
+                break
+            os.close(fd)
+        if failure is not None:
+            exc = failure
             holder = self._describe(os.pread(fd, 4096, 0).decode(errors="replace"))
             os.close(fd)
             if exc.errno in (errno.EACCES, errno.EAGAIN):

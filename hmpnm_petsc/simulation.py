@@ -251,6 +251,16 @@ class Simulation:
         if self.writer is not None:
             self.writer.append_series(row)
 
+    def flags(self) -> dict:
+        """What, besides the state and the series, decides how the run goes on (a checkpoint keeps it):
+        whether it reached a steady state, and which warnings it has given."""
+        return {"steady": bool(self.steady), "warned": sorted(getattr(self, "_warned", set()))}
+
+    def restore_flags(self, flags: dict | None) -> None:
+        if flags:
+            self.steady = bool(flags.get("steady", False))
+            self._warned = set(flags.get("warned", ()))
+
     def _warn_large_deformation(self, row: dict) -> None:
         """Say once, in the run's output, where the small-displacement lattice strains: the lattice
         stays topologically fixed and contacts follow Hertz whatever the displacement, so grain

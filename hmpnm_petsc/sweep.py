@@ -154,7 +154,12 @@ def load(path: str) -> Sweep:
             values = tuple(zip(keys, combo))
             name = f"{index:03d}" + (f"_{stem}" if len(bases) > 1 else "") + \
                 "".join(f"_{key.split('.')[1]}={_label(v)}" for key, v in values)
-            overrides = [f"{key}={_toml_value(v)}" for key, v in fixed_items + values]
+            try:
+                overrides = [f"{key}={_toml_value(v)}" for key, v in fixed_items + values]
+            except TypeError:
+                bad = next(f"{key} = {v!r}" for key, v in fixed_items + values
+                           if not isinstance(v, (bool, int, float, str)))
+                raise SweepError(f"{path}: {bad} is no number, boolean or string") from None
             cases.append(_case(path, index, name, base, stem if len(bases) > 1 else None, values, overrides))
             index += 1
     varied = (("base",) if len(bases) > 1 else ()) + tuple(keys)
@@ -199,8 +204,11 @@ def case_state(out: str, case: Case) -> str:
     status = read_status(out, case).get("status", "pending")
     if status in ("finished", "failed", "stopped"):
         return status
-    from .rundir import run_contents
-    return "stopped" if "checkpoints/" in run_contents(case_dir(out, case)) else "pending"
+    import glob
+    # A checkpoint counts only with its digest (a kill can fall between the two).
+    done = [p for p in glob.glob(os.path.join(case_dir(out, case), "checkpoints", "ckpt_*.h5"))
+            if os.path.exists(p + ".sha256")]
+    return "stopped" if done else "pending"
 
 
 class Claim:
@@ -212,14 +220,19 @@ class Claim:
         self.fd = None
 
     def take(self) -> bool:
+        """True if this process now holds the case; False if another does.  A file system without
+        working locks raises OSError (the sweep checks for that before it starts)."""
+        import errno
         import fcntl
         os.makedirs(os.path.dirname(self.path), exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except OSError as exc:
             os.close(fd)
-            return False
+            if exc.errno in (errno.EACCES, errno.EAGAIN):
+                return False
+            raise
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"host={socket.gethostname()} pid={os.getpid()}\n".encode(), 0)
         self.fd = fd
@@ -233,7 +246,7 @@ class Claim:
 
 def summary_rows(out: str, sweep: Sweep) -> list[dict]:
     """One row per case: case, directory, the varied keys, status and the run summary."""
-    from .plotting import RunFileError, summary
+    from .plotting import summary
     rows = []
     for case in sweep.cases:
         directory = case_dir(out, case)
@@ -253,7 +266,7 @@ def summary_rows(out: str, sweep: Sweep) -> list[dict]:
                               max_displacement=s["max_displacement"], max_aperture_change=s["max_aperture_change"],
                               max_open_contacts=s["max_open_contacts"], fractal_dimension=s["fractal_dimension"],
                               wall_time=s["wall_time"])
-            except (RunFileError, OSError, KeyError):
+            except Exception:               # a file another group is writing: no summary for it yet
                 pass
         row.update(values)
         rows.append(row)
@@ -339,6 +352,13 @@ def _prepare(path: str, out: str, walltime: str, world_size: int) -> Sweep:
         with open(kept + ".tmp", "w") as fh:
             fh.write(sweep.text)
         os.replace(kept + ".tmp", kept)
+    probe = Claim(out, Case(-1, ".probe", (), 0, sweep.bases[0]))
+    try:
+        probe.take()                      # groups claim cases by file locks: they must work here
+    except OSError as exc:
+        raise SweepError(f"{out}: the file system has no working file locks ({exc.strerror}); the groups of "
+                         f"a sweep claim their cases with them: put the sweep directory elsewhere") from None
+    probe.release()
     return sweep
 
 
@@ -354,6 +374,8 @@ def run(path: str, out: str, walltime: str, comm) -> int:
             msg = ("ok", _prepare(path, out, walltime, comm.Get_size()))
         except (ConfigError, OSError) as exc:
             msg = ("error", str(exc))
+        except Exception as exc:                # whatever it is, every rank must hear of it
+            msg = ("error", f"{type(exc).__name__}: {exc}")
     status, payload = comm.bcast(msg, root=0)
     if status != "ok":
         console.error(payload)
@@ -371,7 +393,8 @@ def run(path: str, out: str, walltime: str, comm) -> int:
         # The group's rank 0 picks the next case; the group follows.
         pick, claim = None, None
         if group.Get_rank() == 0:
-            late = limit > 0 and time.perf_counter() - start > limit
+            # No new case in the last 5 % of the time: it would only set up, checkpoint and stop.
+            late = limit > 0 and time.perf_counter() - start > 0.95 * limit
             if Signals.name is None and not late:
                 for case in order:
                     if case_state(out, case) in ("finished", "failed"):

@@ -64,6 +64,11 @@ def test_abbreviations_and_short_aliases_are_not_hmpnm_options(tmp_path):
     proc = run_cli(["run", REF, "--out", str(tmp_path / "x"), *SMALL], check=False, timeout=60)
     assert proc.returncode == 2 and "unrecognized arguments: --out" in proc.stderr
     assert not (tmp_path / "x").exists()
+    for words, message in ((["-output", str(tmp_path / "y")], "hmpnm's own options have two dashes: --output"),
+                           (["-flow_ksp_monitor", REF], "put the CONFIG file before the PETSc options")):
+        proc = run_cli(["run", *words, *SMALL], check=False, timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert not (tmp_path / "y").exists()
     from hmpnm_petsc.cli import split_arguments
     own, petsc = split_arguments("run", ["c.toml", "--set", "lattice.n=8", "-o", "x", "-options_left",
                                          "-log_view", ":log.txt", "-flow_ksp_rtol", "-1", "--output=d",

@@ -317,3 +317,35 @@ def test_finished_run_with_damaged_file_is_rebuilt(runs, tmp_path):
     _fields_equal(f_full, f_again, "final")
     _fields_equal(f_full, f_again, "initial")
     assert bool(a_again["percolated"])
+
+
+def test_gamg_restart_is_exact(tmp_path):
+    """GAMG reuses its first interpolation unless told not to (PETSc 3.18): the default turns that
+    off, so that a restart's first set-up equals the uninterrupted run's."""
+    case = ["--set", "lattice.n=24", "--set", "output.progress_seconds=0", "--set", "solver.flow_pc=gamg",
+            "--set", "solver.flow_pc_rebuild=0", "--set", "checkpoint.every_steps=20"]
+    run_cli(["run", REF, "--output", str(tmp_path / "full"), *case], np_=1)
+    run_cli(["run", REF, "--output", str(tmp_path / "part"), *case, "--set", "run.max_steps=45"], np_=1)
+    run_cli(["run", "--restart", str(tmp_path / "part" / "checkpoints" / "ckpt_000000040.h5"),
+             "--set", "run.max_steps=0"], np_=1)
+    _all_series_equal(read_run(tmp_path / "full")[0], read_run(tmp_path / "part")[0])
+
+
+def test_finished_run_cut_short_before_its_end_is_completed(runs, tmp_path):
+    """A kill between the final checkpoint and the last write of run.h5: no final fields, series rows
+    missing.  The restart completes the file from the checkpoint."""
+    import shutil
+    done = tmp_path / "done"
+    shutil.copytree(runs / "full", done)
+    with h5py.File(done / "run.h5", "a") as h5:
+        del h5["fields/final"]
+        for name in h5["series"]:
+            h5["series"][name].resize((len(h5["series"][name]) - 7,))
+        h5.attrs["percolated"] = False
+    proc = run_cli(["run", "--restart", str(done)], np_=2)
+    assert "nothing to do" in proc.stdout and "completed" in proc.stdout, proc.stdout
+    full, f_full, _ = read_run(runs / "full")
+    again, f_again, a_again = read_run(done)
+    _all_series_equal(full, again)
+    _fields_equal(f_full, f_again, "final")
+    assert bool(a_again["percolated"])
