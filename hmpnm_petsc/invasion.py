@@ -85,6 +85,37 @@ def advance_saturation(lat: Lattice, s, inflow, dt: float, filled: int) -> None:
     np.minimum(s, 1.0, out=s)
 
 
+# The 8 cells around a pore in cyclic order (dj, di): N, NE, E, SE, S, SW, W, NW; even = edge neighbours.
+_RING = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
+
+
+def trapping_unchanged(lat: Lattice, full_before_pad: np.ndarray, full: np.ndarray) -> bool:
+    """True when the step provably left the trapped set as it was, so that the global labelling of
+    :func:`find_trapped` can be skipped (exact, not a heuristic).
+
+    That holds when exactly one pore j filled and its defending (non-full) edge neighbours stay
+    connected to one another around it: walking the 8 cells around j, they lie in one run of
+    consecutive non-full cells (consecutive cells of that ring are edge neighbours of each other).
+    Removing j from the defending network then disconnects nothing, and no other pore changed.
+    ``full_before_pad`` is the padded full mask at the start of the step, ``full`` the owned one after.
+    Collective; the owner of j decides, one reduction."""
+    new = full & ~lat.owned(full_before_pad)
+    count = int(new.sum())
+    broken = 0
+    if count == 1:
+        jj, ii = (int(v[0]) + 1 for v in np.nonzero(new))        # padded position of j
+        wet = np.array([lat.inside[jj + dj, ii + di] and not full_before_pad[jj + dj, ii + di]
+                        for dj, di in _RING])
+        prev, nxt = np.roll(wet, 1), np.roll(wet, -1)
+        starts = wet & ~prev
+        corner_alone = starts & ~nxt & (np.arange(8) % 2 == 1)   # a lone corner touches j only diagonally
+        runs = int((starts & ~corner_alone).sum()) if not wet.all() else 1
+        broken = int(runs > 1)
+    total = np.empty(2, dtype=np.int64)
+    lat.mpi.Allreduce(np.array([count, broken], dtype=np.int64), total)
+    return bool(total[0] == 1 and total[1] == 0)
+
+
 def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     """Owned mask of non-full pores with no path of non-full pores to the outlet ring.
 

@@ -16,7 +16,7 @@ from petsc4py import PETSc
 from .config import Config
 from .flow import PressureSolver
 from .invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
-                       percolated)
+                       percolated, trapping_unchanged)
 from .lattice import EAST, NORTH, Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -128,7 +128,7 @@ class Simulation:
             lat.pores(st.p)[:] = lat.owned(res.p)
             st.p.assemble()
             full = s >= 1.0
-        if any_filled:
+        if any_filled and not trapping_unchanged(lat, s_pad >= 1.0, full):
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
         st.step = k

@@ -116,3 +116,57 @@ def test_viscous_fingering_vs_stable_displacement(tmp_path):
                                                                   "mechanics.enabled=false"])[0]["saturation"][-1]
                            for seed in (1, 2, 3)])
     assert sat[1e-5] < 0.6 * sat[1e-2], sat
+
+
+def test_trapping_shortcut_equals_global_labelling():
+    """The local test that skips the global labelling after a single fill gives the same run as
+    labelling after every fill (reference physics, N = 24, to percolation)."""
+    from hmpnm_petsc import invasion, simulation
+    from hmpnm_petsc.config import Config
+    from hmpnm_petsc.lattice import Lattice
+    cfg = Config.load(None, ["lattice.n=24", "lattice.seed=3", "output.progress_seconds=0"])
+    runs, skipped = [], []
+    for shortcut in (True, False):
+        sim = simulation.Simulation(cfg, Lattice(cfg))
+        original = simulation.trapping_unchanged
+        if not shortcut:
+            simulation.trapping_unchanged = lambda lat, before, full: False
+        else:
+            def counting(lat, before, full):
+                out = original(lat, before, full)
+                skipped.append(out)
+                return out
+            simulation.trapping_unchanged = counting
+        try:
+            sim.run()
+        finally:
+            simulation.trapping_unchanged = original
+        runs.append({k: np.asarray(v) for k, v in sim.series.items()})
+    for key in ("n_trapped", "n_full", "p_in", "time", "saturation"):
+        np.testing.assert_array_equal(runs[0][key], runs[1][key], err_msg=key)
+    assert runs[0]["n_trapped"][-1] > 0 and sum(skipped) > 0.8 * len(skipped)   # trapping happens, most fills skip
+
+
+@pytest.mark.parametrize("wet,expected", [
+    ("11111111", True),      # all around defending: nothing is cut
+    ("10001000", False),     # N and S only: j was their only link
+    ("11100000", True),      # N, NE, E in one run
+    ("10100000", False),     # N and E without NE between them
+    ("10101010", False),     # the four edges, no corners: four runs
+    ("01000000", True),      # a lone corner is no neighbour of j
+    ("00000000", True),      # no defending neighbour
+])
+def test_trapping_ring_rule(wet, expected):
+    """The ring test on one filled pore of a 7 x 7 lattice (1 rank): edge neighbours joined only
+    through j make the shortcut refuse."""
+    from hmpnm_petsc.config import Config
+    from hmpnm_petsc.invasion import _RING, trapping_unchanged
+    from hmpnm_petsc.lattice import Lattice
+    lat = Lattice(Config.load(None, ["lattice.n=7"]))
+    before = np.zeros(lat.inside.shape, dtype=bool)
+    j = i = 3 + 1                                             # padded position of pore (3, 3)
+    for (dj, di), w in zip(_RING, wet):
+        before[j + dj, i + di] = w == "0"
+    full = lat.owned(before).copy()
+    full[j - 1, i - 1] = True
+    assert trapping_unchanged(lat, before, full) is expected
