@@ -198,12 +198,15 @@ def write_status(out: str, case: Case, status: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
-def case_state(out: str, case: Case) -> str:
-    """finished | failed | stopped | pending (a case being run, or killed mid-run, without a
-    final status is pending, or stopped when it has checkpoints to continue from)."""
+def case_state(out: str, case: Case, running_as: str | None = None) -> str:
+    """finished | failed | stopped | pending.  A case without a final status (being run, or killed
+    mid-run) is stopped when it has a checkpoint to continue from, else pending; with
+    ``running_as``, a case marked as running reports that instead (the summary says pending)."""
     status = read_status(out, case).get("status", "pending")
     if status in ("finished", "failed", "stopped"):
         return status
+    if status == "running" and running_as is not None:
+        return running_as
     import glob
     # A checkpoint counts only with its digest (a kill can fall between the two).
     done = [p for p in glob.glob(os.path.join(case_dir(out, case), "checkpoints", "ckpt_*.h5"))
@@ -254,7 +257,7 @@ def summary_rows(out: str, sweep: Sweep) -> list[dict]:
         if case.stem is not None:
             row["base"] = case.stem
         row.update({k: v for k, v in case.values})
-        row["status"] = case_state(out, case)
+        row["status"] = case_state(out, case, running_as="pending")
         values = dict.fromkeys(SUMMARY_COLUMNS)
         if os.path.exists(os.path.join(directory, "run.h5")):
             try:
