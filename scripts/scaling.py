@@ -188,9 +188,19 @@ def report(results: list[dict], doc: str) -> None:
               "relative to the smallest P that communicates): " + ("within 25 % everywhere." if not bad_b else "off for "
               + "; ".join(f"{short[e]} at N = {n}, P = {p} ({b})" for n, e, p, _, b in bad_b) + ".")]
     if growth:
+        k = ns[-1] / ns[0]
         lines += [f"- Bytes per step from N = {ns[0]} to N = {ns[-1]} at the same P: a boundary grows by "
-                  f"{ns[-1] / ns[0]:.0f}, an area by {(ns[-1] / ns[0]) ** 2:.0f}: "
+                  f"{k:.0f}, an area by {k ** 2:.0f}: "
                   + "; ".join(f"{short[e]} P = {p}: x{g:.2f}" for e, p, g in growth) + "."]
+        area_like = sorted({short[e] for e, p, g in growth if g > 0.8 * k ** 2})
+        if area_like:
+            lines += [f"- Growing like the area, not the boundary: {', '.join(area_like)}. For the mechanics this is "
+                      "the chain-wise additive Schwarz preconditioner (mechanics.chain_subdomain): every Jacobian, "
+                      "each rank receives the whole spring chains of its subdomain from the ranks that own their "
+                      "other parts, (px - 1)/px of a row of nodes and (py - 1)/py of a column, so its traffic "
+                      "per rank grows like N^2 / sqrt(P). A solver whose traffic follows the boundary (a parallel "
+                      "tridiagonal elimination across the ranks of each chain, exchanging two values per chain and "
+                      "cut) is the replacement this asks for; it is not built yet."]
     lines += [""]
     # ---- model
     one = [r for r in results if r["ranks"] == 1]
