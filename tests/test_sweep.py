@@ -100,7 +100,8 @@ def test_info_groups_over_seeds(four):
         assert f"{np.mean(sats):.4g} +- {np.std(sats, ddof=1):.2g}" in line
 
 
-def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGUSR1, signal.SIGTERM], ids=["SIGUSR1", "SIGTERM"])
+def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     body = '''seeds = [1, 2, 3]
 [set]
 "lattice.n" = 36
@@ -118,9 +119,11 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path):
     for line in proc.stdout:                       # a case finished: the sweep is well under way
         if line.startswith("sweep: ") and not line.startswith("sweep: 0/"):
             break
-    proc.send_signal(signal.SIGUSR1)              # what a batch system sends before the limit
+    proc.send_signal(signum)                      # what a batch system sends before the limit
     text = proc.communicate(timeout=300)[0]
-    assert proc.returncode == 4, text
+    # mpirun forwards both; it returns the ranks' 4 after SIGUSR1, its own 1 after SIGTERM (README).
+    assert proc.returncode == (4 if signum == signal.SIGUSR1 else 1), text
+    assert "sweep stopped before its end" in text or signum == signal.SIGTERM, text
     states = [r["status"] for r in _summary(tmp_path / "cut")]
     assert "finished" in states and ("stopped" in states or "pending" in states), states
     _sweep(path, tmp_path / "cut", 2)
