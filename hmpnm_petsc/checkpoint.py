@@ -43,18 +43,22 @@ class CheckpointError(ConfigError):
     """A checkpoint that cannot be used (exit code 2)."""
 
 
+_FACES = ("east", "north", "top")      #: names of the throats on a pore's upper faces along x, y, z
+
+
 def _state_blocks(sim) -> dict:
     lat, st = sim.lat, sim.state
-    n = lat.n
-    rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
-    nrows, ncols = (lat.nys, lat.nye), (lat.nxs, lat.nxe)
+    pores = (lat.n,) * lat.dim
     r, r0 = lat.throats(st.r), lat.throats(st.r0)
-    pore = lambda a: ((n, n), rows, cols, np.ascontiguousarray(a))
-    return {"saturation": pore(lat.pores(st.s)), "trapped": pore(lat.pores(st.trapped)),
-            "pressure": pore(lat.pores(st.p)),
-            "radius_east": pore(r[..., 0]), "radius_north": pore(r[..., 1]),
-            "radius0_east": pore(r0[..., 0]), "radius0_north": pore(r0[..., 1]),
-            "displacement": ((n + 1, n + 1), nrows, ncols, st.u.getArray().reshape(lat.nny, lat.nnx, 2).copy())}
+    pore = lambda a: (pores, lat.pore_ranges, np.ascontiguousarray(a))
+    out = {"saturation": pore(lat.pores(st.s)), "trapped": pore(lat.pores(st.trapped)),
+           "pressure": pore(lat.pores(st.p))}
+    for d in range(lat.dim):
+        out[f"radius_{_FACES[d]}"] = pore(r[..., d])
+    for d in range(lat.dim):
+        out[f"radius0_{_FACES[d]}"] = pore(r0[..., d])
+    out["displacement"] = ((lat.n + 1,) * lat.dim, lat.node_ranges, lat.nodes(st.u).copy())
+    return out
 
 
 def _sha256(path: str) -> str:
@@ -77,21 +81,20 @@ def _solver_blocks(sim) -> tuple[dict, dict, np.ndarray | None]:
     """The pressure solver's memory as owned field blocks, attributes and the super-node row."""
     lat, flow = sim.lat, sim.flow
     mem = flow.memory()
-    n = lat.n
-    rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
+    pores = (lat.n,) * lat.dim
     attrs = dict(flow_rebuild=bool(mem["rebuild"]), flow_ref_its=np.int64(mem["ref_its"]),
                  flow_pc_setups_total=np.int64(mem["pc_setups"]), flow_has_pc=mem["pc_matrix"] is not None)
     blocks = {}
     if mem["last_full"] is not None:
-        blocks["flow_last_full"] = ((n, n), rows, cols, lat.owned(mem["last_full"]).astype(np.float64))
+        blocks["flow_last_full"] = (pores, lat.pore_ranges, lat.owned(mem["last_full"]).astype(np.float64))
     long_values = None
     if mem["pc_matrix"] is not None:
         slots, long_values = flow.pattern.slot_form(mem["pc_matrix"])
-        blocks["flow_pc_matrix"] = ((n, n), rows, cols,
-                                    np.stack([v.reshape(lat.ny, lat.nx) for v in slots], axis=-1))
+        blocks["flow_pc_matrix"] = (pores, lat.pore_ranges,
+                                    np.stack([v.reshape(lat.shape) for v in slots], axis=-1))
         # The super-node row lives on one rank; the others contribute zeros to an exact sum.
-        m = len(flow.ext) + 1                     # [P_in itself, every external neighbour]
-        mine = long_values if flow.rep_local is not None else np.zeros(m)
+        m = len(flow.system.ext) + 1              # [P_in itself, every external neighbour]
+        mine = long_values if flow.system.rep_local is not None else np.zeros(m)
         long_values = np.empty(m)
         lat.mpi.Allreduce(np.ascontiguousarray(mine, dtype=np.float64), long_values)
     return blocks, attrs, long_values
@@ -234,16 +237,17 @@ def check_compatible(ckpt_cfg: Config, cfg: Config, path: str) -> None:
 def load_state(path: str, lat, state) -> dict:
     """Fill ``state`` (a fresh State on ``lat``) from checkpoint ``path``; return the series, the
     wall time and the pressure solver's memory (None for a version 1 checkpoint)."""
-    rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
-    blocks = read_blocks(path, "state", {k: (rows, cols) for k in (
-        "saturation", "trapped", "pressure", "radius_east", "radius_north", "radius0_east", "radius0_north")})
-    disp = read_blocks(path, "state", {"displacement": ((lat.nys, lat.nye), (lat.nxs, lat.nxe))})["displacement"]
+    faces = _FACES[:lat.dim]
+    names = ["saturation", "trapped", "pressure"] + [f"radius_{f}" for f in faces] + [f"radius0_{f}" for f in faces]
+    blocks = read_blocks(path, "state", {k: lat.pore_ranges for k in names})
+    disp = read_blocks(path, "state", {"displacement": lat.node_ranges})["displacement"]
     lat.pores(state.s)[:] = blocks["saturation"]
     lat.pores(state.trapped)[:] = blocks["trapped"]
     lat.pores(state.p)[:] = blocks["pressure"]
     r, r0 = lat.throats(state.r), lat.throats(state.r0)
-    r[..., 0], r[..., 1] = blocks["radius_east"], blocks["radius_north"]
-    r0[..., 0], r0[..., 1] = blocks["radius0_east"], blocks["radius0_north"]
+    for d, f in enumerate(faces):
+        r[..., d] = blocks[f"radius_{f}"]
+        r0[..., d] = blocks[f"radius0_{f}"]
     state.u.getArray()[:] = disp.ravel()
     for v in (state.s, state.trapped, state.p, state.r, state.r0, state.u):
         v.assemble()
@@ -267,7 +271,7 @@ def load_state(path: str, lat, state) -> dict:
     if memory is not None:
         names = [k for k, has in (("flow_last_full", memory["has_last_full"]),
                                   ("flow_pc_matrix", memory["has_pc"])) if has]
-        memory.update(read_blocks(path, "solver", {k: (rows, cols) for k in names}))
+        memory.update(read_blocks(path, "solver", {k: lat.pore_ranges for k in names}))
     return {"series": series, "wall_time": wall, "flow_memory": memory, "flags": flags}
 
 
@@ -283,7 +287,7 @@ def restore_flow_memory(flow, lat, stored: dict | None) -> None:
     pc_matrix = None
     if stored["has_pc"]:
         slots = stored["flow_pc_matrix"]
-        long_values = stored["long"] if flow.rep_local is not None else ()
+        long_values = stored["long"] if flow.system.rep_local is not None else ()
         flow.pattern.fill([slots[..., k].ravel() for k in range(slots.shape[-1])], long_values=long_values)
         pc_matrix = flow.pattern.values.copy()
     flow.restore_memory({"pc_matrix": pc_matrix, "rebuild": stored["rebuild"], "ref_its": stored["ref_its"],

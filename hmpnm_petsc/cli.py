@@ -304,8 +304,8 @@ def _plot(args) -> int:
         return _serial_fail(str(exc))
     except OSError as exc:                      # e.g. --out not writable
         return _serial_fail(f"cannot write figures: {exc}")
-    print(f"hmpnm: figures of {used['group']} (displacement x {used['magnify']:g}): {', '.join(paths)}",
-          flush=True)
+    how = f" (displacement x {used['magnify']:g})" if used["magnify"] is not None else " (mid-planes)"
+    print(f"hmpnm: figures of {used['group']}{how}: {', '.join(paths)}", flush=True)
     return EXIT_OK
 
 

@@ -24,7 +24,8 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class LatticeConfig:
-    n: int = 50                     #: pores per side (N x N pores, (N+1)^2 grains)
+    n: int = 50                     #: pores per side (N^dim pores, (N+1)^dim grains)
+    dim: int = 2                    #: 2 (square lattice, the paper) or 3 (cubic lattice, docs/model.md 13)
     grain_radius: float = 1.0e-3    #: a [m]; grain spacing l = 2a
     thickness: float = 0.0          #: out-of-plane thickness t [m]; 0 means 2a (a monolayer)
     disorder: float = 0.3           #: lambda in [0, 1): r ~ U[(1-lambda) a/2, (1+lambda) a/2]
@@ -121,14 +122,18 @@ class Config:
 
     @property
     def pore_volume(self) -> float:
-        """V = (4 - pi) a^2 t [m^3], the void between four touching disks."""
+        """V [m^3]: in 2D (4 - pi) a^2 t, the void between four touching disks; in 3D
+        (8 - 4 pi / 3) a^3, the void of one cell of a simple cubic packing of spheres."""
+        if self.lattice.dim == 3:
+            return (8.0 - 4.0 * math.pi / 3.0) * self.a ** 3
         return (4.0 - math.pi) * self.a ** 2 * self.t
 
     @property
     def capillary_number(self) -> float:
-        """Ca = mu_in q / (sigma N^2 l t): viscous over capillary forces (inf when sigma = 0)."""
+        """Ca = mu_in q / (sigma N^2 l t) in 2D, mu_in q / (sigma (N l)^2) in 3D: viscous over
+        capillary forces (inf when sigma = 0)."""
         n, l = self.lattice.n, 2.0 * self.a
-        denom = self.fluids.ift * n * n * l * self.t
+        denom = self.fluids.ift * n * n * l * (l if self.lattice.dim == 3 else self.t)
         return math.inf if denom == 0 else self.fluids.mu_in * self.injection.rate / denom
 
     # ---------------------------------------------------------------- loading
@@ -274,6 +279,7 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(f"{key} {what}, got {_get(cfg, key)!r}")
 
     need(cfg.lattice.n >= 4, "lattice.n", "must be >= 4")
+    need(cfg.lattice.dim in (2, 3), "lattice.dim", "must be 2 or 3")
     need(cfg.lattice.grain_radius > 0, "lattice.grain_radius", "must be > 0")
     need(cfg.lattice.thickness > 0, "lattice.thickness", "must be > 0")
     need(0.0 <= cfg.lattice.disorder < 1.0, "lattice.disorder", "must be in [0, 1)")

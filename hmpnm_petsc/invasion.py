@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from petsc4py import PETSc
 from scipy.sparse import coo_matrix
+from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
 from .lattice import Lattice
@@ -85,39 +86,41 @@ def advance_saturation(lat: Lattice, s, inflow, dt: float, filled: int) -> None:
     np.minimum(s, 1.0, out=s)
 
 
-# The 8 cells around a pore in cyclic order (dj, di): N, NE, E, SE, S, SW, W, NW; even = edge neighbours.
-_RING = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
+def _face_structure(dim: int) -> np.ndarray:
+    """Connectivity of face neighbours on a 3^dim block (for scipy.ndimage.label)."""
+    return ndimage.generate_binary_structure(dim, 1)
 
 
 def trapping_unchanged(lat: Lattice, full_before_pad: np.ndarray, full: np.ndarray) -> bool:
     """True when the step provably left the trapped set as it was, so that the global labelling of
     :func:`find_trapped` can be skipped (exact, not a heuristic).
 
-    That holds when exactly one pore j filled and its defending (non-full) edge neighbours stay
-    connected to one another around it: walking the 8 cells around j, they lie in one run of
-    consecutive non-full cells (consecutive cells of that ring are edge neighbours of each other).
-    Removing j from the defending network then disconnects nothing, and no other pore changed.
-    ``full_before_pad`` is the padded full mask at the start of the step, ``full`` the owned one after.
-    Collective; the owner of j decides, one reduction."""
+    That holds when exactly one pore j filled and its defending (non-full) face neighbours stay
+    connected to one another around it: within the 3^dim block of cells around j (j itself left
+    out), they lie in one face-connected set of non-full cells (2D: one run of consecutive non-full
+    cells of the ring of 8).  Removing j from the defending network then disconnects nothing, and no
+    other pore changed.  ``full_before_pad`` is the padded full mask at the start of the step,
+    ``full`` the owned one after.  Collective; the owner of j decides, one reduction."""
     new = full & ~lat.owned(full_before_pad)
     count = int(new.sum())
     broken = 0
     if count == 1:
-        jj, ii = (int(v[0]) + 1 for v in np.nonzero(new))        # padded position of j
-        wet = np.array([lat.inside[jj + dj, ii + di] and not full_before_pad[jj + dj, ii + di]
-                        for dj, di in _RING])
-        prev, nxt = np.roll(wet, 1), np.roll(wet, -1)
-        starts = wet & ~prev
-        corner_alone = starts & ~nxt & (np.arange(8) % 2 == 1)   # a lone corner touches j only diagonally
-        runs = int((starts & ~corner_alone).sum()) if not wet.all() else 1
-        broken = int(runs > 1)
+        centre = tuple(int(v[0]) + 1 for v in np.nonzero(new))      # padded position of j
+        block = tuple(slice(c - 1, c + 2) for c in centre)
+        wet = lat.inside[block] & ~full_before_pad[block]
+        wet[(1,) * lat.dim] = False
+        labels, _ = ndimage.label(wet, structure=_face_structure(lat.dim))
+        faces = [labels[tuple(1 + (side if ax == a else 0) for a in range(lat.dim))]
+                 for ax in range(lat.dim) for side in (-1, 1)]
+        touching = {v for v in faces if v > 0}
+        broken = int(len(touching) > 1)
     total = np.empty(2, dtype=np.int64)
     lat.mpi.Allreduce(np.array([count, broken], dtype=np.int64), total)
     return bool(total[0] == 1 and total[1] == 0)
 
 
 def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
-    """Owned mask of non-full pores with no path of non-full pores to the outlet ring.
+    """Owned mask of non-full pores with no path of non-full pores (face neighbours) to the outlet.
 
     Connected components of the owned non-full pores are labelled locally (scipy); a component is
     reached if it holds an outlet pore or touches a reached ghost neighbour.  Reach flags are
@@ -125,16 +128,20 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     number of ranks.  ``full`` is the owned full mask.
     """
     _EV_TRAP.begin()
-    ny, nx = lat.ny, lat.nx
+    shape = lat.shape
+    size = int(np.prod(shape))
     wet = ~full                                     # non-full pores carry defending fluid
-    idx = np.arange(ny * nx).reshape(ny, nx)
-    he = wet[:, :-1] & wet[:, 1:]
-    ve = wet[:-1, :] & wet[1:, :]
-    rows = np.concatenate([idx[:, :-1][he], idx[:-1, :][ve]])
-    cols = np.concatenate([idx[:, 1:][he], idx[1:, :][ve]])
-    graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(ny * nx, ny * nx))
+    idx = np.arange(size).reshape(shape)
+    rows, cols = [], []
+    for d in range(lat.dim):
+        lo, hi = lat.lower(d), lat.upper(d)
+        link = wet[lo] & wet[hi]
+        rows.append(idx[lo][link])
+        cols.append(idx[hi][link])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(size, size))
     ncomp, labels = connected_components(graph, directed=False)
-    labels = labels.reshape(ny, nx)
+    labels = labels.reshape(shape)
     reached_comp = np.zeros(ncomp, dtype=bool)
     reached_comp[labels[wet & lat.owned(lat.outlet)]] = True
 
@@ -142,16 +149,13 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     wet_vec = lat.pore_vec(wet)
     wet_pad = lat.padded(lat.da_pore, wet_vec) > 0.5
     flag = lat.pore_vec()
-    sides = [(wet_pad[0:ny, 1:-1], (slice(0, ny), slice(1, nx + 1))),     # south halo
-             (wet_pad[2:, 1:-1], (slice(2, ny + 2), slice(1, nx + 1))),    # north
-             (wet_pad[1:-1, 0:nx], (slice(1, ny + 1), slice(0, nx))),      # west
-             (wet_pad[1:-1, 2:], (slice(1, ny + 1), slice(2, nx + 2)))]    # east
+    sides = [(wet_pad[nb], nb) for d in range(lat.dim) for nb in (lat.nb_lo(d), lat.nb_hi(d))]
     while True:
         reached = wet & reached_comp[labels]
         lat.pores(flag)[:] = reached
         flag.assemble()
         pad = lat.padded(lat.da_pore, flag) > 0.5
-        touch = np.zeros((ny, nx), dtype=bool)
+        touch = np.zeros(shape, dtype=bool)
         for nb_wet, sl in sides:
             touch |= nb_wet & pad[sl]
         new = np.unique(labels[wet & touch])
@@ -166,5 +170,5 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
 
 
 def percolated(lat: Lattice, full: np.ndarray) -> bool:
-    """Breakthrough: some outlet-ring pore is full (docs/model.md section 6)."""
+    """Breakthrough: some outlet pore (the ring, or the shell in 3D) is full (docs/model.md section 6)."""
     return lat.any((full & lat.owned(lat.outlet)).any())

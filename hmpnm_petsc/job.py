@@ -88,7 +88,7 @@ def resolve(req: Request):
     directory and notes; raises ConfigError.  No file is touched here."""
     from .checkpoint import check_compatible, find_checkpoint, validate
     from .config import Config, ConfigError, parse_walltime
-    from .flow import resolve_pc
+    from .pressure_ksp import resolve_pc
     if req.walltime:
         parse_walltime(req.walltime)
     if req.restart is None:
@@ -307,7 +307,8 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
         sim.flow.x.assemble()
         restore_flow_memory(sim.flow, lat, restored["flow_memory"])
         say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
-    say(f"hmpnm: {cfg.lattice.n} x {cfg.lattice.n} pores on {comm.Get_size()} rank(s), "
+    grid = f" (process grid {' x '.join(map(str, lat.procs))})" if comm.Get_size() > 1 else ""
+    say(f"hmpnm: {' x '.join([str(cfg.lattice.n)] * cfg.lattice.dim)} pores on {comm.Get_size()} rank(s){grid}, "
         f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "
         f"mechanics {'on' if cfg.mechanics.enabled else 'off'}, pressure PC {sim.flow.pc_type}; "
         f"output {writer.path}")

@@ -1,17 +1,24 @@
 """The distributed lattice: PETSc DMDAs, ownership, index maps and the disorder draw.
 
-Geometry (docs/model.md section 1): N x N pores ``P(i,j)`` centred at ``((i+1/2) 2a, (j+1/2) 2a)``,
-(N+1) x (N+1) grain centres (nodes) ``G(i,j)`` at ``(2a i, 2a j)``.  Every pore owns the data of its
-*east* throat ``P(i,j)-P(i+1,j)`` (the x-throat) and its *north* throat ``P(i,j)-P(i,j+1)`` (the
-y-throat); these ride as the two dof of a companion DMDA with the same decomposition.  The node DMDA
-has ownership ranges matched to the pores: a rank owning pore columns ``[xs, xe)`` owns node columns
-``[xs, xe)``, plus column N on the last rank.
+One code for the square (``dim = 2``, docs/model.md section 1) and the cubic lattice (``dim = 3``,
+section 13).  Pores ``P(i,j[,k])`` sit in the cells, centred at ``((i+1/2), (j+1/2)[, (k+1/2)]) 2a``;
+the (N+1)^dim grain centres (nodes) at ``2a (i, j[, k])``.  Lattice axes are numbered ``d = 0, 1, 2``
+for x, y, z.  Every pore owns the data of the throat on its *upper* face along each axis (x: east,
+y: north, z: top), which ride as the ``dim`` dof of a companion DMDA with the same decomposition.
+The node DMDA has ownership ranges matched to the pores: a rank owning pore columns ``[xs, xe)``
+owns node columns ``[xs, xe)``, plus column N on the last rank (likewise along y and z).
 
-Owned blocks are handled as numpy arrays indexed ``[j, i]`` (y first, x fastest), which is the DMDA
-memory layout.  Many per-step computations need one layer of neighbours; :meth:`Lattice.padded`
-returns the owned block with a one-cell halo on every side, filled from the ghost region where the
-neighbour is inside the lattice and with ``fill`` outside it.  Halo cells outside the lattice therefore
-never need special cases: their throats have zero aperture and zero conductance.
+Owned blocks are numpy arrays indexed ``[k, j, i]`` (``[j, i]`` in 2D: the last axis is x, which is
+the DMDA memory layout), so lattice axis d is numpy axis ``dim - 1 - d``.  Many per-step
+computations need one layer of neighbours; :meth:`Lattice.padded` returns the owned block with a
+one-cell halo on every side, filled from the ghost region where the neighbour is inside the lattice
+and with ``fill`` outside it.  Halo cells outside the lattice therefore never need special cases:
+their throats have zero aperture and zero conductance.
+
+Arrays of the throats along axis d on the padded block have one entry less along that axis: entry
+``m`` joins padded cells ``m`` and ``m + 1`` (its *lower* and *upper* cell).  The slice helpers
+:meth:`Lattice.lower`, :meth:`~Lattice.upper`, :meth:`~Lattice.face_lo`, :meth:`~Lattice.face_hi`,
+:meth:`~Lattice.nb_lo` and :meth:`~Lattice.nb_hi` name these index ranges once.
 """
 from __future__ import annotations
 
@@ -20,7 +27,8 @@ from petsc4py import PETSc
 
 from .config import Config
 
-EAST, NORTH = 0, 1
+EAST, NORTH, TOP = 0, 1, 2      #: dof of the x-, y- and z-throat (and of u_x, u_y, u_z)
+AXES = "xyz"
 
 
 def philox_uniform(seed: int, start: int, count: int) -> np.ndarray:
@@ -37,34 +45,65 @@ def philox_uniform(seed: int, start: int, count: int) -> np.ndarray:
     return np.random.Generator(bitgen).random(skip + count)[skip:]
 
 
-def draw_apertures(n: int, a: float, disorder: float, seed: int, rows_x, rows_y, cols_x, cols_y):
-    """Initial throat radii r [m] for the owned part of the x- and y-throat grids.
+def throat_grid(n: int, dim: int, axis: int) -> tuple[int, ...]:
+    """Sizes (along x, y[, z]) of the grid of throats along ``axis``: N - 1 along it, N across."""
+    return tuple(n - 1 if d == axis else n for d in range(dim))
 
-    Throat k (global numbering of docs/model.md section 1) gets ``r_k = a/2 (1 + lambda (2 u_k - 1))``
-    with ``u_k`` the k-th number of :func:`philox_uniform`.  x-throats occupy k in [0, N(N-1)),
-    y-throats k in [N(N-1), 2N(N-1)).  The owned x-throat block is rows ``rows_x`` by columns
-    ``cols_x`` of the (N, N-1) grid; the y block likewise of the (N-1, N) grid.  The loop runs over
-    owned *rows* once at start-up, never per step.
+
+def throat_offset(n: int, dim: int, axis: int) -> int:
+    """Global number of the first throat along ``axis`` (docs/model.md sections 1 and 13): the
+    throats along x come first, then y[, then z], each grid numbered x fastest."""
+    return axis * (n - 1) * n ** (dim - 1)
+
+
+def draw_apertures(n: int, a: float, disorder: float, seed: int, ranges, dim: int = 2):
+    """Initial throat radii r [m] of the owned throats along each axis.
+
+    Throat m (global numbering of :func:`throat_offset`) gets ``r_m = a/2 (1 + lambda (2 u_m - 1))``
+    with ``u_m`` the m-th number of :func:`philox_uniform`, so the aperture of a throat depends on
+    (seed, m) alone, whatever the rank layout.  ``ranges[axis]`` gives, per lattice axis, the owned
+    global index ranges ``(start, end)`` of that axis's throat grid; the result for each axis is an
+    array in numpy order ([k, j, i]).  The loop runs over owned grid *rows* (x-runs) once at
+    start-up, never per step.
     """
-    def block(rows, cols, offset, width):
-        out = np.empty((len(rows), len(cols)))
-        if len(cols) == 0:
-            return out
-        for r, j in enumerate(rows):
-            out[r] = philox_uniform(seed, offset + cols[0] + width * j, len(cols))
-        return 0.5 * a * (1.0 + disorder * (2.0 * out - 1.0))
+    out = []
+    for axis in range(dim):
+        grid = throat_grid(n, dim, axis)
+        rng = ranges[axis]
+        (x0, x1) = rng[0]
+        block = np.empty(tuple(e - s for s, e in reversed(rng)))
+        if block.size:
+            # Rows of the block (numpy order: k outer, j inner) and the global number of their first throat.
+            lead = np.meshgrid(*[np.arange(s, e) for s, e in reversed(rng[1:])], indexing="ij")
+            first = throat_offset(n, dim, axis) + x0
+            stride = grid[0]
+            for c, size in zip(reversed(lead), grid[1:]):
+                first = first + stride * c.ravel()
+                stride *= size
+            rows = block.reshape(-1, x1 - x0)
+            for r, m in enumerate(first):
+                rows[r] = philox_uniform(seed, int(m), x1 - x0)
+            block = 0.5 * a * (1.0 + disorder * (2.0 * block - 1.0))
+        out.append(block)
+    return out
 
-    rx = block(rows_x, cols_x, 0, n - 1)
-    ry = block(rows_y, cols_y, n * (n - 1), n)
-    return rx, ry
+
+def global_apertures(n: int, a: float, disorder: float, seed: int, dim: int = 2):
+    """The whole lattice's initial radii [m], one array per axis in numpy order (2D: x-throats
+    (N, N-1), y-throats (N-1, N)), as :func:`draw_apertures` gives them to any rank layout (for
+    references and analysis on one process)."""
+    ranges = [[(0, s) for s in throat_grid(n, dim, axis)] for axis in range(dim)]
+    return draw_apertures(n, a, disorder, seed, ranges, dim)
 
 
 class Lattice:
-    """Pores, throats and nodes of an N x N lattice distributed over ``comm``.
+    """Pores, throats and nodes of an N^dim lattice distributed over ``comm``.
 
-    Attributes (owned block of pores): ``xs, xe, ys, ye`` (global index ranges), ``nx, ny``;
-    ``da_pore`` (dof 1), ``da_throat`` (dof 2: east, north), ``da_node`` (dof 2: u_x, u_y).
-    Static masks and indices are kept as padded arrays (halo 1, see module doc).
+    Attributes (owned block of pores): ``starts``, ``ends`` (global index ranges per lattice axis,
+    x first), ``shape`` (the owned block in numpy order), and in 2D and 3D alike ``xs, xe, ys, ye,
+    nx, ny`` (``zs, ze, nz`` in 3D); ``da_pore`` (dof 1), ``da_throat`` (dof dim: the throat on the
+    upper face along each axis), ``da_node`` (dof dim: u_x, u_y[, u_z]).  Static masks and indices
+    are kept as padded arrays (halo 1, see module doc).
     """
 
     def __init__(self, cfg: Config, comm=None):
@@ -73,53 +112,80 @@ class Lattice:
         self.comm = comm
         self.mpi = comm.tompi4py()
         n = self.n = cfg.lattice.n
+        dim = self.dim = cfg.lattice.dim
         self.a = cfg.a
         self.t = cfg.t
         self.l = 2.0 * cfg.a
         self.pore_volume = cfg.pore_volume
+        self.n_pores = n ** dim
+        self.n_throats = dim * (n - 1) * n ** (dim - 1)
 
-        self.da_pore = PETSc.DMDA().create(dim=2, sizes=(n, n), dof=1, stencil_width=1,
+        self.da_pore = PETSc.DMDA().create(dim=dim, sizes=(n,) * dim, dof=1, stencil_width=1,
                                            stencil_type=PETSc.DMDA.StencilType.BOX, comm=comm)
-        self.da_throat = self.da_pore.duplicate(dof=2)
-        lx, ly = (np.asarray(r, dtype=int) for r in self.da_pore.getOwnershipRanges())
-        self.proc_x, self.proc_y = len(lx), len(ly)
-        nlx, nly = lx.copy(), ly.copy()
-        nlx[-1] += 1
-        nly[-1] += 1
-        self.da_node = PETSc.DMDA().create(dim=2, sizes=(n + 1, n + 1), dof=2, stencil_width=1,
+        self.da_throat = self.da_pore.duplicate(dof=dim)
+        ranges = [np.asarray(r, dtype=int) for r in self.da_pore.getOwnershipRanges()]
+        self.procs = tuple(len(r) for r in ranges)            #: process grid, x first
+        self.proc_x, self.proc_y = self.procs[0], self.procs[1]
+        node_ranges = [r.copy() for r in ranges]
+        for r in node_ranges:
+            r[-1] += 1
+        self.da_node = PETSc.DMDA().create(dim=dim, sizes=(n + 1,) * dim, dof=dim, stencil_width=1,
                                            stencil_type=PETSc.DMDA.StencilType.BOX,
-                                           ownership_ranges=(tuple(nlx), tuple(nly)), comm=comm)
-        (self.xs, self.xe), (self.ys, self.ye) = self.da_pore.getRanges()
-        self.nx, self.ny = self.xe - self.xs, self.ye - self.ys
-        (self.nxs, self.nxe), (self.nys, self.nye) = self.da_node.getRanges()
-        assert self.nxs == self.xs and self.nys == self.ys, "node and pore ownership must match"
+                                           ownership_ranges=tuple(tuple(r) for r in node_ranges), comm=comm)
+        rng = self.da_pore.getRanges()
+        self.starts = tuple(int(s) for s, e in rng)
+        self.ends = tuple(int(e) for s, e in rng)
+        self.sizes = tuple(e - s for s, e in zip(self.starts, self.ends))     #: owned pores per axis, x first
+        self.shape = tuple(reversed(self.sizes))                              #: owned block, numpy order
+        nrng = self.da_node.getRanges()
+        self.node_starts = tuple(int(s) for s, e in nrng)
+        self.node_ends = tuple(int(e) for s, e in nrng)
+        self.node_sizes = tuple(e - s for s, e in zip(self.node_starts, self.node_ends))
+        self.node_shape = tuple(reversed(self.node_sizes))
+        assert self.node_starts == self.starts, "node and pore ownership must match"
+        #: the owned block's global index ranges in numpy order ((k,) j, i), for hyperslab I/O
+        self.pore_ranges = tuple(reversed(list(zip(self.starts, self.ends))))
+        self.node_ranges = tuple(reversed(list(zip(self.node_starts, self.node_ends))))
+        (self.xs, self.xe), (self.ys, self.ye) = rng[0], rng[1]
+        self.nx, self.ny = self.sizes[0], self.sizes[1]
+        (self.nxs, self.nxe), (self.nys, self.nye) = nrng[0], nrng[1]
+        self.nnx, self.nny = self.node_sizes[0], self.node_sizes[1]
+        if dim == 3:
+            self.zs, self.ze = rng[2]
+            self.nz = self.sizes[2]
+            self.nzs, self.nze = nrng[2]
+            self.nnz = self.node_sizes[2]
 
         # PETSc global index of every pore and node, from the ownership tables (ranks x fastest).
-        self._pore_map = _OwnershipMap(lx, ly)
-        self._node_map = _OwnershipMap(nlx, nly)
+        self._pore_map = _OwnershipMap(ranges)
+        self._node_map = _OwnershipMap(node_ranges)
 
-        # Padded global coordinates of the owned block plus halo.
-        self.pi = np.arange(self.xs - 1, self.xe + 1)          # global i of padded columns
-        self.pj = np.arange(self.ys - 1, self.ye + 1)          # global j of padded rows
-        I, J = np.meshgrid(self.pi, self.pj)
-        self.inside = (I >= 0) & (I < n) & (J >= 0) & (J < n)
-        self.I, self.J = I, J
-        self.petsc_index = np.where(self.inside, self._petsc_index(np.clip(I, 0, n - 1),
-                                                                   np.clip(J, 0, n - 1)), -1)
-        self.natural_index = np.where(self.inside, I + n * J, -1)
-        self.outlet = self.inside & ((I == 0) | (J == 0) | (I == n - 1) | (J == n - 1))
-        self.inlet = self.inside & _inlet_mask(n, I, J)
-        # Global throat ids of the east (x) and north (y) throat of every padded cell; -1 = none.
-        self.throat_id_e = np.where(self.inside & (I < n - 1), I + (n - 1) * J, -1)
-        self.throat_id_n = np.where(self.inside & (J < n - 1), n * (n - 1) + I + n * J, -1)
-        # Nodes: padded block of the owned nodes, with their PETSc index (per node, times 2 + dof).
-        self.nnx, self.nny = self.nxe - self.nxs, self.nye - self.nys
-        NI, NJ = np.meshgrid(np.arange(self.nxs - 1, self.nxe + 1), np.arange(self.nys - 1, self.nye + 1))
-        self.node_inside = (NI >= 0) & (NI <= n) & (NJ >= 0) & (NJ <= n)
-        self.NI, self.NJ = NI, NJ
+        # Padded global coordinates of the owned block plus halo: coords[d] is the global index along
+        # lattice axis d of every padded cell (I, J[, K] as attributes too).
+        axes = [np.arange(s - 1, e + 1) for s, e in zip(self.starts, self.ends)]
+        self.coords = tuple(reversed(np.meshgrid(*reversed(axes), indexing="ij")))
+        self.I, self.J = self.coords[0], self.coords[1]
+        if dim == 3:
+            self.K = self.coords[2]
+        self.inside = np.logical_and.reduce([(c >= 0) & (c < n) for c in self.coords])
+        clipped = [np.clip(c, 0, n - 1) for c in self.coords]
+        self.petsc_index = np.where(self.inside, self._pore_map(*clipped), -1)
+        self.natural_index = np.where(self.inside, self._ravel(self.coords, n), -1)
+        self.outlet = self.inside & np.logical_or.reduce([(c == 0) | (c == n - 1) for c in self.coords])
+        self.inlet = self.inside & _inlet_mask(n, self.coords)
+        # Global id of the throat on the upper face along each axis of every padded cell; -1 = none.
+        self.throat_id = tuple(
+            np.where(self.inside & (self.coords[d] < n - 1),
+                     throat_offset(n, dim, d) + self._ravel(self.coords, throat_grid(n, dim, d)), -1)
+            for d in range(dim))
+        # Nodes: padded block of the owned nodes, with their PETSc index (per node, times dim + dof).
+        naxes = [np.arange(s - 1, e + 1) for s, e in zip(self.node_starts, self.node_ends)]
+        self.node_coords = tuple(reversed(np.meshgrid(*reversed(naxes), indexing="ij")))
+        self.NI, self.NJ = self.node_coords[0], self.node_coords[1]
+        self.node_inside = np.logical_and.reduce([(c >= 0) & (c <= n) for c in self.node_coords])
         self.node_petsc_index = np.where(self.node_inside,
-                                         self._node_map(np.clip(NI, 0, n), np.clip(NJ, 0, n)), -1)
-        self.node_fixed = self.node_inside & ((NI == 0) | (NJ == 0) | (NI == n) | (NJ == n))
+                                         self._node_map(*[np.clip(c, 0, n) for c in self.node_coords]), -1)
+        self.node_fixed = self.node_inside & np.logical_or.reduce([(c == 0) | (c == n) for c in self.node_coords])
         self.n_inlet = int(self.mpi.allreduce(int(self.owned(self.inlet).sum())))
 
         # Local vectors reused for ghost exchanges, one per DM.
@@ -135,17 +201,67 @@ class Lattice:
             da.destroy()
 
     # ---------------------------------------------------------------- index helpers
-    def _petsc_index(self, i, j):
-        """PETSc global index of pores (i, j) (arrays of global indices inside the lattice)."""
-        return self._pore_map(i, j)
+    @staticmethod
+    def _ravel(coords, sizes):
+        """Natural (x fastest) index of global coordinates on a grid of ``sizes`` (an int: cubic)."""
+        if np.isscalar(sizes):
+            sizes = (sizes,) * len(coords)
+        out, stride = 0, 1
+        for c, s in zip(coords, sizes):
+            out = out + stride * c
+            stride *= s
+        return out
+
+    def _petsc_index(self, *ijk):
+        """PETSc global index of pores (i, j[, k]) (arrays of global indices inside the lattice)."""
+        return self._pore_map(*ijk)
+
+    def np_axis(self, d: int) -> int:
+        """The numpy axis of lattice axis d (x is the last)."""
+        return self.dim - 1 - d
+
+    def _along(self, d: int, along: slice, across: slice) -> tuple:
+        return tuple(along if ax == self.dim - 1 - d else across for ax in range(self.dim))
+
+    def lower(self, d: int) -> tuple:
+        """Padded cells -> the lower cell of every throat along d (all rows across)."""
+        return self._along(d, slice(0, -1), slice(None))
+
+    def upper(self, d: int) -> tuple:
+        """Padded cells -> the upper cell of every throat along d."""
+        return self._along(d, slice(1, None), slice(None))
+
+    def face_lo(self, d: int) -> tuple:
+        """Throats along d -> the throat on the lower face of every owned pore."""
+        return self._along(d, slice(0, self.sizes[d]), slice(1, -1))
+
+    def face_hi(self, d: int) -> tuple:
+        """Throats along d -> the throat on the upper face of every owned pore (the one it owns)."""
+        return self._along(d, slice(1, self.sizes[d] + 1), slice(1, -1))
+
+    def nb_lo(self, d: int, nodes: bool = False) -> tuple:
+        """Padded cells (or nodes) -> the lower neighbour along d of every owned pore (or node)."""
+        size = (self.node_sizes if nodes else self.sizes)[d]
+        return self._along(d, slice(0, size), slice(1, -1))
+
+    def nb_hi(self, d: int, nodes: bool = False) -> tuple:
+        """Padded cells (or nodes) -> the upper neighbour along d of every owned pore (or node)."""
+        return self._along(d, slice(2, None), slice(1, -1))
+
+    @property
+    def stencil(self) -> tuple[tuple[int, int], ...]:
+        """The face neighbours of a pore as (axis, side) in PETSc column order: lower neighbours from
+        the last axis down, then upper ones from x up (2D: S, W, E, N; 3D: B, S, W, E, N, T).  Sums
+        over neighbours run in this order, so that every rank adds in the same order."""
+        return tuple((d, -1) for d in reversed(range(self.dim))) + tuple((d, 1) for d in range(self.dim))
 
     def owned(self, padded: np.ndarray) -> np.ndarray:
         """The owned block (a view) of a padded array."""
-        return padded[1:-1, 1:-1]
+        return padded[(slice(1, -1),) * self.dim]
 
-    def center(self) -> tuple[float, float]:
+    def center(self) -> tuple[float, ...]:
         """Lattice centre [m] (the inlet is the block of pores around it)."""
-        return self.n * self.a, self.n * self.a
+        return (self.n * self.a,) * self.dim
 
     # ---------------------------------------------------------------- vectors
     def pore_vec(self, owned: np.ndarray | None = None) -> PETSc.Vec:
@@ -155,53 +271,58 @@ class Lattice:
             vec.assemble()
         return vec
 
-    def throat_vec(self, east: np.ndarray, north: np.ndarray) -> PETSc.Vec:
+    def throat_vec(self, *per_axis: np.ndarray) -> PETSc.Vec:
+        """A throat Vec from one owned array per axis (x first)."""
         vec = self.da_throat.createGlobalVec()
-        arr = vec.getArray().reshape(self.ny, self.nx, 2)
-        arr[..., EAST] = east
-        arr[..., NORTH] = north
+        arr = vec.getArray().reshape(self.shape + (self.dim,))
+        for d, values in enumerate(per_axis):
+            arr[..., d] = values
         vec.assemble()
         return vec
 
     @staticmethod
-    def view(vec: PETSc.Vec, ny: int, nx: int, dof: int = 1) -> np.ndarray:
-        """Writable numpy view of the owned block of a global DMDA vector, indexed [j, i(, dof)]."""
+    def view(vec: PETSc.Vec, shape: tuple, dof: int = 1) -> np.ndarray:
+        """Writable numpy view of the owned block of a global DMDA vector, indexed [(k,) j, i(, dof)]."""
         arr = vec.getArray()
-        return arr.reshape(ny, nx) if dof == 1 else arr.reshape(ny, nx, dof)
+        return arr.reshape(shape) if dof == 1 else arr.reshape(tuple(shape) + (dof,))
 
     def pores(self, vec: PETSc.Vec) -> np.ndarray:
-        return self.view(vec, self.ny, self.nx)
+        return self.view(vec, self.shape)
 
     def throats(self, vec: PETSc.Vec) -> np.ndarray:
-        return self.view(vec, self.ny, self.nx, 2)
+        return self.view(vec, self.shape, self.dim)
+
+    def nodes(self, vec: PETSc.Vec) -> np.ndarray:
+        return self.view(vec, self.node_shape, self.dim)
 
     def padded(self, da: PETSc.DMDA, gvec: PETSc.Vec, fill: float = 0.0) -> np.ndarray:
         """Owned block plus a one-cell halo (ghost values inside the lattice, ``fill`` outside)."""
         lvec = self._lvec[id(da)]
         da.globalToLocal(gvec, lvec)
         dof = da.getDof()
-        (gxs, gys), (gnx, gny) = da.getGhostCorners()
-        (xs, xe), (ys, ye) = da.getRanges()
-        local = lvec.getArray(readonly=True).reshape(gny, gnx, dof)
-        out = np.full((ye - ys + 2, xe - xs + 2, dof), fill, dtype=float)
-        oy, ox = gys - (ys - 1), gxs - (xs - 1)
-        out[oy:oy + gny, ox:ox + gnx] = local
+        gcorner, gsize = da.getGhostCorners()
+        rng = da.getRanges()
+        local = lvec.getArray(readonly=True).reshape(tuple(reversed(gsize)) + (dof,))
+        out = np.full(tuple(e - s + 2 for s, e in reversed(rng)) + (dof,), fill, dtype=float)
+        where = tuple(slice(g - (s - 1), g - (s - 1) + w)
+                      for g, w, (s, e) in zip(reversed(gcorner), reversed(gsize), reversed(rng)))
+        out[where] = local
         return out[..., 0] if dof == 1 else out
 
     # ---------------------------------------------------------------- disorder
-    def initial_apertures(self) -> tuple[np.ndarray, np.ndarray]:
-        """Owned (ny, nx) arrays of the east and north throat radii [m]; 0 where no throat exists."""
-        n, cfg = self.n, self.cfg.lattice
-        rows = np.arange(self.ys, self.ye)
-        cols_x = np.arange(self.xs, min(self.xe, n - 1))
-        rows_y = np.arange(self.ys, min(self.ye, n - 1))
-        cols = np.arange(self.xs, self.xe)
-        rx, ry = draw_apertures(n, self.a, cfg.disorder, cfg.seed, rows, rows_y, cols_x, cols)
-        east = np.zeros((self.ny, self.nx))
-        north = np.zeros((self.ny, self.nx))
-        east[:, :len(cols_x)] = rx
-        north[:len(rows_y), :] = ry
-        return east, north
+    def initial_apertures(self) -> tuple[np.ndarray, ...]:
+        """Owned arrays of the radii [m] of the throat on the upper face along each axis; 0 where no
+        throat exists (the last layer along that axis)."""
+        n, cfg, dim = self.n, self.cfg.lattice, self.dim
+        ranges = [[(s, min(e, n - 1)) if d == axis else (s, e)
+                   for d, (s, e) in enumerate(zip(self.starts, self.ends))] for axis in range(dim)]
+        drawn = draw_apertures(n, self.a, cfg.disorder, cfg.seed, ranges, dim)
+        out = []
+        for axis, r in enumerate(drawn):
+            full = np.zeros(self.shape)
+            full[tuple(slice(0, k) for k in r.shape)] = r
+            out.append(full)
+        return tuple(out)
 
     # ---------------------------------------------------------------- reductions
     def sum(self, value) -> float:
@@ -334,23 +455,32 @@ class FixedPattern:
 
 
 class _OwnershipMap:
-    """Global (i, j) -> PETSc global index for a DMDA with ownership sizes lx, ly."""
+    """Global (i, j[, k]) -> PETSc global index for a DMDA with ownership sizes per axis (x first)."""
 
-    def __init__(self, lx, ly):
-        self.lx, self.px = np.asarray(lx), len(lx)
-        self.x_starts = np.concatenate([[0], np.cumsum(lx)])
-        self.y_starts = np.concatenate([[0], np.cumsum(ly)])
-        self.offset = np.concatenate([[0], np.cumsum(np.outer(ly, lx).ravel())])
+    def __init__(self, ranges):
+        self.sizes = [np.asarray(r) for r in ranges]
+        self.procs = [len(r) for r in ranges]
+        self.starts = [np.concatenate([[0], np.cumsum(r)]) for r in ranges]
+        # Rank r = px + Px (py + Py pz) owns the block of sizes lx[px] x ly[py] (x lz[pz]).
+        block = self.sizes[0]
+        for r in self.sizes[1:]:
+            block = np.multiply.outer(r, block)
+        self.offset = np.concatenate([[0], np.cumsum(block.ravel())])
 
-    def __call__(self, i, j):
-        px = np.searchsorted(self.x_starts, i, side="right") - 1
-        py = np.searchsorted(self.y_starts, j, side="right") - 1
-        rank = px + self.px * py
-        return self.offset[rank] + (i - self.x_starts[px]) + self.lx[px] * (j - self.y_starts[py])
+    def __call__(self, *ijk):
+        rank, local, stride, pstride = 0, 0, 1, 1
+        for c, st, sz, npr in zip(ijk, self.starts, self.sizes, self.procs):
+            pc = np.searchsorted(st, c, side="right") - 1
+            rank = rank + pstride * pc
+            local = local + stride * (c - st[pc])
+            stride = stride * sz[pc]
+            pstride *= npr
+        return self.offset[rank] + local
 
 
 def inlet_indices(n: int):
-    """The i (and j) values of the inlet block (docs/model.md section 1)."""
+    """The indices along each axis of the inlet block (docs/model.md sections 1 and 13): the two
+    central ones for even N; for odd N the centre and the next one up."""
     if n % 2 == 0:
         c = [n // 2 - 1, n // 2]
     else:
@@ -358,9 +488,9 @@ def inlet_indices(n: int):
     return np.array(c), np.array(c)
 
 
-def _inlet_mask(n, I, J):
-    ci, cj = inlet_indices(n)
-    return np.isin(I, ci) & np.isin(J, cj)
+def _inlet_mask(n, coords):
+    c = inlet_indices(n)[0]
+    return np.logical_and.reduce([np.isin(x, c) for x in coords])
 
 
 def _MPI():

@@ -1,10 +1,12 @@
-"""Mechanics: Hertzian block-spring model of the grains, SNES solve, aperture update (docs/model.md section 10).
+"""Mechanics: Hertzian block-spring model of the grains, SNES solve, aperture update (docs/model.md
+section 10; the cubic lattice in section 13).
 
-Grains sit on the (N+1) x (N+1) node DMDA (dof 2: u_x, u_y [m]); the outer ring of nodes is fixed.
-Springs are the grain contacts: horizontal ``hx(i,j)`` joins ``G(i,j)-G(i+1,j)``, vertical ``hy(i,j)``
-joins ``G(i,j)-G(i,j+1)``; a contraction ``h`` [m] is the total overlap (h0 included, > 0 in
-compression).  With axial springs the x and y displacements decouple into independent chains, but
-they are solved together as one SNES on the node DMDA so that any rank layout works unchanged.
+Grains sit on the (N+1)^dim node DMDA (dof dim: u_x, u_y[, u_z] [m]); the outer ring (shell) of nodes
+is fixed.  Springs are the grain contacts: the spring along axis d at node G joins G and G + e_d
+(2D: horizontal ``hx(i,j)`` joins ``G(i,j)-G(i+1,j)``, vertical ``hy(i,j)`` joins ``G(i,j)-G(i,j+1)``);
+a contraction ``h`` [m] is the total overlap (h0 included, > 0 in compression).  With axial springs
+the displacements along each axis decouple into independent chains, but they are solved together
+as one SNES on the node DMDA so that any rank layout works unchanged.
 
 Residual given to SNES: ``G(u) = -R(u)`` with ``R`` the net force on each interior node (springs plus
 pore pressure), so that the Jacobian is the SPD tangent stiffness.  Fixed nodes have rows
@@ -66,39 +68,73 @@ def aperture(h, r_init, h0: float, l: float):
     return r_init + 0.5 * (np.sqrt(l * l + (l - h) ** 2) - math.sqrt(l * l + (l - h0) ** 2))
 
 
-def pore_forces(p_pad: np.ndarray, nny: int, nnx: int, a: float, t: float):
-    """Pore-pressure force (f_x, f_y) [N] on each owned node, docs/model.md section 10, pore forces.
+def window_aperture(h1, h2, r_init, h0: float, l: float):
+    """Throat radius [m] of a 3D face window whose sides are ``l - h1`` and ``l - h2`` (h1, h2 the
+    mean contractions of its edge springs along the two in-plane axes; docs/model.md 13): the
+    inscribed radius ``sqrt(L1^2 + L2^2) / 2 - a`` changed from its value at h0,
+    ``r = r_init + (sqrt((l - h1)^2 + (l - h2)^2) - sqrt(2) (l - h0)) / 2``."""
+    return r_init + 0.5 * (np.sqrt((l - h1) ** 2 + (l - h2) ** 2) - math.sqrt(2.0) * (l - h0))
 
-    ``p_pad`` is the padded pore pressure block (halo 1, zero outside the lattice); node (i, j) of the
-    owned node block touches pores (i-1, j-1), (i, j-1), (i-1, j), (i, j).
+
+def pore_forces(p_pad: np.ndarray, node_shape: tuple, coefficient: float):
+    """Pore-pressure force (f_x, f_y[, f_z]) [N] on each owned node (docs/model.md 10 and 13, pore forces).
+
+    ``p_pad`` is the padded pore pressure block (halo 1, zero outside the lattice); the owned node
+    with padded index ``m`` touches the 2^dim pores at padded ``m - 1 + o``, ``o`` in {0, 1}^dim.  Along
+    axis d a node is pushed by the pores below it (``o_d = 0``) minus those above: ``f_d = c (sum_lo -
+    sum_hi)`` with ``c`` = a t in 2D (a quarter disk) and pi a^2 / 4 in 3D (an octant of a sphere).
     """
-    P = p_pad[:nny + 1, :nnx + 1]
-    ll, lr, ul, ur = P[:-1, :-1], P[:-1, 1:], P[1:, :-1], P[1:, 1:]
-    return a * t * ((ll + ul) - (lr + ur)), a * t * ((ll + lr) - (ul + ur))
+    dim = len(node_shape)
+    P = p_pad[tuple(slice(0, k + 1) for k in node_shape)]
+    corners = {}
+    for o in np.ndindex(*(2,) * dim):            # o in numpy order; C order fixes the summation order
+        corners[o] = P[tuple(slice(q, q + k) for q, k in zip(o, node_shape))]
+    out = []
+    for d in range(dim):
+        ax = dim - 1 - d
+
+        def group(side):
+            total = None
+            for o, block in corners.items():
+                if o[ax] == side:
+                    total = block if total is None else total + block
+            return total
+        out.append(coefficient * (group(0) - group(1)))
+    return tuple(out)
+
+
+def pore_force_coefficient(dim: int, a: float, t: float) -> float:
+    """The c of :func:`pore_forces` [m^2]: a t (2D), pi a^2 / 4 (3D)."""
+    return a * t if dim == 2 else math.pi * a * a / 4.0
 
 
 def chain_subdomain(lat: Lattice) -> PETSc.IS:
     """This rank's share of whole spring chains, as global indices of the node Vec (sorted).
 
-    The u_x of the nodes of row j form one chain, the u_y of column i another.  Row j goes to the
-    rank of process column ``j mod px`` among the ranks that own row j, column i to process row
-    ``i mod py`` among those that own column i: every unknown lies in exactly one subdomain, and the
-    chains are shared out evenly.  Sorted global indices keep each chain in its own order, so its
-    matrix stays tridiagonal (no fill in ILU(0)).
+    The u_d of the nodes of a line along axis d form one chain.  Every rank of the process grid
+    that shares this rank's position across d owns part of the line; the chain goes to the one whose
+    process coordinate along d is the sum of the line's coordinates across d, modulo the process
+    count along d (2D: row j of u_x to process column ``j mod px``, column i of u_y to process row
+    ``i mod py``): every unknown lies in exactly one subdomain, and the chains are shared out
+    evenly.  Sorted global indices keep each chain in its own order, so its matrix stays
+    tridiagonal (no fill in ILU(0)).
     """
-    n = lat.n
+    n, dim = lat.n, lat.dim
     rank = lat.comm.getRank()
-    pxr, pyr = rank % lat.proc_x, rank // lat.proc_x
-    rows = np.arange(lat.nys, lat.nye)
-    rows = rows[rows % lat.proc_x == pxr]
-    cols = np.arange(lat.nxs, lat.nxe)
-    cols = cols[cols % lat.proc_y == pyr]
-    every = np.arange(n + 1)
-    ii, jj = np.meshgrid(every, rows)
-    ux = 2 * lat._node_map(ii.ravel(), jj.ravel())
-    ii, jj = np.meshgrid(cols, every)
-    uy = 2 * lat._node_map(ii.ravel(), jj.ravel()) + 1
-    idx = np.sort(np.concatenate([ux, uy])).astype(PETSc.IntType)
+    pcoord, r = [], rank
+    for npr in lat.procs:
+        pcoord.append(r % npr)
+        r //= npr
+    parts = []
+    for d in range(dim):
+        across = [np.arange(s, e) if e2 != d else np.arange(n + 1)
+                  for e2, (s, e) in enumerate(zip(lat.node_starts, lat.node_ends))]
+        mesh = np.meshgrid(*reversed(across), indexing="ij")
+        coords = [m.ravel() for m in reversed(mesh)]
+        key = sum(c for e2, c in enumerate(coords) if e2 != d)
+        keep = key % lat.procs[d] == pcoord[d]
+        parts.append(dim * lat._node_map(*[c[keep] for c in coords]) + d)
+    idx = np.sort(np.concatenate(parts)).astype(PETSc.IntType)
     return PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
 
 
@@ -108,8 +144,13 @@ class MechanicsSolver:
     def __init__(self, lat: Lattice, cfg: Config):
         self.lat, self.cfg = lat, cfg
         m = cfg.mechanics
-        self.E, self.a, self.l, self.t = m.modulus, cfg.a, lat.l, cfg.t
-        self.h0 = m.h0 if m.h0 > 0 else initial_contraction(m.confining_stress, m.modulus, cfg.a, lat.l, cfg.t)
+        self.dim = lat.dim
+        # t: the out-of-plane thickness in 2D; in 3D a contact's tributary area is l^2, so the
+        # confining force sigma0 l t takes t = l (docs/model.md 13).
+        self.E, self.a, self.l = m.modulus, cfg.a, lat.l
+        self.t = cfg.t if lat.dim == 2 else lat.l
+        self.force_coefficient = pore_force_coefficient(lat.dim, cfg.a, self.t)
+        self.h0 = m.h0 if m.h0 > 0 else initial_contraction(m.confining_stress, m.modulus, cfg.a, lat.l, self.t)
         if not self.h0 > 0:
             raise SolverError("mechanics setup", 0, "h0 = 0", "set mechanics.confining_stress > 0 or mechanics.h0")
         self.k0 = float(hertz_stiffness(self.h0, self.E, self.a))
@@ -117,22 +158,23 @@ class MechanicsSolver:
         self.r_lo, self.r_hi = m.r_min * cfg.a, m.r_max * cfg.a
         self.f0 = float(hertz_force(self.h0, self.E, self.a))
 
-        nny, nnx = lat.nny, lat.nnx
+        dim = lat.dim
         idx = lat.node_petsc_index
-        own = (slice(1, nny + 1), slice(1, nnx + 1))
         fixed = lat.owned(lat.node_fixed)
-        # CSR pattern: u_x couples along x (W, C, E), u_y along y (S, C, N); fixed rows: diagonal only.
-        cx = np.stack([idx[1:-1, 0:nnx], idx[own], idx[1:-1, 2:]], axis=-1) * 2
-        cy = np.stack([idx[0:nny, 1:-1], idx[own], idx[2:, 1:-1]], axis=-1) * 2 + 1
-        cx[idx[1:-1, 0:nnx] < 0, 0] = -1
-        cx[idx[1:-1, 2:] < 0, 2] = -1
-        cy[idx[0:nny, 1:-1] < 0, 0] = -1
-        cy[idx[2:, 1:-1] < 0, 2] = -1
-        for c in (cx, cy):
+        # CSR pattern: u_d couples along axis d (lower neighbour, centre, upper neighbour); fixed rows:
+        # diagonal only.  Rows are (node, dof) interleaved, as in the node DMDA.
+        per_dof = []
+        for d in range(dim):
+            lo, hi = idx[lat.nb_lo(d, nodes=True)], idx[lat.nb_hi(d, nodes=True)]
+            c = np.stack([lo, lat.owned(idx), hi], axis=-1) * dim + d
+            c[lo < 0, 0] = -1
+            c[hi < 0, 2] = -1
             c[fixed, 0] = -1
             c[fixed, 2] = -1
-        cols = np.stack([cx, cy], axis=2).reshape(-1, 3).astype(PETSc.IntType)   # rows: node, dof
-        self.pattern = FixedPattern(lat.comm, cols, 2 * (lat.n + 1) ** 2)
+            per_dof.append(c)
+        cols = np.stack(per_dof, axis=dim).reshape(-1, 3).astype(PETSc.IntType)
+        self.n_unknowns = dim * (lat.n + 1) ** dim
+        self.pattern = FixedPattern(lat.comm, cols, self.n_unknowns)
         self.J = self.pattern.mat
 
         self.u = None                     # the state's displacement Vec, set by solve()
@@ -151,8 +193,7 @@ class MechanicsSolver:
         # then ~1e-8 F(h0) / K(h0) = 7e-9 h0, a relative aperture error below 1e-7.  Newton needs 2
         # iterations per step at N >= 256 instead of the 3 that a fixed 1e-10 F(h0) on the 2-norm
         # took (it tightens with the lattice size).
-        nunk = 2 * (lat.n + 1) ** 2
-        self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(nunk),
+        self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(self.n_unknowns),
                                 stol=1e-14, max_it=100)
         ksp = self.snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
@@ -192,17 +233,21 @@ class MechanicsSolver:
 
     def springs(self, U):
         """Contractions [m] of the springs touching the owned nodes, each spring once, from the padded
-        displacement: x springs (nny, nnx + 1), entry k joining padded node columns k and k + 1; y
-        springs (nny + 1, nnx), entry k joining padded node rows k and k + 1."""
-        ux, uy = U[..., 0], U[..., 1]
-        hx = self.h0 - (ux[1:-1, 1:] - ux[1:-1, :-1])
-        hy = self.h0 - (uy[1:, 1:-1] - uy[:-1, 1:-1])
-        return hx, hy
+        displacement: per axis d, an array with one entry more than the owned nodes along d (entry m
+        joins padded nodes m and m + 1 along d) and the owned nodes across (2D: x springs
+        (nny, nnx + 1), y springs (nny + 1, nnx))."""
+        lat = self.lat
+        out = []
+        for d in range(self.dim):
+            ud = U[..., d]
+            along = lat._along(d, slice(1, None), slice(1, -1)), lat._along(d, slice(0, -1), slice(1, -1))
+            out.append(self.h0 - (ud[along[0]] - ud[along[1]]))
+        return tuple(out)
 
     def _pore_forces(self):
         """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
         if self._forces_of is not self._p_pad:
-            self._forces = pore_forces(self._p_pad, self.lat.nny, self.lat.nnx, self.a, self.t)
+            self._forces = pore_forces(self._p_pad, self.lat.node_shape, self.force_coefficient)
             self._forces_of = self._p_pad
         return self._forces
 
@@ -210,16 +255,15 @@ class MechanicsSolver:
         _EV_RES.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
         U = self._u_pad(X)
-        hx, hy = self.springs(U)
-        fx, fy = self._pore_forces()
-        Fx, Fy = contact_force(hx, E, a, kf), contact_force(hy, E, a, kf)   # each spring once
-        rx = Fx[:, :-1] - Fx[:, 1:] + fx
-        ry = Fy[:-1, :] - Fy[1:, :] + fy
+        h = self.springs(U)
+        f = self._pore_forces()
         fixed = lat.owned(lat.node_fixed)
-        own_u = U[1:-1, 1:-1]
-        out = F.getArray().reshape(lat.nny, lat.nnx, 2)
-        out[..., 0] = np.where(fixed, self.k0 * own_u[..., 0], -rx)
-        out[..., 1] = np.where(fixed, self.k0 * own_u[..., 1], -ry)
+        own_u = lat.owned(U)
+        out = lat.nodes(F)
+        for d in range(self.dim):
+            Fd = contact_force(h[d], E, a, kf)                         # each spring once
+            r = Fd[lat.lower(d)] - Fd[lat.upper(d)] + f[d]
+            out[..., d] = np.where(fixed, self.k0 * own_u[..., d], -r)
         F.assemble()
         _EV_RES.end()
 
@@ -227,22 +271,17 @@ class MechanicsSolver:
         _EV_JAC.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
         U = self._u_pad(X)
-        hx, hy = self.springs(U)
-        Kx, Ky = contact_stiffness(hx, E, a, kf), contact_stiffness(hy, E, a, kf)   # each spring once
-        kr, kl, ku, kd = Kx[:, 1:], Kx[:, :-1], Ky[1:, :], Ky[:-1, :]
+        h = self.springs(U)
         fixed = lat.owned(lat.node_fixed)
         nfix = lat.node_fixed
-        nny, nnx = lat.nny, lat.nnx
-        west_fixed, east_fixed = nfix[1:-1, 0:nnx], nfix[1:-1, 2:]
-        south_fixed, north_fixed = nfix[0:nny, 1:-1], nfix[2:, 1:-1]
-        # Slots W/S, centre, E/N of the pattern (see __init__), rows (node, dof) interleaved.
-        slots = [np.empty((nny, nnx, 2)) for _ in range(3)]
-        slots[0][..., 0] = np.where(fixed | west_fixed, 0.0, -kl)
-        slots[0][..., 1] = np.where(fixed | south_fixed, 0.0, -kd)
-        slots[1][..., 0] = np.where(fixed, self.k0, kl + kr)
-        slots[1][..., 1] = np.where(fixed, self.k0, kd + ku)
-        slots[2][..., 0] = np.where(fixed | east_fixed, 0.0, -kr)
-        slots[2][..., 1] = np.where(fixed | north_fixed, 0.0, -ku)
+        # Slots lower, centre, upper of the pattern (see __init__), rows (node, dof) interleaved.
+        slots = [np.empty(lat.node_shape + (self.dim,)) for _ in range(3)]
+        for d in range(self.dim):
+            K = contact_stiffness(h[d], E, a, kf)                      # each spring once
+            k_lo, k_hi = K[lat.lower(d)], K[lat.upper(d)]
+            slots[0][..., d] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -k_lo)
+            slots[1][..., d] = np.where(fixed, self.k0, k_lo + k_hi)
+            slots[2][..., d] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -k_hi)
         self.pattern.fill(slots, P)
         if J != P:
             J.assemble()
@@ -270,12 +309,12 @@ class MechanicsSolver:
         # its contacts then gape far wider than any real opening.  Judged on the gap of the contacts,
         # not on |u|: on a long chain the displacements of closed contacts add up, so |u| > l/2 is
         # legitimate at N = 256 (batched reference run, 0 open contacts, |u| = 1.0 mm at step 321).
-        hx, hy = self.spring_fields()
-        mins = [h.min() for h in (hx, hy) if h.size]
-        maxs = [h.max() for h in (hx, hy) if h.size]
+        fields = self.spring_fields()
+        mins = [h.min() for h in fields if h.size]
+        maxs = [h.max() for h in fields if h.size]
         local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
         # One reduction for the open contacts, the widest gap and the largest contraction.
-        packed = np.array([(hx <= 0).sum() + (hy <= 0).sum(), local if np.isfinite(local) else np.inf,
+        packed = np.array([sum(int((h <= 0).sum()) for h in fields), local if np.isfinite(local) else np.inf,
                            max(maxs) if maxs else 0.0])
         total = np.empty(3)
         lat.mpi.Allreduce(packed[:1].copy(), total[:1])
@@ -290,36 +329,66 @@ class MechanicsSolver:
 
     # ------------------------------------------------------------ derived fields
     def spring_fields(self, u: PETSc.Vec | None = None):
-        """Owned blocks of contraction_x (springs G(i,j)-G(i+1,j), i < N) and contraction_y (j < N)."""
+        """Owned blocks of the contractions per axis: the spring along d from each owned node, where
+        one exists (node index < N along d); 2D: contraction_x (springs G(i,j)-G(i+1,j), i < N) and
+        contraction_y (j < N)."""
         lat = self.lat
-        hx, hy = self.springs(self._u_pad(self.u if u is None else u))
-        hr, hu = hx[:, 1:], hy[1:, :]        # the springs east and north of each owned node
-        nx_s = min(lat.nxe, lat.n) - lat.nxs
-        ny_s = min(lat.nye, lat.n) - lat.nys
-        return hr[:, :nx_s], hu[:ny_s, :]
+        h = self.springs(self._u_pad(self.u if u is None else u))
+        out = []
+        for d in range(self.dim):
+            up = h[d][lat.upper(d)]                      # the spring above each owned node along d
+            keep = min(lat.node_ends[d], lat.n) - lat.node_starts[d]
+            out.append(up[lat._along(d, slice(0, keep), slice(None))])
+        return tuple(out)
 
     def n_open(self) -> int:
         """Open contacts (h <= 0) of the last solve, counted there from the springs it checked."""
         return self._n_open
 
     def throat_apertures(self, r0: np.ndarray):
-        """New (east, north) radii [m] of the owned throats from the current displacement.
+        """New radii [m] of the owned throats (one array per axis) from the current displacement,
+        clipped to [r_min, r_max]; 0 where no throat exists.
 
-        The x-throat P(i,j)-P(i+1,j) crosses the vertical spring hy(i+1, j); the y-throat
-        P(i,j)-P(i,j+1) the horizontal spring hx(i, j+1).  Clipped to [r_min, r_max].
+        2D: the x-throat P(i,j)-P(i+1,j) crosses the vertical spring hy(i+1, j), the y-throat
+        P(i,j)-P(i,j+1) the horizontal spring hx(i, j+1) (docs/model.md 10).  3D: the throat along d
+        crosses the face of the cell at its upper side along d, a window bounded by two springs along
+        each of the two other axes; their mean contractions give the window's sides (docs/model.md 13).
         """
         lat = self.lat
-        ny, nx = lat.ny, lat.nx
         U = self._u_pad(self.u)
-        ux, uy = U[..., 0], U[..., 1]
-        # padded node index of node (i, j) is (j - ys + 1, i - xs + 1)
-        hy_e = self.h0 - (uy[2:ny + 2, 2:nx + 2] - uy[1:ny + 1, 2:nx + 2])      # spring (i+1, j)-(i+1, j+1)
-        hx_n = self.h0 - (ux[2:ny + 2, 2:nx + 2] - ux[2:ny + 2, 1:nx + 1])      # spring (i, j+1)-(i+1, j+1)
-        r_e = np.clip(aperture(hy_e, r0[..., EAST], self.h0, self.l), self.r_lo, self.r_hi)
-        r_n = np.clip(aperture(hx_n, r0[..., NORTH], self.h0, self.l), self.r_lo, self.r_hi)
-        exists_e = r0[..., EAST] > 0
-        exists_n = r0[..., NORTH] > 0
-        return np.where(exists_e, r_e, 0.0), np.where(exists_n, r_n, 0.0)
+        if self.dim == 2:
+            ny, nx = lat.ny, lat.nx
+            ux, uy = U[..., 0], U[..., 1]
+            # padded node index of node (i, j) is (j - ys + 1, i - xs + 1)
+            hy_e = self.h0 - (uy[2:ny + 2, 2:nx + 2] - uy[1:ny + 1, 2:nx + 2])      # spring (i+1, j)-(i+1, j+1)
+            hx_n = self.h0 - (ux[2:ny + 2, 2:nx + 2] - ux[2:ny + 2, 1:nx + 1])      # spring (i, j+1)-(i+1, j+1)
+            targets = (aperture(hy_e, r0[..., EAST], self.h0, self.l),
+                       aperture(hx_n, r0[..., NORTH], self.h0, self.l))
+        else:
+            targets = []
+            for d in range(3):
+                inplane = [e for e in range(3) if e != d]
+                hbar = []
+                for e in inplane:
+                    f = inplane[1] if e == inplane[0] else inplane[0]
+                    pair = []
+                    for of in (0, 1):
+                        base = [0, 0, 0]                  # node offset from the pore's lower corner
+                        base[d], base[f] = 1, of
+                        top = list(base)
+                        top[e] += 1
+                        pair.append(self.h0 - (U[self._node_block(top) + (e,)] - U[self._node_block(base) + (e,)]))
+                    hbar.append(0.5 * (pair[0] + pair[1]))
+                targets.append(window_aperture(hbar[0], hbar[1], r0[..., d], self.h0, self.l))
+        out = []
+        for d, target in enumerate(targets):
+            r = np.clip(target, self.r_lo, self.r_hi)
+            out.append(np.where(r0[..., d] > 0, r, 0.0))
+        return tuple(out)
+
+    def _node_block(self, offset) -> tuple:
+        """Padded node array -> the node at ``offset`` (x, y, z) from each owned pore's lower corner."""
+        return tuple(slice(1 + o, 1 + o + k) for o, k in zip(reversed(offset), self.lat.shape))
 
 
 def _MAX():

@@ -1,7 +1,8 @@
 """HDF5 output: time series and field snapshots in natural (global) order.
 
 Layout (docs/file-format.md): file attributes ``format_version, config, percolated, n_ranks``;
-``/series/<name>`` one row per completed step; ``/fields/<group>/<name>`` arrays indexed ``[j, i]``.
+``/series/<name>`` one row per completed step; ``/fields/<group>/<name>`` arrays indexed ``[j, i]``
+(``[k, j, i]`` on the cubic lattice).
 Under mpirun with an MPI-enabled h5py every rank writes its own block of each field (driver
 ``mpio``); no rank holds a global field.  On one process the file is written serially.  When h5py
 lacks MPI but several ranks run, blocks are gathered to rank 0 (a fallback, announced once).
@@ -22,38 +23,42 @@ _EV_OUTPUT = PETSc.Log.Event("hmpnm.output")
 
 
 def field_blocks(sim) -> dict:
-    """Owned blocks of the output fields: name -> (global shape, row range, col range, array)."""
+    """Owned blocks of the output fields: name -> (global shape, index ranges, array), the ranges
+    one (start, end) per leading axis of the global shape, in numpy order ([k,] j, i)."""
     lat, st = sim.lat, sim.state
-    n = lat.n
-    rows, cols = (lat.ys, lat.ye), (lat.xs, lat.xe)
-    out = {"saturation": ((n, n), rows, cols, lat.pores(st.s).copy()),
-           "pressure": ((n, n), rows, cols, lat.pores(st.p).copy())}
-    nrows, ncols = (lat.nys, lat.nye), (lat.nxs, lat.nxe)
-    out["displacement"] = ((n + 1, n + 1), nrows, ncols, st.u.getArray().reshape(lat.nny, lat.nnx, 2).copy())
-    sx = (lat.nxs, min(lat.nxe, n))
-    sy = (lat.nys, min(lat.nye, n))
-    if sim.mechanics is not None:
-        hx, hy = sim.mechanics.spring_fields(st.u)
-    else:
-        hx = np.zeros((lat.nny, sx[1] - sx[0]))
-        hy = np.zeros((sy[1] - sy[0], lat.nnx))
-    # (u_x, u_y, 0): ParaView's "Warp By Vector" wants three components (run.xdmf points here).
-    u3 = np.zeros((lat.nny, lat.nnx, 3))
-    u3[..., :2] = out["displacement"][3]
-    out["displacement_xyz"] = ((n + 1, n + 1), nrows, ncols, u3)
-    out["contraction_x"] = ((n + 1, n), nrows, sx, hx)
-    out["contraction_y"] = ((n, n + 1), sy, ncols, hy)
+    n, dim = lat.n, lat.dim
+    pores, nodes = (n,) * dim, (n + 1,) * dim
+    out = {"saturation": (pores, lat.pore_ranges, lat.pores(st.s).copy()),
+           "pressure": (pores, lat.pore_ranges, lat.pores(st.p).copy())}
+    out["displacement"] = (nodes, lat.node_ranges, lat.nodes(st.u).copy())
+    if dim == 2:
+        # (u_x, u_y, 0): ParaView's "Warp By Vector" wants three components (run.xdmf points here).
+        u3 = np.zeros(lat.node_shape + (3,))
+        u3[..., :2] = out["displacement"][2]
+        out["displacement_xyz"] = (nodes, lat.node_ranges, u3)
+    springs = sim.mechanics.spring_fields(st.u) if sim.mechanics is not None else None
+    for d in range(dim):
+        # The springs along d from the owned nodes with index < N along d.
+        rng = tuple((s, min(e, n)) if ax == dim - 1 - d else (s, e) for ax, (s, e) in enumerate(lat.node_ranges))
+        shape = tuple(n if ax == dim - 1 - d else n + 1 for ax in range(dim))
+        h = springs[d] if springs is not None else np.zeros(tuple(e - s for s, e in rng))
+        out["contraction_" + "xyz"[d]] = (shape, rng, h)
     return out
 
 
 def aperture_blocks(lat, rvec, suffix="") -> dict:
-    """The x-throat (N, N-1) and y-throat (N-1, N) aperture grids of a throat vector."""
-    n = lat.n
+    """The aperture grid of the throats along each axis of a throat vector (2D: aperture_x (N, N-1),
+    aperture_y (N-1, N); 3D: aperture_x (N, N, N-1), ... aperture_z (N-1, N, N))."""
+    n, dim = lat.n, lat.dim
     r = lat.throats(rvec)
-    cx = (lat.xs, min(lat.xe, n - 1))
-    ry = (lat.ys, min(lat.ye, n - 1))
-    return {"aperture_x" + suffix: ((n, n - 1), (lat.ys, lat.ye), cx, r[:, :cx[1] - cx[0], 0].copy()),
-            "aperture_y" + suffix: ((n - 1, n), ry, (lat.xs, lat.xe), r[:ry[1] - ry[0], :, 1].copy())}
+    out = {}
+    for d in range(dim):
+        ax = dim - 1 - d
+        rng = tuple((s, min(e, n - 1)) if a == ax else (s, e) for a, (s, e) in enumerate(lat.pore_ranges))
+        shape = tuple(n - 1 if a == ax else n for a in range(dim))
+        keep = tuple(slice(0, e - s) for s, e in rng)
+        out["aperture_" + "xyz"[d] + suffix] = (shape, rng, r[keep + (d,)].copy())
+    return out
 
 
 def open_h5(path: str, mode: str, comm):
@@ -71,36 +76,41 @@ def open_h5(path: str, mode: str, comm):
     return (h5py.File(path, mode, locking=False) if rank == 0 else None), size > 1
 
 
+def _hyperslab(ranges) -> tuple:
+    return tuple(slice(s, e) for s, e in ranges)
+
+
 def write_blocks(h5, comm, gather: bool, prefix: str, blocks: dict) -> None:
-    """Write owned blocks ``name -> (global shape, row range, col range, array)`` as datasets
+    """Write owned blocks ``name -> (global shape, index ranges, array)`` as datasets
     ``prefix/name`` (collective).  In mpio mode each rank writes its own hyperslab."""
     rank = comm.Get_rank()
-    for name, (shape, (r0, r1), (c0, c1), data) in blocks.items():
+    for name, (shape, ranges, data) in blocks.items():
         path = f"{prefix}/{name}"
+        extra = data.shape[len(ranges):]
         if gather:
-            parts = comm.gather(((r0, r1), (c0, c1), data), root=0)
+            parts = comm.gather((ranges, data), root=0)
             if rank == 0:
-                full = np.zeros(shape + data.shape[2:], dtype=data.dtype)
-                for (a0, a1), (b0, b1), d in parts:
-                    full[a0:a1, b0:b1] = d
+                full = np.zeros(tuple(shape) + extra, dtype=data.dtype)
+                for rg, d in parts:
+                    full[_hyperslab(rg)] = d
                 if path in h5:
                     del h5[path]
                 h5.create_dataset(path, data=full)
             continue
         if path in h5:           # collective on every rank in mpio mode
             del h5[path]
-        ds = h5.create_dataset(path, shape=shape + data.shape[2:], dtype=data.dtype)
-        if r1 > r0 and c1 > c0:
-            ds[r0:r1, c0:c1] = data
+        ds = h5.create_dataset(path, shape=tuple(shape) + extra, dtype=data.dtype)
+        if all(e > s for s, e in ranges):
+            ds[_hyperslab(ranges)] = data
 
 
 def read_blocks(path: str, prefix: str, blocks: dict) -> dict:
-    """Read owned blocks ``name -> (row range, col range)`` of ``prefix/name`` (every rank reads its
-    own hyperslab with plain h5py; no collective call)."""
+    """Read owned blocks ``name -> index ranges`` of ``prefix/name`` (every rank reads its own
+    hyperslab with plain h5py; no collective call)."""
     out = {}
     with h5py.File(path, "r") as h5:
-        for name, ((r0, r1), (c0, c1)) in blocks.items():
-            out[name] = h5[f"{prefix}/{name}"][r0:r1, c0:c1]
+        for name, ranges in blocks.items():
+            out[name] = h5[f"{prefix}/{name}"][_hyperslab(ranges)]
     return out
 
 
@@ -125,42 +135,58 @@ def make_directory(path: str, comm) -> None:
 
 
 def mesh_blocks(lat) -> dict:
-    """The lattice as an unstructured mesh for ParaView, written once per file: ``nodes_xy``
-    ((N+1), (N+1), 2) the grain centres [m] and ``quadrilaterals`` (N, N, 4) the four node numbers
-    (``i + (N+1) j``, counter-clockwise from the lower left) of each pore cell."""
+    """The lattice as a mesh for ParaView, written once per file.  2D: ``nodes_xy`` ((N+1), (N+1), 2)
+    the grain centres [m] and ``quadrilaterals`` (N, N, 4) the four node numbers (``i + (N+1) j``,
+    counter-clockwise from the lower left) of each pore cell.  3D: ``nodes_xyz`` ((N+1)^3, 3), the
+    points of a structured grid whose cells are the pores (no connectivity needed)."""
     n, l = lat.n, lat.l
-    NI, NJ = lat.owned(lat.NI), lat.owned(lat.NJ)
-    xy = np.stack([NI * l, NJ * l], axis=-1).astype(np.float64)
+    coords = [lat.owned(c) * l for c in lat.node_coords]
+    if lat.dim == 3:
+        return {"nodes_xyz": ((n + 1,) * 3, lat.node_ranges, np.stack(coords, axis=-1).astype(np.float64))}
+    xy = np.stack(coords, axis=-1).astype(np.float64)
     I, J = lat.owned(lat.I), lat.owned(lat.J)
     node = lambda i, j: i + (n + 1) * j
     quads = np.stack([node(I, J), node(I + 1, J), node(I + 1, J + 1), node(I, J + 1)], axis=-1).astype(np.int64)
-    return {"nodes_xy": ((n + 1, n + 1), (lat.nys, lat.nye), (lat.nxs, lat.nxe), xy),
-            "quadrilaterals": ((n, n), (lat.ys, lat.ye), (lat.xs, lat.xe), quads)}
+    return {"nodes_xy": ((n + 1, n + 1), lat.node_ranges, xy),
+            "quadrilaterals": ((n, n), lat.pore_ranges, quads)}
 
 
-def xdmf_text(n: int, h5name: str, snapshots) -> str:
+def xdmf_text(n: int, h5name: str, snapshots, dim: int = 2) -> str:
     """``run.xdmf``: a temporal collection with one grid per snapshot ``(group, time, bytes)``,
     ``bytes`` the size of its floats (8 or 4, ``output.precision``).
 
-    Every grid is the quadrilateral mesh of /mesh (XY geometry, so ParaView puts the lattice in the
-    x-y plane), with the pores as cells (saturation, pressure) and the grains as points
+    2D: every grid is the quadrilateral mesh of /mesh (XY geometry, so ParaView puts the lattice in
+    the x-y plane), with the pores as cells (saturation, pressure) and the grains as points
     (displacement as a 3-vector (u_x, u_y, 0), so that Warp By Vector keeps the nodes in the plane).
+    3D: a structured grid (3DSMesh) on /mesh/nodes_xyz, the pores its cells, the grains its points.
     Checked with Debian's ParaView 5.11, both its XDMF Reader and Xdmf3ReaderS (tests/test_paraview.py)."""
-    cells, points = n * n, (n + 1) ** 2
+    cells, points = n ** dim, (n + 1) ** dim
+    if dim == 3:
+        # ParaView's XDMF (2) reader wants the datasets' full shapes on a structured grid.
+        cells, points = f"{n} {n} {n}", f"{n + 1} {n + 1} {n + 1}"
 
     def item(path, dims, number="Float", precision=8):
         return (f'<DataItem Dimensions="{dims}" NumberType="{number}" Precision="{precision}" Format="HDF">'
                 f'{h5name}:{path}</DataItem>')
+    if dim == 3:
+        topology = f'<Topology TopologyType="3DSMesh" Dimensions="{points}"/>'
+        geometry = f'<Geometry GeometryType="XYZ">{item("/mesh/nodes_xyz", f"{points} 3")}</Geometry>'
+        vector = "displacement"
+    else:
+        topology = (f'<Topology TopologyType="Quadrilateral" NumberOfElements="{cells}">'
+                    f'{item("/mesh/quadrilaterals", f"{cells} 4", "Int")}</Topology>')
+        geometry = f'<Geometry GeometryType="XY">{item("/mesh/nodes_xy", f"{points} 2")}</Geometry>'
+        vector = "displacement_xyz"
     grids = []
     for group, t, b in snapshots:
         f = f"/fields/{group}"
         grids.append(f'''   <Grid Name="{group}" GridType="Uniform">
     <Time Value="{t!r}"/>
-    <Topology TopologyType="Quadrilateral" NumberOfElements="{cells}">{item("/mesh/quadrilaterals", f"{cells} 4", "Int")}</Topology>
-    <Geometry GeometryType="XY">{item("/mesh/nodes_xy", f"{points} 2")}</Geometry>
+    {topology}
+    {geometry}
     <Attribute Name="saturation" AttributeType="Scalar" Center="Cell">{item(f + "/saturation", cells, precision=b)}</Attribute>
     <Attribute Name="pressure" AttributeType="Scalar" Center="Cell">{item(f + "/pressure", cells, precision=b)}</Attribute>
-    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(f + "/displacement_xyz", f"{points} 3", precision=b)}</Attribute>
+    <Attribute Name="displacement" AttributeType="Vector" Center="Node">{item(f + "/" + vector, f"{points} 3", precision=b)}</Attribute>
    </Grid>''')
     return ('<?xml version="1.0" ?>\n<Xdmf Version="3.0">\n <Domain>\n'
             '  <Grid Name="hmpnm" GridType="Collection" CollectionType="Temporal">\n'
@@ -178,7 +204,7 @@ def check_run_file(path: str) -> str | None:
             version = h5.attrs.get("format_version")
             if version is None or int(version) != FORMAT_VERSION:
                 return f"it has format version {version}, this program writes {FORMAT_VERSION}"
-            missing = [name for name in [f"series/{s}" for s in SERIES] + ["mesh/nodes_xy", "fields/initial"]
+            missing = [name for name in [f"series/{s}" for s in SERIES] + ["mesh", "fields/initial"]
                        if name not in h5]
             if missing:
                 return f"it lacks {', '.join(missing)}"
@@ -280,8 +306,8 @@ class Writer:
 
     # ------------------------------------------------------------ run-level API
     def _cast(self, blocks: dict) -> dict:
-        return {name: (shape, rows, cols, data.astype(self.float_type, copy=False))
-                for name, (shape, rows, cols, data) in blocks.items()}
+        return {name: (shape, ranges, data.astype(self.float_type, copy=False))
+                for name, (shape, ranges, data) in blocks.items()}
 
     def initial(self, sim) -> None:
         with self._file() as h5:
@@ -310,7 +336,7 @@ class Writer:
             snaps.append(("final", final_time, np.dtype(self.float_type).itemsize))
         tmp = os.path.join(self.directory, "run.xdmf.tmp")
         with open(tmp, "w") as fh:
-            fh.write(xdmf_text(self.lat.n, os.path.basename(self.path), snaps))
+            fh.write(xdmf_text(self.lat.n, os.path.basename(self.path), snaps, self.lat.dim))
         os.replace(tmp, os.path.join(self.directory, "run.xdmf"))
 
     def append_series(self, row: dict) -> None:

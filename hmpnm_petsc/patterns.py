@@ -1,9 +1,10 @@
 """Measures of the invasion pattern (docs/model.md section 12): pure numpy on a saturation field.
 
-The pattern is the set of full pores (S = 1) of the field, indexed ``[j, i]``, at percolation
-when the run percolated.  Two estimates of its fractal dimension D:
+The pattern is the set of full pores (S = 1) of the field, indexed ``[j, i]`` (``[k, j, i]`` on the
+cubic lattice), at percolation when the run percolated.  Two estimates of its fractal dimension D
+(any number of dimensions; a compact pattern has D = dim):
 
-* box counting: the number N(s) of boxes of s x s pores that hold a full pore, for the box sizes
+* box counting: the number N(s) of boxes of s^dim pores that hold a full pore, for the box sizes
   s = 2, 4, 8, ... up to N/8; the boxes tile the largest square, from the lattice corner, whose
   side is a multiple of the largest size (a few edge pores left out, rather than part-filled boxes
   counted as full); D is
@@ -39,7 +40,8 @@ def box_counting_dimension(mask) -> float | None:
     m = (n // sizes[-1]) * sizes[-1]              # one region that every box size tiles exactly
     counts = []
     for s in sizes:
-        boxes = mask[:m, :m].reshape(m // s, s, m // s, s).any(axis=(1, 3))
+        dim = mask.ndim
+        boxes = mask[(slice(0, m),) * dim].reshape((m // s, s) * dim).any(axis=tuple(range(1, 2 * dim, 2)))
         counts.append(boxes.sum())
     slope = np.polyfit(np.log(sizes), np.log(counts), 1)[0]
     return float(-slope)
@@ -52,8 +54,12 @@ def mass_radius_dimension(mask) -> float | None:
     radii = _sizes(2, n / 4)
     if len(radii) < 3 or not mask.any():
         return None
-    j, i = np.nonzero(mask)
-    d = np.hypot(i + 0.5 - n / 2, j + 0.5 - n / 2)          # in pore spacings, from the centre
+    where = np.nonzero(mask)
+    if mask.ndim == 2:
+        j, i = where
+        d = np.hypot(i + 0.5 - n / 2, j + 0.5 - n / 2)          # in pore spacings, from the centre
+    else:
+        d = np.sqrt(sum((c + 0.5 - n / 2) ** 2 for c in where))
     mass = np.array([(d <= r).sum() for r in radii])
     if (mass == 0).any():
         return None

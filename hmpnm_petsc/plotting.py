@@ -21,6 +21,7 @@ FORMAT_VERSIONS = (1, 2)    # the run.h5 layouts this module reads (2 = hmpnm_pe
                             # version 1 lacks only /mesh, which nothing here reads)
 DPI = 100
 PNG_NAMES = ("saturation.png", "aperture_change.png", "p_in.png")
+PNG_NAMES_3D = ("midplanes.png", "p_in.png")       #: what ``hmpnm plot`` writes for a cubic lattice
 
 
 class RunFileError(ValueError):
@@ -92,7 +93,7 @@ def summary(path) -> dict:
       ``wall_time`` last row of ``series/wall_time`` [s]; ``peak_memory`` [bytes, all ranks] or
       None; ``fractal_dimension`` and ``fractal_dimension_mass_radius`` of the full pores of the
       final field (box counting and mass against radius, hmpnm_petsc.patterns; None below N = 64 or
-      without a final field); ``n_ranks``; ``n`` pores per side;
+      without a final field); ``n_ranks``; ``n`` pores per side; ``dim`` 2 or 3;
       ``config`` the resolved configuration as a dict (``tomllib.loads`` of the ``config`` attribute);
       ``path`` the file read.
     """
@@ -126,6 +127,7 @@ def summary(path) -> dict:
             "fractal_dimension_mass_radius": None if pattern is None else mass_radius_dimension(pattern),
             "n_ranks": int(h5.attrs["n_ranks"]),
             "n": int(cfg["lattice"]["n"]),
+            "dim": int(cfg["lattice"].get("dim", 2)),
             "config": cfg,
             "path": path,
         }
@@ -145,7 +147,7 @@ def format_summary(s: dict) -> str:
         ptime = f"- (not percolated; last row at {_num(s['time'], '.6g')} s)"
     rows = [
         ("run file", s["path"]),
-        ("N", f"{s['n']} x {s['n']} pores, a = {lat['grain_radius']:.6g} m"),
+        ("N", f"{' x '.join([str(s['n'])] * s.get('dim', 2))} pores, a = {lat['grain_radius']:.6g} m"),
         ("mechanics", "on" if mech["enabled"] else "off (rigid lattice)"),
         ("E* [Pa]", f"{mech['modulus']:.6g}"),
         ("mu_in [Pa s]", f"{fl['mu_in']:.6g}"),
@@ -340,6 +342,8 @@ def plot_run(path, group: str | None = None, magnify: float | None = None, out: 
         elif group not in groups:
             raise RunFileError(f"{path}: no field group '{group}' (available: {', '.join(groups) or 'none'})")
         g = h5["fields"][group]
+        if g["saturation"].ndim == 3:
+            return _plot_run_3d(h5, path, group, out, cfg)
         S, disp = g["saturation"][:], g["displacement"][:]
         rx, ry = g["aperture_x"][:], g["aperture_y"][:]
         rx0, ry0 = h5["fields/initial/aperture_x"][:], h5["fields/initial/aperture_y"][:]
@@ -365,3 +369,83 @@ def plot_run(path, group: str | None = None, magnify: float | None = None, out: 
     plot_p_in(t, p_in, q, percolated, paths[2],
               title=f"{n} x {n}: inlet pressure, {len(t)} steps" + (", percolated" if percolated else ""))
     return paths, {"group": group, "magnify": magnify}
+
+
+# ------------------------------------------------------------------------------- cubic lattice
+def face_aperture_change(r, r0):
+    """Mean relative aperture change (r - r0) / r0 of the 6 (fewer at the boundary) throats of each
+    pore of an N^3 lattice, from the per-axis grids ``r[d]`` (shapes (N, N, N-1), (N, N-1, N),
+    (N-1, N, N)); returns (N, N, N)."""
+    n = r[0].shape[0]
+    total = np.zeros((n, n, n))
+    count = np.zeros((n, n, n))
+    for d in range(3):
+        ax = 2 - d
+        rel = relative_aperture_change(r[d], r0[d])
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[ax], hi[ax] = slice(0, n - 1), slice(1, n)
+        for sl in (tuple(lo), tuple(hi)):          # the throat is on the upper face of one pore, the lower of the next
+            total[sl] += rel
+            count[sl] += 1
+    return total / count
+
+
+def midplanes(field, n: int):
+    """The z = N/2 ([k = N/2, j, i]) and y = N/2 ([k, j = N/2, i]) planes of a cell or node field."""
+    m = field.shape[0] // 2 if field.shape[0] != n + 1 else n // 2
+    return field[m], field[:, m]
+
+
+def plot_midplanes(S, disp, dr, a, path, title=""):
+    """Mid-planes z = N/2 and y = N/2 (rows) of saturation, displacement magnitude and mean aperture
+    change (columns) of a cubic-lattice run."""
+    n = S.shape[0]
+    mm = 1e3
+    L = 2.0 * a * n * mm
+    umag = np.sqrt((np.asarray(disp) ** 2).sum(axis=-1)) * mm
+    vmax_u = float(umag.max()) if umag.size and umag.max() > 0 else 1.0
+    vmax_r = float(np.abs(dr).max()) * 100 if np.abs(dr).max() > 0 else 1.0
+    fig = _figure((11, 7))
+    axes = fig.subplots(2, 3)
+    planes = (("z = N/2", "x [mm]", "y [mm]"), ("y = N/2", "x [mm]", "z [mm]"))
+    for row, (name, xl, yl) in enumerate(planes):
+        s_plane, u_plane, r_plane = (midplanes(f, n)[row] for f in (S, umag, 100 * dr))
+        ext_c = (0, L, 0, L)
+        ext_n = (-a * mm, L + a * mm, -a * mm, L + a * mm)       # node values at the grain centres
+        for col, (data, ext, cmap, lim, label) in enumerate((
+                (s_plane, ext_c, "Blues", (0.0, 1.0), "saturation S"),
+                (u_plane, ext_n, "viridis", (0.0, vmax_u), "|u| [mm]"),
+                (r_plane, ext_c, "RdBu_r", (-vmax_r, vmax_r), "mean (r - r0)/r0 of the faces [%]"))):
+            ax = axes[row, col]
+            im = ax.imshow(data, origin="lower", extent=ext, cmap=cmap, vmin=lim[0], vmax=lim[1],
+                           interpolation="nearest")
+            ax.set_aspect("equal")
+            ax.set_title(f"{label}, {name}", fontsize=8)
+            ax.set_xlabel(xl)
+            ax.set_ylabel(yl)
+            fig.colorbar(im, ax=ax, shrink=0.75)
+    fig.suptitle(title, fontsize=9)
+    fig.savefig(path, dpi=DPI)
+
+
+def _plot_run_3d(h5, path, group, out, cfg):
+    a, q = float(cfg["lattice"]["grain_radius"]), float(cfg["injection"]["rate"])
+    g = h5["fields"][group]
+    S, disp = g["saturation"][:], g["displacement"][:]
+    r = [g[f"aperture_{c}"][:] for c in "xyz"]
+    r0 = [h5[f"fields/initial/aperture_{c}"][:] for c in "xyz"]
+    step, t_g, sat_g = _group_state(h5, group)
+    t, p_in = h5["series/time"][:], h5["series/p_in"][:]
+    percolated = bool(h5.attrs["percolated"])
+    n = S.shape[0]
+    state = _title_state(step, t_g, sat_g)
+    label = f"{group}, {state}" if state and group == "final" else (state or group)
+    mech = "on" if cfg["mechanics"]["enabled"] else "off"
+    os.makedirs(out, exist_ok=True)
+    paths = [os.path.join(out, name) for name in PNG_NAMES_3D]
+    plot_midplanes(S, disp, face_aperture_change(r, r0), a, paths[0],
+                   title=f"{n} x {n} x {n}, {label}, mechanics {mech}: mid-planes")
+    plot_p_in(t, p_in, q, percolated, paths[1],
+              title=f"{n} x {n} x {n}: inlet pressure, {len(t)} steps" + (", percolated" if percolated else ""))
+    return paths, {"group": group, "magnify": None}

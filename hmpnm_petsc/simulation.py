@@ -17,7 +17,7 @@ from .config import Config
 from .flow import PressureSolver
 from .invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
                        percolated, trapping_unchanged)
-from .lattice import EAST, NORTH, Lattice
+from .lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
 
@@ -36,9 +36,9 @@ class State:
     s: PETSc.Vec            #: saturation S of the invading fluid, per pore
     trapped: PETSc.Vec      #: 1.0 for trapped pores
     p: PETSc.Vec            #: pressure [Pa] of the last solve; trapped pores keep their frozen value
-    r: PETSc.Vec            #: throat radii [m] (dof east, north)
+    r: PETSc.Vec            #: throat radii [m] (dof: the throat on the upper face along x, y[, z])
     r0: PETSc.Vec           #: initial throat radii [m]
-    u: PETSc.Vec            #: grain displacements [m] (node DMDA, dof u_x, u_y)
+    u: PETSc.Vec            #: grain displacements [m] (node DMDA, dof u_x, u_y[, u_z])
     step: int = 0
     time: float = 0.0
     p_in: float = 0.0
@@ -52,11 +52,11 @@ class State:
     @classmethod
     def initial(cls, lat: Lattice) -> "State":
         s = lat.pore_vec(lat.owned(lat.inlet).astype(float))
-        east, north = lat.initial_apertures()
+        radii = lat.initial_apertures()
         u = lat.da_node.createGlobalVec()
         u.set(0.0)
-        return cls(s=s, trapped=lat.pore_vec(), p=lat.pore_vec(), r=lat.throat_vec(east, north),
-                   r0=lat.throat_vec(east, north), u=u)
+        return cls(s=s, trapped=lat.pore_vec(), p=lat.pore_vec(), r=lat.throat_vec(*radii),
+                   r0=lat.throat_vec(*radii), u=u)
 
 
 class Simulation:
@@ -104,9 +104,8 @@ class Simulation:
         """Largest distance [m] from the lattice centre to the centre of a full pore."""
         lat = self.lat
         full = lat.pores(self.state.s) >= 1.0
-        x = (lat.owned(lat.I) + 0.5) * lat.l - lat.center()[0]
-        y = (lat.owned(lat.J) + 0.5) * lat.l - lat.center()[1]
-        d = np.hypot(x, y)[full]
+        x = [(lat.owned(c) + 0.5) * lat.l - lat.center()[0] for c in lat.coords]
+        d = (np.hypot(*x) if lat.dim == 2 else np.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2))[full]
         return lat.max(d.max() if d.size else 0.0)
 
     # ------------------------------------------------------------ one step
@@ -118,7 +117,7 @@ class Simulation:
         trapped_pad = lat.padded(lat.da_pore, st.trapped) > 0.5
         p_pad = lat.padded(lat.da_pore, st.p)
         r_pad = lat.padded(lat.da_throat, st.r)
-        res = self.flow.solve(k, s_pad, trapped_pad, p_pad, r_pad[..., EAST], r_pad[..., NORTH], p_pad)
+        res = self.flow.solve(k, s_pad, trapped_pad, p_pad, tuple(r_pad[..., d] for d in range(lat.dim)), p_pad)
         self.last_flow = res
 
         with _EV_INVASION:
@@ -156,13 +155,12 @@ class Simulation:
     def deformation_measures(self) -> dict:
         """max |u| [m], signed mean and largest absolute aperture change [m] against the initial."""
         lat, st = self.lat, self.state
-        u = st.u.getArray().reshape(-1, 2)
+        u = st.u.getArray().reshape(-1, lat.dim)
         umax = lat.max(np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0)
         r, r0 = lat.throats(st.r), lat.throats(st.r0)
         exists = r0 > 0
         dr = np.where(exists, r - r0, 0.0)
-        n_throats = 2 * lat.n * (lat.n - 1)
-        return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / n_throats,
+        return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / lat.n_throats,
                     max_aperture_change=lat.max(np.abs(dr).max() if dr.size else 0.0))
 
     # r is not kept: it changes only after the mechanics of the step has succeeded.
@@ -234,7 +232,7 @@ class Simulation:
         invaded = self.invaded_volume()
         row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
                    produced_volume=st.produced_volume,
-                   saturation=invaded / (lat.n * lat.n * lat.pore_volume),
+                   saturation=invaded / (lat.n_pores * lat.pore_volume),
                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
                    flow_pc_setups=res.pc_setups,

@@ -112,8 +112,8 @@ def invasion_percolation(n: int, seed: int, trapping: bool) -> np.ndarray:
     (a defending cluster cut off from the outlet ring is never invaded)."""
     # Imported here: it imports PETSc, which initialises MPI, after which this process could not
     # start mpirun for the sweeps any more.
-    from hmpnm_petsc.lattice import draw_apertures, inlet_indices
-    rx, ry = draw_apertures(n, A, LAMBDA, seed, np.arange(n), np.arange(n - 1), np.arange(n - 1), np.arange(n))
+    from hmpnm_petsc.lattice import global_apertures, inlet_indices
+    rx, ry = global_apertures(n, A, LAMBDA, seed)
     full = np.zeros((n, n), dtype=bool)
     ci, cj = inlet_indices(n)
     for j in cj:

@@ -9,7 +9,9 @@ sweep, the rigid counterpart, the single-phase injection, the fracturing-onset c
 docs/figures/*.png in the paper's arrangement from seed 1 and writes docs/results.md: the figures, a
 table of every case's summary with the mean and standard deviation over the seeds, and a discussion
 of each trend of docs/model.md section 11 whose numbers (and verdicts) are computed here from the
-runs, never typed in.  ``--reuse`` continues the sweep in OUT instead of starting it afresh.
+runs, never typed in.  Then the 3D section: soft, stiff and rigid runs of runs/reference_3d.toml at
+N = ``--n3d`` (48) on NP ranks.  ``--reuse`` continues the sweep in OUT (and keeps finished 3D runs)
+instead of starting afresh.
 """
 from __future__ import annotations
 
@@ -331,11 +333,106 @@ fluid-driven fracturing; the mean P_in in the second half is {100 * (1 - fo_late
         fh.write(text)
 
 
+# ------------------------------------------------------------------ the cubic lattice (docs/model.md 13)
+CASES_3D = {   # name: (label, --set overrides on runs/reference_3d.toml)
+    "soft": ("soft, E* = 50 kPa", []),
+    "stiff": ("stiff, E* = 5 MPa", ["mechanics.modulus=5e6"]),
+    "rigid": ("rigid lattice", ["mechanics.enabled=false"]),
+}
+
+
+def run_3d(out, np_, n, reuse):
+    """Soft, stiff and rigid runs of runs/reference_3d.toml at N^3, one after the other on np_ ranks
+    (batched step); returns {name: run directory} and the seconds they took."""
+    dirs, t0 = {}, time.perf_counter()
+    for name, (_, sets) in CASES_3D.items():
+        directory = os.path.join(out, "3d", f"{name}_n{n}")
+        dirs[name] = directory
+        if reuse and os.path.exists(os.path.join(directory, "run.h5")) and summary(directory)["percolated"]:
+            continue
+        cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(np_), sys.executable, "-m",
+               "hmpnm_petsc.cli", "run", os.path.join(ROOT, "runs", "reference_3d.toml"), "--output", directory,
+               "--overwrite", "--set", f"lattice.n={n}", "--set", "run.step_rule=batched",
+               "--set", "output.progress_seconds=0", "--set", "output.every=0"]
+        for item in sets:
+            cmd += ["--set", item]
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=ROOT))
+        if proc.returncode != 0:
+            sys.exit(f"the 3D run {name} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return dirs, time.perf_counter() - t0
+
+
+def figure_3d(runs3, path):
+    """P_in against injected volume of the three 3D cases, and the z = N/2 mid-plane of saturation
+    and |u| of the soft one (at percolation)."""
+    fig = Figure(figsize=(11, 3.6), dpi=DPI, layout="constrained")
+    axes = fig.subplots(1, 3)
+    for name, (label, _) in CASES_3D.items():
+        s = runs3[name][0]
+        axes[0].plot(1e-6 * s["time"] * 1e6, s["p_in"], lw=0.9, label=label)
+    axes[0].set_xlabel("injected volume [cm^3]", fontsize=8)
+    axes[0].set_ylabel("P_in [Pa]", fontsize=8)
+    axes[0].legend(fontsize=7)
+    axes[0].tick_params(labelsize=7)
+    f = runs3["soft"][1]
+    n = f["saturation"].shape[0]
+    L = 2e-3 * n * 1e3
+    im = axes[1].imshow(f["saturation"][n // 2], origin="lower", extent=(0, L, 0, L), cmap="Blues", vmin=0, vmax=1)
+    axes[1].set_title("soft: saturation, z = N/2", fontsize=8)
+    fig.colorbar(im, ax=axes[1], shrink=0.8)
+    u = np.sqrt((f["displacement"][n // 2] ** 2).sum(axis=-1)) * 1e6
+    im = axes[2].imshow(u, origin="lower", extent=(-1, L + 1, -1, L + 1), cmap="viridis")
+    axes[2].set_title("soft: |u| [um], z = N/2", fontsize=8)
+    fig.colorbar(im, ax=axes[2], shrink=0.8)
+    for ax in axes[1:]:
+        ax.set_xlabel("x [mm]", fontsize=8)
+        ax.set_ylabel("y [mm]", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.savefig(path, dpi=DPI)
+
+
+def section_3d(runs3, runs2, n, np_, wall) -> str:
+    sm = {k: v[3] for k, v in runs3.items()}
+    rows = [f"| {CASES_3D[k][0]} | {m['steps']} | {m['time']:.4g} | {m['saturation']:.3f} | {m['p_in_final']:.1f} | "
+            f"{m['p_in_max']:.1f} | {m['max_displacement'] * 1e6:.1f} | {m['max_aperture_change'] * 1e6:.2f} | "
+            f"{m['max_open_contacts']} | {m['wall_time']:.0f} |" for k, m in sm.items()]
+    s2 = runs2["reference"][3]["saturation"]
+    s3 = sm["soft"]["saturation"]
+    first = {k: v[0]["p_in"][0] for k, v in runs3.items()}
+    late = {k: late_mean(v[0]) for k, v in runs3.items()}
+    umax2 = runs2["reference"][3]["max_displacement"]
+    return f"""
+## The cubic lattice: soft, stiff and rigid in 3D
+![3D](figures/fig_3d.png)
+
+The reference physics on the cubic lattice of docs/model.md section 13 (runs/reference_3d.toml at
+N = {n}: {n ** 3} pores, {(n + 1) ** 3} grains; batched step; seed 1), each case on {np_} ranks, {wall / 60:.1f} minutes for the three.
+
+| case | steps | percolation time [s] | saturation at percolation | final P_in [Pa] | max P_in [Pa] | max displacement [um] | max aperture change [um] | max open contacts | wall time [s] |
+|---|---|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+- Saturation at percolation: {s3:.3f} in 3D against {s2:.3f} on the 50 x 50 square lattice, {s3 / s2:.2f} times
+  the 2D value: in 3D the invading fluid finds many more paths around a narrow throat (6 neighbours per
+  pore, and a defending cluster is trapped only when it is enclosed on all sides), so the front
+  reaches the outlet shell while filling a much smaller share of the pores; the pattern is
+  fingered and fills the lattice far less densely.
+- Soft against stiff: the first P_in {first['soft']:.1f} against {first['stiff']:.1f} Pa (the same network at
+  first, {verdict(abs(first['soft'] / first['stiff'] - 1) < 0.05)}); mean P_in in the second half {late['soft']:.1f} against
+  {late['stiff']:.1f} Pa (lower for soft grains, whose throats open under the pressure:
+  {verdict(late['soft'] < late['stiff'])}); stiff against rigid: {late['stiff']:.1f} against {late['rigid']:.1f} Pa.
+- Largest displacement {sm['soft']['max_displacement'] * 1e6:.1f} um (soft) and {sm['stiff']['max_displacement'] * 1e6:.2f} um
+  (stiff), against {umax2 * 1e6:.1f} um for the 2D reference; soft grains move more than ten times as
+  far as stiff ones, as in 2D: {verdict(sm['soft']['max_displacement'] > 10 * sm['stiff']['max_displacement'])}.
+"""
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--np", type=int, default=2, help="MPI ranks per run (default 2)")
     p.add_argument("--out", default=os.path.join(ROOT, "out", "paper"), help="run directories")
     p.add_argument("--reuse", action="store_true", help="keep runs that already finished")
+    p.add_argument("--n3d", type=int, default=48, help="pores per side of the 3D cases (default 48)")
     args = p.parse_args()
     t0 = time.perf_counter()
     dirs = run_sweep(args.out, args.np, args.reuse)
@@ -349,8 +446,13 @@ def main():
                 "Fig. 6: interfacial tension 45 against 10 mN/m, at percolation")
     figure_sweep(runs, os.path.join(fig_dir, "fig7_viscosity.png"))
     figure_single_phase(runs, os.path.join(fig_dir, "fig_single_phase.png"))
-    write_results(runs, seeds, os.path.join(ROOT, "docs", "results.md"), args.np, time.perf_counter() - t0,
-                  reused=args.reuse)
+    dirs3, wall3 = run_3d(args.out, args.np, args.n3d, args.reuse)
+    runs3 = {c: load(d) for c, d in dirs3.items()}
+    figure_3d(runs3, os.path.join(fig_dir, "fig_3d.png"))
+    out_md = os.path.join(ROOT, "docs", "results.md")
+    write_results(runs, seeds, out_md, args.np, time.perf_counter() - t0, reused=args.reuse)
+    with open(out_md, "a") as fh:
+        fh.write(section_3d(runs3, runs, args.n3d, args.np, wall3))
     print(f"wrote docs/results.md and docs/figures/ in {time.perf_counter() - t0:.0f} s")
 
 

@@ -118,13 +118,14 @@ def test_viscous_fingering_vs_stable_displacement(tmp_path):
     assert sat[1e-5] < 0.6 * sat[1e-2], sat
 
 
-def test_trapping_shortcut_equals_global_labelling():
+@pytest.mark.parametrize("case", [["lattice.n=24"], ["lattice.n=10", "lattice.dim=3"]], ids=["2d", "3d"])
+def test_trapping_shortcut_equals_global_labelling(case):
     """The local test that skips the global labelling after a single fill gives the same run as
-    labelling after every fill (reference physics, N = 24, to percolation)."""
-    from hmpnm_petsc import invasion, simulation
+    labelling after every fill (reference physics, N = 24 in 2D and 10 in 3D, to percolation)."""
+    from hmpnm_petsc import simulation
     from hmpnm_petsc.config import Config
     from hmpnm_petsc.lattice import Lattice
-    cfg = Config.load(None, ["lattice.n=24", "lattice.seed=3", "output.progress_seconds=0"])
+    cfg = Config.load(None, case + ["lattice.seed=3", "output.progress_seconds=0"])
     runs, skipped = [], []
     for shortcut in (True, False):
         sim = simulation.Simulation(cfg, Lattice(cfg))
@@ -160,13 +161,40 @@ def test_trapping_ring_rule(wet, expected):
     """The ring test on one filled pore of a 7 x 7 lattice (1 rank): edge neighbours joined only
     through j make the shortcut refuse."""
     from hmpnm_petsc.config import Config
-    from hmpnm_petsc.invasion import _RING, trapping_unchanged
+    from hmpnm_petsc.invasion import trapping_unchanged
     from hmpnm_petsc.lattice import Lattice
+    ring = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))   # N, NE, E, ... NW
     lat = Lattice(Config.load(None, ["lattice.n=7"]))
     before = np.zeros(lat.inside.shape, dtype=bool)
     j = i = 3 + 1                                             # padded position of pore (3, 3)
-    for (dj, di), w in zip(_RING, wet):
+    for (dj, di), w in zip(ring, wet):
         before[j + dj, i + di] = w == "0"
     full = lat.owned(before).copy()
     full[j - 1, i - 1] = True
+    assert trapping_unchanged(lat, before, full) is expected
+
+
+@pytest.mark.parametrize("wet_faces,expected", [
+    ("all", True),                 # everything around j defending: nothing is cut
+    ("xz", False),                 # the -x and +z face cells, no cell joining them but j
+    ("xz+edge", True),             # ... joined through the edge cell between them
+    ("x-x+", False),               # opposite faces: only j joined them
+    ("none", True),
+])
+def test_trapping_shortcut_rule_3d(wet_faces, expected):
+    """The 3^3 block test on one filled pore of a 7^3 lattice (1 rank)."""
+    from hmpnm_petsc.config import Config
+    from hmpnm_petsc.invasion import trapping_unchanged
+    from hmpnm_petsc.lattice import Lattice
+    lat = Lattice(Config.load(None, ["lattice.n=7", "lattice.dim=3"]))
+    before = np.ones(lat.inside.shape, dtype=bool)           # full unless made defending
+    c = 3 + 1                                                # padded position of pore (3, 3, 3)
+    wet = {"all": [(dk, dj, di) for dk in (-1, 0, 1) for dj in (-1, 0, 1) for di in (-1, 0, 1)],
+           "xz": [(0, 0, -1), (1, 0, 0)], "xz+edge": [(0, 0, -1), (1, 0, 0), (1, 0, -1)],
+           "x-x+": [(0, 0, -1), (0, 0, 1)], "none": []}[wet_faces]
+    for dk, dj, di in wet:
+        before[c + dk, c + dj, c + di] = False
+    before[c, c, c] = False                                  # j itself was defending before the step
+    full = lat.owned(before).copy()
+    full[c - 1, c - 1, c - 1] = True
     assert trapping_unchanged(lat, before, full) is expected

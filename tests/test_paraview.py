@@ -90,3 +90,52 @@ def test_paraview_screenshot_is_not_blank(paraview_view):
     colours = np.unique((img[lattice] * 255).astype(np.uint8), axis=0)
     assert lattice.mean() > 0.25, lattice.mean()          # the lattice fills much of the view
     assert len(colours) >= 8, len(colours)                # coloured by saturation, not one flat colour
+
+
+@pytest.fixture(scope="module")
+def paraview_view_3d(tmp_path_factory):
+    """A 2-rank coupled run on the cubic lattice (docs/model.md 13): a 3DSMesh grid in run.xdmf."""
+    tmp = tmp_path_factory.mktemp("pv3")
+    n = 8
+    small_case(tmp, "run", [f"lattice.n={n}", "lattice.dim=3", "output.every=20"], np_=2)
+    directory = tmp / "run"
+    with h5py.File(directory / "run.h5", "r") as h5:
+        groups = sorted((g for g in h5["fields"] if g.startswith("step_")), key=lambda g: int(g[5:]))
+        if h5["series/step"][-1] % 20:
+            groups.append("final")
+        data = {g: {k: h5[f"fields/{g}/{k}"][:] for k in ("saturation", "pressure", "displacement")}
+                for g in groups}
+        a = tomllib_a(h5.attrs["config"])
+    scale = default_magnification(data[groups[-1]]["displacement"][..., :2], a)
+    proc = subprocess.run(["xvfb-run", "-a", "pvpython", SCRIPT, str(directory / "run.xdmf"),
+                           str(tmp / "shot.png"), repr(scale)], capture_output=True, text=True, timeout=300,
+                          cwd=str(tmp))
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return json.loads(lines[-1][7:]), groups, data, scale, a, n
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS"])
+def test_paraview_reads_a_3d_run(paraview_view_3d, reader):
+    result, groups, data, scale, a, n = paraview_view_3d
+    steps = result[reader]
+    assert len(steps) == len(groups) >= 2, (len(steps), groups)
+    side = n * 2 * a
+    for step, group in zip(steps, groups):
+        assert step["points"] == (n + 1) ** 3 and step["cells"] == n ** 3, step
+        assert step["cell_arrays"]["saturation"] == [n ** 3, 1]
+        assert step["cell_arrays"]["pressure"] == [n ** 3, 1]
+        assert step["point_arrays"]["displacement"] == [(n + 1) ** 3, 3]
+        np.testing.assert_allclose(step["bounds"], [0, side] * 3, atol=1e-12)
+        d = data[group]
+        eps = np.finfo(d["saturation"].dtype).eps
+        np.testing.assert_allclose(step["saturation_sum"], d["saturation"].sum(dtype=float), rtol=1e3 * eps)
+        np.testing.assert_allclose(step["pressure_sum"], d["pressure"].sum(dtype=float), rtol=1e3 * eps)
+        np.testing.assert_allclose(step["displacement_sum"], np.abs(d["displacement"]).sum(dtype=float),
+                                   rtol=1e3 * eps)
+        # Warp By Vector moves every grain by scale x its displacement, in all three directions.
+        assert step["warp_error"] < 10 * eps * side
+        umax = float(np.abs(d["displacement"]).max())
+        assert umax > 0 and step["warp_moved"] == pytest.approx(scale * umax, rel=100 * eps)
+        assert step["warp_out_of_plane"] > 0                  # z moves too: a 3D lattice

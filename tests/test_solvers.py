@@ -79,12 +79,13 @@ def test_reused_preconditioner_gives_the_same_run(pc):
 
 
 def test_flow_pc_choice(monkeypatch):
+    from hmpnm_petsc import pressure_ksp
     assert flow.resolve_pc("gamg") == "gamg"
     with pytest.raises(ConfigError, match="solver.flow_pc"):
         Config.load(None, ["solver.flow_pc=amg"])
     with pytest.raises(ConfigError, match="solver.flow_pc_rebuild"):
         Config.load(None, ["solver.flow_pc_rebuild=0.5"])
-    monkeypatch.setattr(flow, "_petsc_has", lambda package: False)
+    monkeypatch.setattr(pressure_ksp, "_petsc_has", lambda package: False)
     assert flow.resolve_pc("auto") == "gamg"                  # no ML: fall back to GAMG
     with pytest.raises(ConfigError, match="built without ml"):
         flow.resolve_pc("ml")
@@ -106,7 +107,7 @@ def test_stale_preconditioner_is_rebuilt_when_a_solve_fails():
 def test_missing_pc_package_is_an_input_error(tmp_path):
     """solver.flow_pc names a package this PETSc lacks: exit 2, one message, nothing written."""
     out = tmp_path / "o"
-    code = ("import hmpnm_petsc.flow as f; f._petsc_has = lambda package: False\n"
+    code = ("import hmpnm_petsc.pressure_ksp as f; f._petsc_has = lambda package: False\n"
             "from hmpnm_petsc.cli import main\n"
             f"raise SystemExit(main(['run', 'runs/reference.toml', '--set', 'lattice.n=8', "
             f"'--set', 'solver.flow_pc=ml', '--output', {str(out)!r}]))")
