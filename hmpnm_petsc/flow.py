@@ -127,6 +127,7 @@ class PressureSolver:
     pattern = property(lambda self: self.system.pattern)
     mat = property(lambda self: self.system.mat)
     x = property(lambda self: self.system.x)
+    b = property(lambda self: self.system.b)
     ksp = property(lambda self: self.solver.ksp)
     pc_type = property(lambda self: self.solver.pc_type)
     pc_setups = property(lambda self: self.solver.pc_setups)

@@ -12,7 +12,7 @@ Parts (each measured in this run):
    the timed steps and divided by ``output.every``) and the peak resident memory (``ru_maxrss``
    summed over ranks).  The active-set iterations are inside assembly + ksp (their count is shown).
 2. Pressure solve of one step (1 rank): the last assembled matrix/rhs of ``PressureSolver`` after a
-   few steps, solved by PETSc CG+GAMG (options of ``_make_ksp``, setup included, and a re-solve
+   few steps, solved by PETSc CG+GAMG (options of ``PressureKSP._make``, setup included, and a re-solve
    with the setup reused), by ``scipy.sparse.linalg.spsolve`` and by pyamg (smoothed aggregation +
    CG, setup included; skipped if pyamg cannot be imported -- add it with e.g.
    ``pip install --no-deps --target /tmp/pyamg_site pyamg==5.0.1`` and ``--pyamg-path``).
@@ -47,7 +47,7 @@ PY = sys.executable
 
 
 # ----------------------------------------------------------------------------------------- workers
-def step_worker(n: int, steps: int, warmup: int, rule: str = "event") -> None:
+def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int = 2) -> None:
     """bench_flow.worker plus output cost and peak memory (run under mpirun)."""
     import petsc4py
     petsc4py.init(sys.argv[:1])
@@ -62,7 +62,7 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event") -> None:
         orig_init(self, *a, **kw)
         holder["sim"] = self
     simmod.Simulation.__init__ = init
-    bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}"])
+    bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}", f"lattice.dim={dim}"])
     comm = MPI.COMM_WORLD
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss = comm.allreduce(rss_kib * 1024, op=MPI.SUM)
@@ -214,10 +214,12 @@ def main() -> None:
     p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
     p.add_argument("--step-worker", type=int, nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--rule", default="event", help=argparse.SUPPRESS)
+    p.add_argument("--dim", type=int, default=2, help=argparse.SUPPRESS)
+    p.add_argument("--dim3-sizes", type=int, nargs="*", help="3D step-split sizes (default 64 128)")
     p.add_argument("--solver-worker", type=int, nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.step_worker:
-        step_worker(*args.step_worker, rule=args.rule)
+        step_worker(*args.step_worker, rule=args.rule, dim=args.dim)
         return
     if args.solver_worker:
         solver_worker(*args.solver_worker, args.pyamg_path)
@@ -228,6 +230,7 @@ def main() -> None:
     perc_sizes = args.perc_sizes or ([16, 24, 32] if args.quick else [16, 24, 32, 50, 64])
     batched_sizes = (args.batched_sizes if args.batched_sizes is not None
                      else ([32, 64] if args.quick else [32, 64, 128, 256]))
+    dim3_sizes = args.dim3_sizes if args.dim3_sizes is not None else ([16, 32] if args.quick else [64, 128])
     t_start = time.perf_counter()
     md: list[str] = []
 
@@ -318,11 +321,53 @@ def main() -> None:
             emit()
     emit()
 
+    # ---------------------------------------------------------------- 1b. the cubic lattice
+    if dim3_sizes:
+        emit("## 1b. The cubic lattice (docs/model.md section 13): the coupled step in 3D")
+        emit()
+        emit("The same measurement with `lattice.dim = 3` (runs/reference_3d.toml's physics, event step, "
+             "N^3 pores, (N+1)^3 grains with 3 unknowns each): ms per step, maximum over ranks, after the "
+             "same warm-up. B/pore = peak resident memory of all ranks / N^3.")
+        emit()
+        head3 = ("| N | pores | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | "
+                 "output | other | total | speedup | RSS MB | B/pore |")
+        emit(head3)
+        emit("|" + "---|" * (head3.count("|") - 1))
+        split3 = {}
+        for n in dim3_sizes:
+            steps, warm = (4, 2) if n >= 128 else (10, 2)
+            for k in sorted(args.ranks):
+                rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__),
+                                                       "--step-worker", str(n), str(steps), str(warm), "--dim", "3"])
+                if len(rows) < 2:
+                    emit(f"| {n} | {n ** 3} | {k} | failed |")
+                    continue
+                r = {**rows[0], **rows[1]}
+                split3[(n, k)] = r
+                ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
+                other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
+                base = split3.get((n, min(args.ranks)))
+                sp_ = f"{base['total'] / r['total']:.2f}" if base and k != min(args.ranks) else "-"
+                emit(f"| {n} | {n ** 3} | {k} | {steps}{'*' if r['percolated'] else ''} | {ms['assembly']:.1f} | "
+                     f"{ms['ksp']:.1f} | {r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | "
+                     f"{ms['trapping']:.1f} | {ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f} | "
+                     f"{ms['total']:.1f} | {sp_} | {r['rss'] / 2**20:.0f} | {r['rss'] / n**3:.0f} |")
+        emit()
+        if split3:
+            big = max(split3)
+            r = split3[big]
+            emit(f"Memory per pore at N = {big[0]} on {big[1]} rank(s): {r['rss'] / big[0] ** 3:.0f} B (all ranks, "
+                 f"peak over a whole step, the fixed ~100 MB per process of Python, PETSc and MPI included); "
+                 f"one double-precision snapshot is {8 * (2 + 3 + 3 + 3)} B per pore, {4 * (2 + 3 + 3 + 3)} in "
+                 f"single precision (saturation, pressure and 3 apertures per pore; 3 displacement "
+                 f"components and 3 contractions per node).")
+            emit()
+
     # ---------------------------------------------------------------- 2. solver comparison
     emit("## 2. Pressure solve of one step: PETSc CG + multigrid vs scipy spsolve vs pyamg (1 rank)")
     emit()
     emit("Matrix and right-hand side of the last assembled pressure system after 3 steps of the "
-         "reference case. PETSc: a fresh KSP from `PressureSolver._make_ksp` (CG and the default "
+         "reference case. PETSc: a fresh KSP from `PressureKSP._make` (pressure_ksp.py) (CG and the default "
          "preconditioner of `solver.flow_pc`, named in the 'PC' column, zero initial guess): "
          "'setup+solve' includes the preconditioner set-up, 're-solve' reuses it (as the step loop does). pyamg: `smoothed_aggregation_solver(A).solve(b, tol=rtol, "
          "accel='cg')`, setup included. reldiff = ||x - x_spsolve|| / ||x_spsolve||. Ratios are "
