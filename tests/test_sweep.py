@@ -196,3 +196,26 @@ def test_two_rank_cases_on_four_ranks(tmp_path):
                  "--set", f"lattice.seed={row['lattice.seed']}"], np_=2)
         _same_run(lone, tmp_path / "out" / row["directory"])
         assert read_run(lone)[2]["n_ranks"] == read_run(tmp_path / "out" / row["directory"])[2]["n_ranks"] == 2
+
+
+def test_3d_sweep_cases_equal_lone_runs(tmp_path):
+    """A sweep of cubic-lattice cases (docs/model.md 13), two 1-rank groups under 2 ranks: every
+    case is its lone run bit for bit, and `hmpnm info` groups it."""
+    path = _sweep_file(tmp_path, '''[set]
+"lattice.n" = 8
+"lattice.dim" = 3
+"output.progress_seconds" = 0
+[vary]
+"mechanics.modulus" = [5e4, 5e6]
+''')
+    _sweep(path, tmp_path / "out", 2)
+    rows = _summary(tmp_path / "out")
+    assert [r["status"] for r in rows] == ["finished"] * 2
+    for row in rows:
+        lone = tmp_path / f"lone_{row['case']}"
+        run_cli(["run", BASE, "--output", str(lone), "--set", "lattice.n=8", "--set", "lattice.dim=3",
+                 "--set", "output.progress_seconds=0", "--set", f"mechanics.modulus={row['mechanics.modulus']}"])
+        _same_run(lone, tmp_path / "out" / row["directory"])
+        assert read_run(lone)[1]["final"]["saturation"].shape == (8, 8, 8)
+    info = run_cli(["info", str(tmp_path / "out")])
+    assert info.returncode == 0 and "mechanics.modulus" in info.stdout
