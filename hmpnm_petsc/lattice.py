@@ -223,33 +223,43 @@ class Lattice:
     def _along(self, d: int, along: slice, across: slice) -> tuple:
         return tuple(along if ax == self.dim - 1 - d else across for ax in range(self.dim))
 
+    # The slices below are built once per axis (they are asked for many times per step).
+    def _cached(self, key, make):
+        cache = self.__dict__.setdefault("_slices", {})
+        if key not in cache:
+            cache[key] = make()
+        return cache[key]
+
     def lower(self, d: int) -> tuple:
         """Padded cells -> the lower cell of every throat along d (all rows across)."""
-        return self._along(d, slice(0, -1), slice(None))
+        return self._cached(("lower", d), lambda: self._along(d, slice(0, -1), slice(None)))
 
     def upper(self, d: int) -> tuple:
         """Padded cells -> the upper cell of every throat along d."""
-        return self._along(d, slice(1, None), slice(None))
+        return self._cached(("upper", d), lambda: self._along(d, slice(1, None), slice(None)))
 
     def face_lo(self, d: int) -> tuple:
         """Throats along d -> the throat on the lower face of every owned pore."""
-        return self._along(d, slice(0, self.sizes[d]), slice(1, -1))
+        return self._cached(("face_lo", d), lambda: self._along(d, slice(0, self.sizes[d]), slice(1, -1)))
 
     def face_hi(self, d: int) -> tuple:
         """Throats along d -> the throat on the upper face of every owned pore (the one it owns)."""
-        return self._along(d, slice(1, self.sizes[d] + 1), slice(1, -1))
+        return self._cached(("face_hi", d), lambda: self._along(d, slice(1, self.sizes[d] + 1), slice(1, -1)))
 
     def nb_lo(self, d: int, nodes: bool = False) -> tuple:
         """Padded cells (or nodes) -> the lower neighbour along d of every owned pore (or node)."""
         size = (self.node_sizes if nodes else self.sizes)[d]
-        return self._along(d, slice(0, size), slice(1, -1))
+        return self._cached(("nb_lo", d, nodes), lambda: self._along(d, slice(0, size), slice(1, -1)))
 
     def nb_hi(self, d: int, nodes: bool = False) -> tuple:
         """Padded cells (or nodes) -> the upper neighbour along d of every owned pore (or node)."""
-        return self._along(d, slice(2, None), slice(1, -1))
+        return self._cached(("nb_hi", d), lambda: self._along(d, slice(2, None), slice(1, -1)))
 
     @property
     def stencil(self) -> tuple[tuple[int, int], ...]:
+        return self._cached("stencil", self._stencil)
+
+    def _stencil(self):
         """The face neighbours of a pore as (axis, side) in PETSc column order: lower neighbours from
         the last axis down, then upper ones from x up (2D: S, W, E, N; 3D: B, S, W, E, N, T).  Sums
         over neighbours run in this order, so that every rank adds in the same order."""

@@ -240,8 +240,9 @@ class MechanicsSolver:
         out = []
         for d in range(self.dim):
             ud = U[..., d]
-            along = lat._along(d, slice(1, None), slice(1, -1)), lat._along(d, slice(0, -1), slice(1, -1))
-            out.append(self.h0 - (ud[along[0]] - ud[along[1]]))
+            hi = lat._cached(("spring_hi", d), lambda: lat._along(d, slice(1, None), slice(1, -1)))
+            lo = lat._cached(("spring_lo", d), lambda: lat._along(d, slice(0, -1), slice(1, -1)))
+            out.append(self.h0 - (ud[hi] - ud[lo]))
         return tuple(out)
 
     def _pore_forces(self):

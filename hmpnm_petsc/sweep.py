@@ -54,7 +54,7 @@ class Case:
     index: int
     name: str               #: directory name under DIR/cases
     values: tuple           #: ((dotted key, value), ...) of the varied keys, lattice.seed included
-    n: int                  #: lattice size, for largest-first order
+    n: int                  #: number of pores (N^dim), for largest-first order
     base: str               #: the run file it starts from
     stem: str | None = None  #: the run file's name when the sweep varies over several
 
@@ -173,7 +173,7 @@ def _case(path, index, name, base, stem, values, overrides) -> Case:
         raise SweepError(f"{path}: case {name}: {exc}") from None
     except TypeError as exc:
         raise SweepError(f"{path}: case {name}: a value that is no TOML scalar ({exc})") from None
-    return Case(index, name, values, cfg.lattice.n, base, stem)
+    return Case(index, name, values, cfg.lattice.n ** cfg.lattice.dim, base, stem)
 
 
 # ---------------------------------------------------------------- the sweep directory

@@ -81,7 +81,6 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int =
         writer.snapshot(f"step_{i}", sim)
         comm.Barrier()
         times.append(time.perf_counter() - t)
-    writer.h5 and writer.h5.close()
     every = OUTPUT_EVERY
     if comm.rank == 0:
         import shutil
@@ -162,6 +161,24 @@ def run_tagged(cmd: list[str], env=None) -> list[dict]:
               file=sys.stderr)
         return []
     return rows
+
+
+def step_row(n: int, k: int, steps: int, warm: int, extra=()) -> dict | None:
+    """One step-split measurement (``--step-worker`` on k ranks); None if it failed."""
+    rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__), "--step-worker",
+                                           str(n), str(steps), str(warm), *extra])
+    return {**rows[0], **rows[1]} if len(rows) >= 2 else None
+
+
+def phase_cells(r: dict, steps: int, base: dict | None, compare: bool) -> tuple[str, str]:
+    """The table cells steps .. other of a step-split row, and its speedup against ``base``."""
+    ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
+    other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
+    speedup = f"{base['total'] / r['total']:.2f}" if base and compare else "-"
+    cells = (f"{steps}{'*' if r['percolated'] else ''} | {ms['assembly']:.1f} | {ms['ksp']:.1f} | "
+             f"{r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | {ms['trapping']:.1f} | "
+             f"{ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f}")
+    return cells, speedup
 
 
 def steps_for(n: int, quick: bool) -> tuple[int, int]:
@@ -281,22 +298,15 @@ def main() -> None:
         steps, warm = steps_for(n, args.quick)
         for k in sorted(args.ranks):
             load = os.getloadavg()[0]
-            rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__),
-                                                   "--step-worker", str(n), str(steps), str(warm)])
-            if len(rows) < 2:
+            r = step_row(n, k, steps, warm)
+            if r is None:
                 emit(f"| {n} | {k} | failed |")
                 continue
-            r = {**rows[0], **rows[1]}
             split[(n, k)] = r
-            ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
-            other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
-            base = split.get((n, min(args.ranks)))
-            sp_ = f"{base['total'] / r['total']:.2f}" if base and k != min(args.ranks) else "-"
+            cells, sp_ = phase_cells(r, steps, split.get((n, min(args.ranks))), k != min(args.ranks))
             sps = 1 / r["total"]
-            emit(f"| {n} | {k} | {steps}{'*' if r['percolated'] else ''} | {ms['assembly']:.1f} | "
-                 f"{ms['ksp']:.1f} | {r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | "
-                 f"{ms['trapping']:.1f} | {ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f} | "
-                 f"{ms['total']:.1f} | {sps:.2f} | {n * n * sps:.3g} | {sp_} | {r['rss'] / 2**20:.0f} | "
+            emit(f"| {n} | {k} | {cells} | {1e3 * r['total']:.1f} | {sps:.2f} | {n * n * sps:.3g} | {sp_} | "
+                 f"{r['rss'] / 2**20:.0f} | "
                  f"{r['rss'] / n**2:.0f} | {load:.1f} |")
     emit()
     pcs = sorted({r.get("pc", "?") for r in split.values()})
@@ -337,21 +347,14 @@ def main() -> None:
         for n in dim3_sizes:
             steps, warm = (4, 2) if n >= 128 else (10, 2)
             for k in sorted(args.ranks):
-                rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__),
-                                                       "--step-worker", str(n), str(steps), str(warm), "--dim", "3"])
-                if len(rows) < 2:
+                r = step_row(n, k, steps, warm, ["--dim", "3"])
+                if r is None:
                     emit(f"| {n} | {n ** 3} | {k} | failed |")
                     continue
-                r = {**rows[0], **rows[1]}
                 split3[(n, k)] = r
-                ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
-                other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
-                base = split3.get((n, min(args.ranks)))
-                sp_ = f"{base['total'] / r['total']:.2f}" if base and k != min(args.ranks) else "-"
-                emit(f"| {n} | {n ** 3} | {k} | {steps}{'*' if r['percolated'] else ''} | {ms['assembly']:.1f} | "
-                     f"{ms['ksp']:.1f} | {r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | "
-                     f"{ms['trapping']:.1f} | {ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f} | "
-                     f"{ms['total']:.1f} | {sp_} | {r['rss'] / 2**20:.0f} | {r['rss'] / n**3:.0f} |")
+                cells, sp_ = phase_cells(r, steps, split3.get((n, min(args.ranks))), k != min(args.ranks))
+                emit(f"| {n} | {n ** 3} | {k} | {cells} | "
+                     f"{1e3 * r['total']:.1f} | {sp_} | {r['rss'] / 2**20:.0f} | {r['rss'] / n**3:.0f} |")
         emit()
         if split3:
             big = max(split3)

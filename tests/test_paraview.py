@@ -26,26 +26,32 @@ def paraview_view(tmp_path_factory, request):
     tmp = tmp_path_factory.mktemp("pv")
     small_case(tmp, "run", [f"lattice.n={N}", "output.every=25", f"output.precision={request.param}"], np_=2)
     directory = tmp / "run"
+    shot = tmp / "saturation_warped.png"
+    result, groups, data, scale, a = open_in_paraview(directory, 25, "displacement_xyz", shot)
+    with h5py.File(directory / "checkpoints" / sorted(os.listdir(directory / "checkpoints"))[-2], "r") as ck:
+        assert ck["state/pressure"].dtype == np.float64               # checkpoints always in double
+    assert data[groups[0]]["saturation"].dtype == (np.float32 if request.param == "single" else np.float64)
+    return result, groups, data, scale, shot, a
+
+
+def open_in_paraview(directory, every, vector, shot):
+    """Open DIR/run.xdmf in pvpython (tests/paraview/check_xdmf.py) as a user would; returns what
+    ParaView saw, the snapshot groups, their HDF5 data, the warp scale and the grain radius."""
     with h5py.File(directory / "run.h5", "r") as h5:
         groups = sorted((g for g in h5["fields"] if g.startswith("step_")), key=lambda g: int(g[5:]))
-        if h5["series/step"][-1] % 25:
+        if h5["series/step"][-1] % every:
             groups.append("final")
-        data = {g: {k: h5[f"fields/{g}/{k}"][:] for k in ("saturation", "pressure", "displacement_xyz")}
-                for g in groups}
+        data = {g: {k: h5[f"fields/{g}/{k}"][:] for k in ("saturation", "pressure", vector)} for g in groups}
         a = tomllib_a(h5.attrs["config"])
-    scale = default_magnification(data[groups[-1]]["displacement_xyz"][..., :2], a)
-    shot = tmp / "saturation_warped.png"
+    scale = default_magnification(data[groups[-1]][vector][..., :2], a)
     for tool in ("xvfb-run", "pvpython"):
         assert shutil.which(tool), f"{tool} not found: `make test` installs paraview and xvfb"
     # An absolute path, as ParaView's file dialog gives (Xdmf3ReaderS mis-joins a bare file name).
     proc = subprocess.run(["xvfb-run", "-a", "pvpython", SCRIPT, str(directory / "run.xdmf"), str(shot),
-                           repr(scale)], capture_output=True, text=True, timeout=300, cwd=str(tmp))
+                           repr(scale)], capture_output=True, text=True, timeout=300, cwd=str(directory.parent))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
-    with h5py.File(directory / "checkpoints" / sorted(os.listdir(directory / "checkpoints"))[-2], "r") as ck:
-        assert ck["state/pressure"].dtype == np.float64               # checkpoints always in double
-    assert data[groups[0]]["saturation"].dtype == (np.float32 if request.param == "single" else np.float64)
-    return json.loads(lines[-1][7:]), groups, data, scale, shot, a
+    return json.loads(lines[-1][7:]), groups, data, scale, a
 
 
 def tomllib_a(text):
@@ -98,21 +104,8 @@ def paraview_view_3d(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pv3")
     n = 8
     small_case(tmp, "run", [f"lattice.n={n}", "lattice.dim=3", "output.every=20"], np_=2)
-    directory = tmp / "run"
-    with h5py.File(directory / "run.h5", "r") as h5:
-        groups = sorted((g for g in h5["fields"] if g.startswith("step_")), key=lambda g: int(g[5:]))
-        if h5["series/step"][-1] % 20:
-            groups.append("final")
-        data = {g: {k: h5[f"fields/{g}/{k}"][:] for k in ("saturation", "pressure", "displacement")}
-                for g in groups}
-        a = tomllib_a(h5.attrs["config"])
-    scale = default_magnification(data[groups[-1]]["displacement"][..., :2], a)
-    proc = subprocess.run(["xvfb-run", "-a", "pvpython", SCRIPT, str(directory / "run.xdmf"),
-                           str(tmp / "shot.png"), repr(scale)], capture_output=True, text=True, timeout=300,
-                          cwd=str(tmp))
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return json.loads(lines[-1][7:]), groups, data, scale, a, n
+    result, groups, data, scale, a = open_in_paraview(tmp / "run", 20, "displacement", tmp / "shot.png")
+    return result, groups, data, scale, a, n
 
 
 @pytest.mark.mpi
