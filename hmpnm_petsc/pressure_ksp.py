@@ -41,6 +41,7 @@ class PressureKSP:
     def __init__(self, comm, cfg: Config, pattern: FixedPattern, n_pores: int):
         self.comm, self.cfg, self.pattern = comm, cfg, pattern
         self.n_pores = n_pores
+        self.dim = cfg.lattice.dim
         # The defaults below follow the PC that will run: -flow_pc_type, when given, wins over the config.
         self.pc_type = PETSc.Options().getString("flow_pc_type", resolve_pc(cfg.solver.flow_pc))
         self.pc_setups = 0                        #: solves allowed to set up the preconditioner
@@ -68,9 +69,13 @@ class PressureKSP:
             # prolongator with a matrix norm instead of ML's eigenvalue estimate, which starts from a
             # random vector whose seed advances from one set-up to the next in a process, so a
             # restarted run could not repeat the original.
+            # On the cubic lattice the coarsest level's direct solve fills in far more (a 3D graph):
+            # 50 unknowns there was the fastest of 50, 200 and N^3/8 (0.29, 0.37 and 0.61 s per rigid
+            # batched step at N = 48 on 1 rank, 0.16 against 0.25 s at N = 32).
+            coarse = min(20000, max(100, self.n_pores // 8)) if self.dim == 2 else 50
             return {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
                     "mg_levels_ksp_max_it": "1",
-                    "pc_ml_maxCoarseSize": str(min(20000, max(100, self.n_pores // 8))),
+                    "pc_ml_maxCoarseSize": str(coarse),
                     "pc_ml_SpectralNormScheme_Anorm": "1"}
         return {}
 
