@@ -528,6 +528,9 @@ def main() -> None:
     load1 = os.getloadavg()
     emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
          f"the end {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.")
+    emit()
+    emit("Notes written by hand on these figures (what made the step faster, where the targets stand, "
+         "how far this machine's timings spread): [performance-notes.md](performance-notes.md).")
     print(f"wrote {args.out}")
 
 
