@@ -1,6 +1,7 @@
 """The cubic lattice (docs/model.md 13): the coupled model with `[lattice] dim = 3`.
 
-Independent references: a scipy solve of the 3D conductance graph, the volume balance, invasion
+Independent references (the first step against a scipy solve of the 3D conductance graph is in
+test_flow.py, beside the 2D one): the volume balance, invasion
 percolation with trapping on the run's own apertures, Hertz force balance recomputed from the
 output, the rigid limit of very stiff grains, and agreement across rank counts (4 ranks on a
 1 x 2 x 2 process grid) and across a restart on another rank count.
@@ -11,20 +12,15 @@ import os
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy import ndimage
 
 from hmpnm_petsc.config import Config
 from hmpnm_petsc.lattice import Lattice, global_apertures, inlet_indices
 from hmpnm_petsc.mechanics import hertz_force, initial_contraction
-from hmpnm_petsc.simulation import Simulation
 
 from conftest import ROOT, read_run, run_cli, small_case
 
 DIM3 = ["lattice.dim=3"]
-HOMOGENEOUS = DIM3 + ["lattice.disorder=0.0", "fluids.ift=0.0", "fluids.mu_in=1e-3", "fluids.mu_def=1e-3",
-                      "mechanics.enabled=false"]
 
 
 def _inlet_outlet(n):
@@ -35,39 +31,6 @@ def _inlet_outlet(n):
     for X in (I, J, K):
         outlet |= (X == 0) | (X == n - 1)
     return inlet, outlet
-
-
-def cubic_reference(n, a, mu, q):
-    """P_in and pressure of single-phase flow on the N^3 lattice, from a plain scipy solve of its
-    graph Laplacian (inlet block at 1, outlet shell at 0, then scaled to rate q)."""
-    g = math.pi * (a / 2) ** 4 / (16 * a * mu)
-    idx = np.arange(n ** 3).reshape(n, n, n)          # [k, j, i] -> i + n j + n^2 k
-    rows = np.concatenate([idx[:, :, :-1].ravel(), idx[:, :-1, :].ravel(), idx[:-1].ravel()])
-    cols = np.concatenate([idx[:, :, 1:].ravel(), idx[:, 1:, :].ravel(), idx[1:].ravel()])
-    A = sp.coo_matrix((np.full(rows.size, g), (rows, cols)), shape=(n ** 3, n ** 3))
-    A = (A + A.T).tocsr()
-    L = (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
-    inlet, outlet = (m.ravel() for m in _inlet_outlet(n))
-    free = ~inlet & ~outlet
-    p = np.zeros(n ** 3)
-    p[inlet] = 1.0
-    p[free] = spla.spsolve(L[free][:, free].tocsc(), -L[free][:, inlet] @ p[inlet])
-    q1 = (L @ p)[inlet].sum()
-    return q / q1, (q / q1) * p.reshape(n, n, n)
-
-
-@pytest.mark.parametrize("n", [8, 9])
-def test_first_step_is_the_3d_conductance_graph(n):
-    cfg = Config.load(None, [f"lattice.n={n}", *HOMOGENEOUS])
-    lat = Lattice(cfg)
-    sim = Simulation(cfg, lat)
-    sim.step()
-    p_ref_in, p_ref = cubic_reference(n, cfg.a, 1e-3, cfg.injection.rate)
-    assert sim.state.p_in == pytest.approx(p_ref_in, rel=1e-6)
-    np.testing.assert_allclose(lat.pores(sim.state.p), p_ref, rtol=0, atol=1e-6 * p_ref_in)
-    assert lat.n_inlet == 8
-    sim.destroy()
-    lat.destroy()
 
 
 def test_volume_balance_every_step(tmp_path):

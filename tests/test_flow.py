@@ -16,28 +16,32 @@ from conftest import small_case
 HOMOGENEOUS = ["lattice.disorder=0.0", "fluids.ift=0.0", "fluids.mu_in=1e-3", "fluids.mu_def=1e-3"]
 
 
-def radial_reference(n, a, mu, q):
-    """P_in and pressure field of single-phase flow on the lattice, by a plain scipy solve of the
-    graph Laplacian (inlet block at 1, outlet ring at 0, then scaled to rate q)."""
+def radial_reference(n, a, mu, q, dim=2):
+    """P_in and pressure field of single-phase flow on the N^dim lattice, by a plain scipy solve of
+    its graph Laplacian (inlet block at 1, outlet ring or shell at 0, then scaled to rate q)."""
     g = math.pi * (a / 2) ** 4 / (16 * a * mu)
-    idx = np.arange(n * n).reshape(n, n)              # [j, i] -> i + n j
-    rows = np.concatenate([idx[:, :-1].ravel(), idx[:-1, :].ravel()])
-    cols = np.concatenate([idx[:, 1:].ravel(), idx[1:, :].ravel()])
-    w = np.full(rows.size, g)
-    A = sp.coo_matrix((w, (rows, cols)), shape=(n * n, n * n))
+    size = n ** dim
+    idx = np.arange(size).reshape((n,) * dim)          # [(k,) j, i] -> natural number
+    rows, cols = [], []
+    for ax in range(dim):
+        lo = tuple(slice(0, -1) if b == ax else slice(None) for b in range(dim))
+        hi = tuple(slice(1, None) if b == ax else slice(None) for b in range(dim))
+        rows.append(idx[lo].ravel())
+        cols.append(idx[hi].ravel())
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    A = sp.coo_matrix((np.full(rows.size, g), (rows, cols)), shape=(size, size))
     A = A + A.T
-    L = sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A
-    J, I = np.divmod(np.arange(n * n), n)
-    ci, cj = inlet_indices(n)
-    inlet = np.isin(I, ci) & np.isin(J, cj)
-    outlet = (I == 0) | (J == 0) | (I == n - 1) | (J == n - 1)
+    L = (sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A).tocsr()
+    coords = np.unravel_index(np.arange(size), (n,) * dim)
+    c = inlet_indices(n)[0]
+    inlet = np.logical_and.reduce([np.isin(x, c) for x in coords])
+    outlet = np.logical_or.reduce([(x == 0) | (x == n - 1) for x in coords])
     free = ~inlet & ~outlet
-    L = L.tocsr()
-    p = np.zeros(n * n)
+    p = np.zeros(size)
     p[inlet] = 1.0
     p[free] = spla.spsolve(L[free][:, free].tocsc(), -L[free][:, inlet] @ p[inlet])
     q1 = (L @ p)[inlet].sum()                          # outflow of the inlet block at unit pressure
-    return q / q1, (q / q1) * p.reshape(n, n)
+    return q / q1, (q / q1) * p.reshape((n,) * dim)
 
 
 def test_pore_scale_models():
@@ -48,17 +52,20 @@ def test_pore_scale_models():
     assert effective_viscosity(1.0, 0.0, 1e-2, 1e-3) == pytest.approx(5.5e-3)
 
 
-@pytest.mark.parametrize("n", [12, 15])
-def test_first_step_is_radial_darcy(n):
-    cfg = Config.load(None, [f"lattice.n={n}", *HOMOGENEOUS])
+@pytest.mark.parametrize("n,dim", [(12, 2), (15, 2), (8, 3), (9, 3)])
+def test_first_step_is_radial_darcy(n, dim):
+    """The first step's P_in and pressures against a scipy solve of the conductance graph, on the
+    square and on the cubic lattice (docs/model.md 13: 8 inlet pores, outlet shell)."""
+    cfg = Config.load(None, [f"lattice.n={n}", f"lattice.dim={dim}", *HOMOGENEOUS])
     lat = Lattice(cfg)
     sim = Simulation(cfg, lat)
     sim.step()
-    p_ref_in, p_ref = radial_reference(n, cfg.a, 1e-3, cfg.injection.rate)
+    p_ref_in, p_ref = radial_reference(n, cfg.a, 1e-3, cfg.injection.rate, dim)
     assert sim.state.p_in == pytest.approx(p_ref_in, rel=1e-6)
     p = lat.pores(sim.state.p)
     np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-6 * p_ref_in)
-    if n % 2 == 0:     # the inlet block is centred: the field is symmetric under 90 degree rotation
+    assert lat.n_inlet == 2 ** dim
+    if n % 2 == 0 and dim == 2:     # the inlet block is centred: the field is symmetric under 90 degree rotation
         np.testing.assert_allclose(p, np.rot90(p), rtol=0, atol=1e-9 * p_ref_in)
         np.testing.assert_allclose(p, p.T, rtol=0, atol=1e-9 * p_ref_in)
 

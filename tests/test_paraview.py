@@ -59,31 +59,38 @@ def tomllib_a(text):
     return float(tomllib.loads(text)["lattice"]["grain_radius"])
 
 
-@pytest.mark.mpi
-@pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS"])
-def test_paraview_reads_every_snapshot(paraview_view, reader):
-    result, groups, data, scale, _, a = paraview_view
-    steps = result[reader]
-    assert len(steps) == len(groups) >= 3, (len(steps), groups)
-    side = N * 2 * a
+def check_snapshots(steps, groups, data, scale, a, n, dim, vector):
+    """What ParaView saw in every snapshot against that snapshot's HDF5 data: the grid (N^dim cells,
+    (N+1)^dim points, bounds [0, N l] per axis, z = 0 in 2D), the arrays and their sums, and Warp By
+    Vector moving every point by scale x displacement."""
+    assert len(steps) == len(groups) >= 2, (len(steps), groups)
+    side = n * 2 * a
+    cells, points = n ** dim, (n + 1) ** dim
     for step, group in zip(steps, groups):
-        assert step["points"] == (N + 1) ** 2 and step["cells"] == N * N, step
-        assert step["cell_arrays"]["saturation"] == [N * N, 1]
-        assert step["cell_arrays"]["pressure"] == [N * N, 1]
-        assert step["point_arrays"]["displacement"] == [(N + 1) ** 2, 3]
-        np.testing.assert_allclose(step["bounds"], [0, side, 0, side, 0, 0], atol=1e-12)
+        assert step["points"] == points and step["cells"] == cells, step
+        assert step["cell_arrays"]["saturation"] == [cells, 1]
+        assert step["cell_arrays"]["pressure"] == [cells, 1]
+        assert step["point_arrays"]["displacement"] == [points, 3]
+        np.testing.assert_allclose(step["bounds"], [0, side] * dim + [0, 0] * (3 - dim), atol=1e-12)
         # This snapshot's own data, not another's.
         d = data[group]
         eps = np.finfo(d["saturation"].dtype).eps
         np.testing.assert_allclose(step["saturation_sum"], d["saturation"].sum(dtype=float), rtol=1e3 * eps)
         np.testing.assert_allclose(step["pressure_sum"], d["pressure"].sum(dtype=float), rtol=1e3 * eps)
-        np.testing.assert_allclose(step["displacement_sum"], np.abs(d["displacement_xyz"]).sum(dtype=float),
-                                   rtol=1e3 * eps)
-        # Warp By Vector moves the nodes within the lattice plane, by scale x displacement.
-        assert step["warp_out_of_plane"] == 0.0
+        np.testing.assert_allclose(step["displacement_sum"], np.abs(d[vector]).sum(dtype=float), rtol=1e3 * eps)
         assert step["warp_error"] < 10 * eps * side
-        umax = float(np.abs(d["displacement_xyz"]).max())
+        umax = float(np.abs(d[vector]).max())
         assert umax > 0 and step["warp_moved"] == pytest.approx(scale * umax, rel=100 * eps)
+        # 2D: the nodes move within the lattice plane; 3D: z moves too.
+        assert (step["warp_out_of_plane"] == 0.0) if dim == 2 else (step["warp_out_of_plane"] > 0)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS"])
+def test_paraview_reads_every_snapshot(paraview_view, reader):
+    result, groups, data, scale, _, a = paraview_view
+    assert len(groups) >= 3
+    check_snapshots(result[reader], groups, data, scale, a, N, 2, "displacement_xyz")
 
 
 @pytest.mark.mpi
@@ -112,23 +119,4 @@ def paraview_view_3d(tmp_path_factory):
 @pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS"])
 def test_paraview_reads_a_3d_run(paraview_view_3d, reader):
     result, groups, data, scale, a, n = paraview_view_3d
-    steps = result[reader]
-    assert len(steps) == len(groups) >= 2, (len(steps), groups)
-    side = n * 2 * a
-    for step, group in zip(steps, groups):
-        assert step["points"] == (n + 1) ** 3 and step["cells"] == n ** 3, step
-        assert step["cell_arrays"]["saturation"] == [n ** 3, 1]
-        assert step["cell_arrays"]["pressure"] == [n ** 3, 1]
-        assert step["point_arrays"]["displacement"] == [(n + 1) ** 3, 3]
-        np.testing.assert_allclose(step["bounds"], [0, side] * 3, atol=1e-12)
-        d = data[group]
-        eps = np.finfo(d["saturation"].dtype).eps
-        np.testing.assert_allclose(step["saturation_sum"], d["saturation"].sum(dtype=float), rtol=1e3 * eps)
-        np.testing.assert_allclose(step["pressure_sum"], d["pressure"].sum(dtype=float), rtol=1e3 * eps)
-        np.testing.assert_allclose(step["displacement_sum"], np.abs(d["displacement"]).sum(dtype=float),
-                                   rtol=1e3 * eps)
-        # Warp By Vector moves every grain by scale x its displacement, in all three directions.
-        assert step["warp_error"] < 10 * eps * side
-        umax = float(np.abs(d["displacement"]).max())
-        assert umax > 0 and step["warp_moved"] == pytest.approx(scale * umax, rel=100 * eps)
-        assert step["warp_out_of_plane"] > 0                  # z moves too: a 3D lattice
+    check_snapshots(result[reader], groups, data, scale, a, n, 3, "displacement")
