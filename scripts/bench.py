@@ -260,6 +260,11 @@ def main() -> None:
         with open(args.out, "w") as fh:
             fh.write("\n".join(md) + "\n")
 
+    def emit_head(head: str) -> None:
+        """A markdown table's header row and its separator."""
+        emit(head)
+        emit("|" + "---|" * (head.count("|") - 1))
+
     # PETSc is not imported here: an MPI-initialised driver would break the mpirun children.
     pv = subprocess.run([PY, "-c", "from petsc4py import PETSc; print('.'.join(map(str, PETSc.Sys.getVersion())))"],
                         capture_output=True, text=True).stdout.strip()
@@ -291,8 +296,7 @@ def main() -> None:
     emit()
     head = ("| N | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | output | "
             "other | total | steps/s | pore-upd/s | speedup | RSS MB | B/pore | load |")
-    emit(head)
-    emit("|" + "---|" * (head.count("|") - 1))
+    emit_head(head)
     split = {}
     for n in sizes:
         steps, warm = steps_for(n, args.quick)
@@ -341,8 +345,7 @@ def main() -> None:
         emit()
         head3 = ("| N | pores | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | "
                  "output | other | total | speedup | RSS MB | B/pore |")
-        emit(head3)
-        emit("|" + "---|" * (head3.count("|") - 1))
+        emit_head(head3)
         split3 = {}
         for n in dim3_sizes:
             steps, warm = (4, 2) if n >= 128 else (10, 2)
@@ -376,10 +379,9 @@ def main() -> None:
          "accel='cg')`, setup included. reldiff = ||x - x_spsolve|| / ||x_spsolve||. Ratios are "
          "spsolve (or pyamg) time / PETSc time, all measured in the same process.")
     emit()
-    emit("| N | unknowns | nnz | PC | PETSc setup+solve s | PETSc re-solve s | KSP it | spsolve s | pyamg s | "
-         "pyamg it | spsolve/PETSc(setup) | spsolve/PETSc(re-solve) | pyamg/PETSc(setup) | "
-         "PETSc reldiff | pyamg reldiff |")
-    emit("|" + "---|" * 15)
+    emit_head("| N | unknowns | nnz | PC | PETSc setup+solve s | PETSc re-solve s | KSP it | spsolve s | pyamg s | "
+              "pyamg it | spsolve/PETSc(setup) | spsolve/PETSc(re-solve) | pyamg/PETSc(setup) | "
+              "PETSc reldiff | pyamg reldiff |")
     solver = {}
     pyamg_note = None
     for n in solver_sizes:
