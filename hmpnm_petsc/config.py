@@ -81,6 +81,8 @@ class SolverConfig:
                                     #: this factor more CG iterations than the fewest since the last rebuild; 0 = every solve
     max_active_set_iterations: int = 100
     mech_atol: float = 1.0e-8       #: Newton stops when the rms force residual per unknown is below this fraction of F(h0)
+    mech_pc: str = "chains"         #: mechanics preconditioner on > 1 rank: "chains" (parallel exact chain solve, traffic
+                                    #: of the subdomain boundary) or "asm" (whole chains copied to one rank each); 1 rank: exact ILU(0)
 
 
 @dataclass(frozen=True)
@@ -325,6 +327,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.solver.flow_pc_rebuild == 0 or cfg.solver.flow_pc_rebuild >= 1, "solver.flow_pc_rebuild",
          "must be 0 (rebuild at every solve) or >= 1")
     need(0 < cfg.solver.mech_atol < 1, "solver.mech_atol", "must be in (0, 1)")
+    need(cfg.solver.mech_pc in ("chains", "asm"), "solver.mech_pc", 'must be "chains" or "asm"')
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
     need(cfg.output.precision in ("double", "single"), "output.precision", "must be 'double' or 'single'")

@@ -24,6 +24,7 @@ import math
 import numpy as np
 from petsc4py import PETSc
 
+from .chain_solver import ChainSolver
 from .config import Config
 from .errors import SolverError, petsc_reason_name
 from .lattice import EAST, NORTH, FixedPattern, Lattice
@@ -199,24 +200,34 @@ class MechanicsSolver:
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)
         # The tangent stiffness of axial springs is a set of independent tridiagonal chains: u_x along
-        # each row of nodes, u_y along each column.  Additive Schwarz with one subdomain per rank made
-        # of *whole chains* (chain_subdomain) is then the exact inverse even where the decomposition
-        # cuts the chains, and ILU(0) is an exact LU of a tridiagonal chain: one CG iteration per
-        # Newton step on any number of ranks.  (Block Jacobi + LU, the former default, cuts the
-        # chains at rank boundaries: ~10 CG iterations per Newton step on 2 ranks; GAMG needed ~12
-        # and cost 6x more at N = 400.)  Command-line options still take precedence.
+        # each row of nodes, u_y along each column.  On one rank, block Jacobi with ILU(0) is their
+        # exact LU (a chain kept in its own order has no fill), with no copy of the matrix.  On more
+        # ranks the default (solver.mech_pc = "chains") is the partitioned elimination of
+        # chain_solver.ChainSolver: exact, one CG iteration per Newton step, and traffic of two
+        # values per chain a rank boundary cuts.  "asm", the former default, is additive Schwarz
+        # with one subdomain per rank made of whole chains (chain_subdomain): also exact, but every
+        # Jacobian copies whole chains across the process line, traffic that grows like the area
+        # (docs/scaling.md).  (Block Jacobi + LU cuts the chains at rank boundaries: ~10 CG
+        # iterations per Newton step on 2 ranks; GAMG needed ~12 and cost 6x more at N = 400.)
+        # Command-line options still take precedence.
         pc = ksp.getPC()
-        self._chains = None
+        self._chains = self.chain_solver = None
+        defaults = {}
         if lat.comm.getSize() == 1:
             pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
+            defaults = {"sub_pc_type": "ilu"}
+        elif cfg.solver.mech_pc == "chains":
+            self.chain_solver = ChainSolver(lat)
+            self.chain_solver.attach(pc)
         else:
             pc.setType(PETSc.PC.Type.ASM)
             pc.setASMType(PETSc.PC.ASMType.BASIC)   # symmetric, as CG needs; no overlap anyway
             self._chains = chain_subdomain(lat)
             pc.setASMLocalSubdomains(1, [self._chains])
+            defaults = {"sub_pc_type": "ilu"}
         # The sub-solvers are configured when the preconditioner is first set up, inside a solve:
         # the default stays in PETSc's database only while this solver configures or solves.
-        self.options = SolverOptions("mech_", {"sub_pc_type": "ilu"})
+        self.options = SolverOptions("mech_", defaults)
         with self.options.inserted():
             self.snes.setFromOptions()
         self.step = 0
@@ -224,6 +235,8 @@ class MechanicsSolver:
         self.ksp_iterations = 0
 
     def destroy(self) -> None:
+        if self.chain_solver is not None:
+            self.chain_solver.free()
         for obj in (self.snes, self.J, self.F) + ((self._chains,) if self._chains is not None else ()):
             obj.destroy()
 
@@ -284,6 +297,8 @@ class MechanicsSolver:
             slots[1][..., d] = np.where(fixed, self.k0, k_lo + k_hi)
             slots[2][..., d] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -k_hi)
         self.pattern.fill(slots, P)
+        if self.chain_solver is not None:
+            self.chain_solver.set_rows(slots[1], slots[0], slots[2])
         if J != P:
             J.assemble()
         _EV_JAC.end()

@@ -1,6 +1,7 @@
 """Communication and work per rank, per phase and per step, and a scaling model: docs/scaling.md.
 
     /usr/bin/python3 scripts/scaling.py --ckpt 256=PATH --ckpt 512=PATH [--ranks 1 2 4 8 16] [--steps 5]
+                                        [--compare-asm]
 
 Each measurement restarts the coupled reference run from a checkpoint taken in the middle of a
 real batched run (so that the front, the open set and the solver iterations are those of a run
@@ -14,6 +15,8 @@ are counted per step by a counting wrapper around the lattice's communicator.
 The report checks that each phase's largest per-rank flops fall like 1/P (within 25 %) and that its
 bytes per rank fall like the subdomain boundary, N / sqrt(P), then projects strong and weak scaling
 to 256 ranks at N = 2048 and 4096 with a latency-bandwidth model whose constants are stated there.
+With --compare-asm it also measures the mechanics with the former whole-chain Schwarz
+preconditioner (solver.mech_pc = "asm") beside the default chain solver.
 """
 from __future__ import annotations
 
@@ -53,7 +56,7 @@ class CountingComm:
         return attr
 
 
-def worker(ckpt: str, steps: int, out: str) -> None:
+def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     import petsc4py
     petsc4py.init(["-no_signal_handler"])
     from petsc4py import PETSc
@@ -61,7 +64,7 @@ def worker(ckpt: str, steps: int, out: str) -> None:
     from hmpnm_petsc.config import Config
     from hmpnm_petsc.lattice import Lattice
     from hmpnm_petsc.simulation import Simulation, State
-    cfg = Config.load_text(validate(ckpt)["config"], ["output.progress_seconds=0"])
+    cfg = Config.load_text(validate(ckpt)["config"], ["output.progress_seconds=0"] + overrides)
     lat = Lattice(cfg)
     state = State.initial(lat)
     restored = load_state(ckpt, lat, state)
@@ -106,16 +109,16 @@ def worker(ckpt: str, steps: int, out: str) -> None:
             json.dump(result, fh)
 
 
-def measure(ckpts: dict, ranks, steps, work) -> list[dict]:
+def measure(ckpts: dict, ranks, steps, work, overrides=(), tag="") -> list[dict]:
     os.makedirs(work, exist_ok=True)
     results = []
     env = {k: v for k, v in os.environ.items() if not k.startswith(("OMPI_", "PMIX_"))}
     for n, ckpt in sorted(ckpts.items()):
         for p in ranks:
-            out = os.path.join(work, f"n{n}_p{p}.json")
+            out = os.path.join(work, f"n{n}_p{p}{tag}.json")
             if not os.path.exists(out):
                 cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(p), PY, os.path.abspath(__file__),
-                       "--worker", ckpt, "--steps", str(steps), "--json", out]
+                       "--worker", ckpt, "--steps", str(steps), "--json", out] + [f"--set={o}" for o in overrides]
                 t = time.perf_counter()
                 code = subprocess.call(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL)
                 print(f"N = {n}, P = {p}: exit {code}, {time.perf_counter() - t:.0f} s", flush=True)
@@ -126,7 +129,7 @@ def measure(ckpts: dict, ranks, steps, work) -> list[dict]:
     return results
 
 
-def report(results: list[dict], doc: str) -> None:
+def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None:
     by = {(r["n"], r["ranks"]): r for r in results}
     ns = sorted({r["n"] for r in results})
     ps = sorted({r["ranks"] for r in results})
@@ -193,14 +196,9 @@ def report(results: list[dict], doc: str) -> None:
                   f"{k:.0f}, an area by {k ** 2:.0f}: "
                   + "; ".join(f"{short[e]} P = {p}: x{g:.2f}" for e, p, g in growth) + "."]
         area_like = sorted({short[e] for e, p, g in growth if g > 0.8 * k ** 2})
-        if area_like:
-            lines += [f"- Growing like the area, not the boundary: {', '.join(area_like)}. For the mechanics this is "
-                      "the chain-wise additive Schwarz preconditioner (mechanics.chain_subdomain): every Jacobian, "
-                      "each rank receives the whole spring chains of its subdomain from the ranks that own their "
-                      "other parts, (px - 1)/px of a row of nodes and (py - 1)/py of a column, so its traffic "
-                      "per rank grows like N^2 / sqrt(P). A solver whose traffic follows the boundary (a parallel "
-                      "tridiagonal elimination across the ranks of each chain, exchanging two values per chain and "
-                      "cut) is the replacement this asks for; it is not built yet."]
+        lines += [f"- Growing like the area, not the boundary: {', '.join(area_like) or 'none'}."]
+    if asm:
+        lines += mechanics_comparison(results, asm)
     lines += [""]
     # ---- model
     one = [r for r in results if r["ranks"] == 1]
@@ -255,6 +253,40 @@ def report(results: list[dict], doc: str) -> None:
     print(f"wrote {doc}")
 
 
+def mechanics_comparison(chains: list[dict], asm: list[dict]) -> list[str]:
+    """The mechanics phase with the chain solver (default) and the former whole-chain Schwarz."""
+    ev = "hmpnm.mech.snes"
+    by_c = {(r["n"], r["ranks"]): r["events"][ev] for r in chains}
+    by_a = {(r["n"], r["ranks"]): r["events"][ev] for r in asm}
+    lines = ["", "## The mechanics solver: chain solver against the former whole-chain Schwarz", "",
+             "The default on more than one rank (solver.mech_pc = \"chains\", hmpnm_petsc/chain_solver.py) "
+             "solves the spring chains by a partitioned elimination: each rank factorises its segments, the two "
+             "end values of every cut chain go to the rank of the process line that solves that chain's reduced "
+             "system, and the interface values come back (a PetscSF transpose, two values per chain a rank cuts). "
+             "The former default (\"asm\") copies whole chains to one rank of each process line at every "
+             "Jacobian. Per step, same checkpoints and steps:", "",
+             "| N | P | bytes per rank, asm | bytes per rank, chains | ratio | messages, asm | messages, chains | "
+             "max flops per rank, asm | max flops per rank, chains |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for key in sorted(by_a):
+        if key not in by_c or key[1] == 1:
+            continue
+        a, c = by_a[key], by_c[key]
+        p = key[1]
+        ratio = (a["bytes"] / c["bytes"]) if c["bytes"] else float("inf")
+        lines.append(f"| {key[0]} | {p} | {a['bytes'] / p:.3g} | {c['bytes'] / p:.3g} | {ratio:.1f} | "
+                     f"{a['messages']:.0f} | {c['messages']:.0f} | {a['flops_max']:.3g} | {c['flops_max']:.3g} |")
+    ns = sorted({k[0] for k in by_a})
+    if len(ns) > 1:
+        lo, hi = ns[0], ns[-1]
+        ps = sorted({k[1] for k in by_a if k[1] > 1 and (lo, k[1]) in by_c and (hi, k[1]) in by_c})
+        lines += ["", f"Bytes per step from N = {lo} to {hi} (a boundary grows by {hi / lo:.0f}, an area by "
+                  f"{(hi / lo) ** 2:.0f}): "
+                  + "; ".join(f"P = {p}: asm x{by_a[(hi, p)]['bytes'] / by_a[(lo, p)]['bytes']:.2f}, chains "
+                              f"x{by_c[(hi, p)]['bytes'] / by_c[(lo, p)]['bytes']:.2f}" for p in ps) + "."]
+    return lines
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--worker", metavar="CKPT")
@@ -265,12 +297,17 @@ def main():
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     ap.add_argument("--work", default=os.path.join(ROOT, "output", "scaling"))
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "scaling.md"))
+    ap.add_argument("--set", action="append", default=[], dest="overrides", help="configuration override (worker)")
+    ap.add_argument("--compare-asm", action="store_true",
+                    help='also measure with solver.mech_pc = "asm", the former mechanics preconditioner')
     args = ap.parse_args()
     if args.worker:
-        worker(args.worker, args.steps, args.json)
+        worker(args.worker, args.steps, args.json, args.overrides)
         return
     ckpts = {int(k): v for k, v in (item.split("=", 1) for item in args.ckpt)}
-    report(measure(ckpts, args.ranks, args.steps, args.work), args.doc)
+    results = measure(ckpts, args.ranks, args.steps, args.work)
+    asm = measure(ckpts, args.ranks, args.steps, args.work, ["solver.mech_pc=asm"], "_asm") if args.compare_asm else None
+    report(results, args.doc, asm)
 
 
 if __name__ == "__main__":

@@ -53,6 +53,19 @@ def test_chain_subdomains_hold_whole_chains_and_solve_exactly(np_):
     assert out["newton"] >= 2 and out["ksp"] == out["newton"]
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("np_, dim, n", [(2, 2, 13), (3, 2, 13), (4, 2, 13), (2, 3, 9), (4, 3, 9)])
+def test_chain_solver_is_exact_across_ranks(np_, dim, n):
+    """The partitioned chain elimination (the default on > 1 rank) gives the displacement of the
+    whole-chain Schwarz solve, with one CG iteration per Newton step on any process grid."""
+    out = json.loads(run_mpi_script("chain_solver_case.py", [n, dim], np_).stdout.strip().splitlines()[-1])
+    assert out["scale"] > 1e-5                                  # the load moved the grains
+    assert out["diff"] <= 1e-12 * out["scale"]
+    assert out["newton"] == out["newton_asm"] >= 2
+    assert out["ksp"] == out["newton"] and out["ksp_asm"] == out["newton_asm"]
+    assert max(out["procs"]) > 1
+
+
 def _run(overrides, steps):
     cfg = Config.load(None, ["lattice.n=24", "lattice.seed=5", "output.progress_seconds=0"] + overrides)
     sim = Simulation(cfg, Lattice(cfg))

@@ -1,4 +1,4 @@
-"""Whole-chain subdomains of the mechanics preconditioner (run under mpirun by test_solvers.py).
+"""Whole-chain subdomains of the solver.mech_pc = "asm" preconditioner (run under mpirun by test_solvers.py).
 
 Gathers every rank's subdomain (global indices of the node Vec) and, on a loaded lattice, the
 Newton and CG iteration counts of one mechanics solve.  Prints one JSON line (rank 0).
@@ -13,7 +13,7 @@ from hmpnm_petsc.lattice import Lattice
 from hmpnm_petsc.mechanics import MechanicsSolver, chain_subdomain
 
 n = int(sys.argv[1])
-cfg = Config.load(None, [f"lattice.n={n}"])
+cfg = Config.load(None, [f"lattice.n={n}", "solver.mech_pc=asm"])
 lat = Lattice(cfg)
 comm = lat.mpi
 own = chain_subdomain(lat).getIndices()
