@@ -129,6 +129,13 @@ def measure(ckpts: dict, ranks, steps, work, overrides=(), tag="") -> list[dict]
     return results
 
 
+def per_work(r: dict, ev: str) -> float:
+    """What a phase's counts are divided by in the checks: the flow KSP's per CG iteration (its
+    iterations per step differ between checkpoints and a little between rank counts), the other
+    phases per step."""
+    return r["cg_per_step"] if ev == "hmpnm.flow.ksp" and r["cg_per_step"] > 0 else 1.0
+
+
 def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None:
     by = {(r["n"], r["ranks"]): r for r in results}
     ns = sorted({r["n"] for r in results})
@@ -151,12 +158,13 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
                   "bytes per rank / cut model | PETSc reductions |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for ev in EVENTS:
-            f1 = by[(n, ps[0])]["events"][ev]["flops_max"] * ps[0]
+            f1 = by[(n, ps[0])]["events"][ev]["flops_max"] * ps[0] / per_work(by[(n, ps[0])], ev)
+            f_all = None                         # flops x P at the first grid that cuts every axis
             ref_bytes = None
             for p in ps:
                 r = by[(n, p)]
                 e = r["events"][ev]
-                per_rank = e["bytes"] / p
+                per_rank = e["bytes"] / p / per_work(r, ev)
                 # Boundary model: the cuts of a px x py process grid have the length N (px - 1) + N (py - 1),
                 # each shared by two ranks: 2 N (px + py - 2) / P per rank (N / sqrt(P) on square grids).
                 px, py = r["proc_grid"]
@@ -166,11 +174,14 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
                     if ref_bytes is None:
                         ref_bytes = (per_rank, model, p)
                     ratio_b = f"{(per_rank / ref_bytes[0]) / (model / ref_bytes[1]):.2f}"
-                eff = e["flops_max"] * p / f1 if f1 > 0 else float("nan")
+                eff = e["flops_max"] * p / per_work(r, ev) / f1 if f1 > 0 else float("nan")
+                if min(px, py) > 1 and f_all is None:
+                    f_all = e["flops_max"] * p / per_work(r, ev)
+                eff_all = e["flops_max"] * p / per_work(r, ev) / f_all if f_all else float("nan")
                 lines.append(f"| {short[ev]} | {p} | {r['proc_grid'][0]} x {r['proc_grid'][1]} | {e['flops_max']:.3g} | "
-                             f"{eff:.2f} | {e['messages']:.0f} | {per_rank:.3g} | {ratio_b} | {e['reductions']:.0f} |")
+                             f"{eff:.2f} | {e['messages']:.0f} | {e['bytes'] / p:.3g} | {ratio_b} | {e['reductions']:.0f} |")
                 if p > 1 and f1 > 0:
-                    checks.append((n, ev, p, eff, ratio_b))
+                    checks.append((n, ev, p, eff, ratio_b, eff_all))
         lines += ["", "mpi4py collectives of the project per step (sums, maxima, any/all, gathers), all phases: "
                   + ", ".join(f"P = {p}: {sum(by[(n, p)]['py_collectives_per_step'].values()):.0f}" for p in ps), ""]
     growth = []
@@ -178,25 +189,39 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
         lo, hi = ns[0], ns[-1]
         for ev in EVENTS:
             for p in ps:
-                a, b = by[(lo, p)]["events"][ev]["bytes"], by[(hi, p)]["events"][ev]["bytes"]
+                a = by[(lo, p)]["events"][ev]["bytes"] / per_work(by[(lo, p)], ev)
+                b = by[(hi, p)]["events"][ev]["bytes"] / per_work(by[(hi, p)], ev)
                 if p > 1 and a > 0:
                     growth.append((ev, p, b / a))
     bad_f = [c for c in checks if not 0.75 <= c[3] <= 1.25 and c[1] != "hmpnm.invasion"]
+    bad_all = [c for c in checks if c[5] == c[5] and not 0.75 <= c[5] <= 1.25 and c[1] != "hmpnm.invasion"]
     bad_b = [c for c in checks if c[4] and not 0.75 <= float(c[4]) <= 1.25]
     lines += ["## Checks", "",
+              "Counts of the flow KSP are taken per CG iteration here (its iterations per step differ between the "
+              "checkpoints and a little between rank counts); the tables above are per step. The column \"bytes per "
+              "rank / cut model\" is per CG iteration for the flow KSP too.", "",
               "- Largest per-rank flops x P against the 1-rank flops, within 25 % of 1 (work falls like 1/P): "
               + ("all phases, all P." if not bad_f else "not for " + "; ".join(
-                  f"{short[e]} at N = {n}, P = {p} ({v:.2f})" for n, e, p, v, _ in bad_f) + "."),
+                  f"{short[e]} at N = {n}, P = {p} ({v:.2f})" for n, e, p, v, *_ in bad_f) + "."),
+              "- The same against the first process grid that cuts every axis (2 x 2), where the parallel "
+              "algorithms have all their extra work (the chain solver's reduced systems on both axes): "
+              + ("within 25 % for all phases, all P." if not bad_all else "not for " + "; ".join(
+                  f"{short[e]} at N = {n}, P = {p} ({v:.2f})" for n, e, p, _, _, v in bad_all) + "."),
               "- Bytes per rank against the cut model 2 N (px + py - 2) / P of the process grid (1 = as the model, "
               "relative to the smallest P that communicates): " + ("within 25 % everywhere." if not bad_b else "off for "
-              + "; ".join(f"{short[e]} at N = {n}, P = {p} ({b})" for n, e, p, _, b in bad_b) + ".")]
+              + "; ".join(f"{short[e]} at N = {n}, P = {p} ({b})" for n, e, p, _, b, _ in bad_b) + ".")]
     if growth:
         k = ns[-1] / ns[0]
-        lines += [f"- Bytes per step from N = {ns[0]} to N = {ns[-1]} at the same P: a boundary grows by "
+        lines += [f"- Bytes per step (flow KSP: per CG iteration) from N = {ns[0]} to N = {ns[-1]} at the same P: a boundary grows by "
                   f"{k:.0f}, an area by {k ** 2:.0f}: "
                   + "; ".join(f"{short[e]} P = {p}: x{g:.2f}" for e, p, g in growth) + "."]
         area_like = sorted({short[e] for e, p, g in growth if g > 0.8 * k ** 2})
         lines += [f"- Growing like the area, not the boundary: {', '.join(area_like) or 'none'}."]
+    if any(e == "hmpnm.flow.ksp" for _, e, *_ in bad_all):
+        lines += ["- The flow KSP's busiest rank at 16 ranks does more work per CG iteration than 1/P of one rank's, "
+                  "and its bytes grow faster than the cut: the likely cause is ML's aggregation, which by default "
+                  "(`-flow_pc_ml_CoarsenScheme Uncoupled`) does not aggregate across rank boundaries, so its coarse "
+                  "levels shrink less on more ranks; not changed here."]
     if asm:
         lines += mechanics_comparison(results, asm)
     lines += [""]
@@ -264,7 +289,11 @@ def mechanics_comparison(chains: list[dict], asm: list[dict]) -> list[str]:
              "end values of every cut chain go to the rank of the process line that solves that chain's reduced "
              "system, and the interface values come back (a PetscSF transpose, two values per chain a rank cuts). "
              "The former default (\"asm\") copies whole chains to one rank of each process line at every "
-             "Jacobian. Per step, same checkpoints and steps:", "",
+             "Jacobian. Its flops are logged from its LAPACK work (dpttrs 5 per entry and right-hand side, dpttrf 3 "
+             "per entry, the reduced systems) besides CG's: per Jacobian it solves its segments twice more (for "
+             "the couplings to the neighbours' end nodes) and corrects them at every application, more work "
+             "than the whole-chain copy and ILU(0), in exchange for two values per cut chain instead of the "
+             "chains. Per step, same checkpoints and steps:", "",
              "| N | P | bytes per rank, asm | bytes per rank, chains | ratio | messages, asm | messages, chains | "
              "max flops per rank, asm | max flops per rank, chains |",
              "|---|---|---|---|---|---|---|---|---|"]
