@@ -27,6 +27,7 @@ Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import re
 import json
 import os
 import platform
@@ -211,6 +212,23 @@ def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
                 percolated=perc)
 
 
+def large_run(directory: str) -> dict | None:
+    """Steps, own wall time and parts of the large batched run of scripts/large_domain.py (not
+    redone here: it takes hours), read from its run.h5; None if there is none."""
+    import h5py
+    path = os.path.join(directory, "run.h5")
+    if not os.path.exists(path):
+        return None
+    with h5py.File(path, "r") as h5:
+        n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
+        out = dict(n=n, steps=int(h5["series/step"][-1]), wall=float(h5["series/wall_time"][-1]),
+                   percolated=bool(h5.attrs.get("percolated", False)))
+    log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")   # large_domain.py's log
+    out["parts"] = 1 + (sum(line.startswith("hmpnm: restarted from") for line in open(log))
+                        if os.path.exists(log) else 0)
+    return out
+
+
 def fit(xs, ys):
     import numpy as np
     k, c = np.polyfit(np.log(xs), np.log(ys), 1)
@@ -229,6 +247,8 @@ def main() -> None:
     p.add_argument("--pyamg-path", default=os.environ.get("PYAMG_PATH", "/tmp/pyamg_site"),
                    help="extra sys.path entry for pyamg (benchmark-only install)")
     p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
+    p.add_argument("--large-run", default=os.path.join(ROOT, "output", "large", "n512"),
+                   help="run directory of the large batched run of scripts/large_domain.py (read, not rerun)")
     p.add_argument("--step-worker", type=int, nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--rule", default="event", help=argparse.SUPPRESS)
     p.add_argument("--dim", type=int, default=2, help=argparse.SUPPRESS)
@@ -433,6 +453,12 @@ def main() -> None:
             emit(f"| {n} | {rule} | {r['steps']} | {r['wall']:.1f} | {r['wall_process']:.1f} | "
                  f"{r['percolated']} |")
     emit()
+    ref1 = percolation_run(50, 1, "event")
+    if ref1:
+        emit(f"The reference case (N = 50, event step) on 1 rank: {ref1['steps']} steps in {ref1['wall']:.1f} s "
+             f"({1e3 * ref1['wall'] / ref1['steps']:.1f} ms per step).")
+        emit()
+    large = large_run(args.large_run)
     fits = {}
     for rule in rules:
         pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
@@ -517,6 +543,14 @@ def main() -> None:
     target("reference case (50x50) to percolation < 20 s (2 ranks)",
            f"{ref[0]['wall']:.1f} s ({ref[0]['steps']} steps)" if ref else "-",
            ref[0]["wall"] < 20 if ref else None)
+    target("reference case (50x50) to percolation < 3 s (1 rank)",
+           f"{ref1['wall']:.1f} s ({ref1['steps']} steps, {1e3 * ref1['wall'] / ref1['steps']:.1f} ms per step)"
+           if ref1 else "-", ref1["wall"] < 3 if ref1 else None)
+    if large:
+        target(f"coupled {large['n']}x{large['n']} to percolation < 30 min on 2 ranks (measured whole run, "
+               f"{large['parts']} parts: docs/large-domain.md)",
+               f"{large['wall'] / 60:.0f} min ({large['steps']} steps{'' if large['percolated'] else ', not yet percolated'})",
+               large["wall"] < 1800 if large["percolated"] else None)
     for rule in ("batched", "event"):
         e = est.get(rule)
         if e:

@@ -78,22 +78,26 @@ def load(directory: str) -> dict:
 
 
 def parts_of(log_path: str) -> list[tuple[str, str]]:
-    """(how it started, how it ended) of every part, from the run's log."""
+    """(how it started, how it ended) of every part, from the run's log.  A part that ended without
+    a line of its own (killed, e.g. with its session) ends where the next part restarted from."""
     out = []
     if not os.path.exists(log_path):
         return out
-    start = None
+    start = end = None
     for line in open(log_path):
-        if line.startswith("hmpnm: restarted from"):
-            start = line.split(" at ")[1].split(",")[0]
-        elif line.startswith("hmpnm: ") and " pores on " in line and start is None:
-            start = "step 0"
+        restart = line.startswith("hmpnm: restarted from")
+        if restart or (line.startswith("hmpnm: ") and " pores on " in line and start is None):
+            new = line.split(" at ")[1].split(",")[0] if restart else "step 0"
+            if start is not None:
+                out.append((start, end or (f"killed; its steps up to {new} kept by a checkpoint" if new != start
+                                           else f"killed before its first checkpoint; redone from {new}")))
+            start, end = new, None
         elif line.startswith("hmpnm: stopped by"):
-            out.append((start, line.split(";")[0][len("hmpnm: "):]))
-            start = None
+            end = line.split(";")[0][len("hmpnm: "):]
         elif line.startswith("hmpnm: ") and " steps, percolated" in line:
-            out.append((start, "percolated"))
-            start = None
+            end = "percolated"
+    if start is not None and end is not None:
+        out.append((start, end))
     return out
 
 
@@ -186,6 +190,39 @@ def size_figure(runs: dict, out: str) -> str:
     return p
 
 
+def _end_step(ended: str, step) -> int:
+    """The last step of a part, from how it ended (see parts_of)."""
+    if ended == "percolated":
+        return int(step[-1])
+    words = ended.replace(" kept by a checkpoint", "").split()
+    return int(words[-1])              # "... at step K", "... up to step K", "... redone from step K"
+
+
+def part_table(series: dict, parts: list[tuple[str, str]]) -> list[str]:
+    """Steps, wall time and seconds per step of each part of a run, from its series and log.  A
+    part that was killed without a checkpoint (no "stopped by" line) left nothing in the series:
+    its steps were redone by the next part from the last checkpoint."""
+    step, wall = series["step"], series["wall_time"]
+
+    def at(k):                               # wall time at the end of step k (0 before the first)
+        i = np.searchsorted(step, k, side="right") - 1
+        return float(wall[i]) if i >= 0 else 0.0
+    rows = []
+    for a, b in parts:
+        k0 = int(a.split()[-1])
+        k1 = _end_step(b, step)
+        w = at(k1) - at(k0)
+        rows.append(f"| {k0} | {k1} | {k1 - k0} | {w / 60:.1f} | {w / max(k1 - k0, 1):.2f} | {b} |")
+    if not rows:
+        return []
+    return ["| part from step | to step | steps | wall time [min] | s per step | ended |",
+            "|---|---|---|---|---|---|", *rows, "",
+            "The cost of a step grows with the front: more pores fill per batched step, and more pressure "
+            "solves per step find the open set (`series/active_set_iterations`). A part killed without a "
+            "checkpoint lost the steps after its last one; they were redone by the next part and are counted "
+            "once, so the wall time above is that of the steps kept, not of all the computing done.", ""]
+
+
 # ------------------------------------------------------------------------------------ document
 def document(work: str, sizes: list[int], np_: int, doc: str) -> None:
     runs = {n: load(os.path.join(work, f"n{n}")) for n in sizes if percolated(os.path.join(work, f"n{n}"))}
@@ -227,6 +264,7 @@ def document(work: str, sizes: list[int], np_: int, doc: str) -> None:
               "The wall time is the run's own (`series/wall_time`, summed over the parts; start-up of each part "
               "not included). Peak memory is the largest part's sum of the ranks' peak resident set sizes "
               "(the `peak_memory` attribute).", ""]
+    lines += part_table(runs[big]["series"], parts)
     lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
               f"![series]({rel(figs[2])})", ""]
     lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "",
@@ -239,6 +277,19 @@ def document(work: str, sizes: list[int], np_: int, doc: str) -> None:
                      f"{s['max_displacement'].max() * 1e3:.3f} mm = {s['max_displacement'].max() / 2e-3:.2f} l | "
                      f"{s['max_contraction'].max() * 1e3:.3f} mm = {s['max_contraction'].max() / 1e-3:.2f} a | "
                      f"{s['max_aperture_change'].max() * 1e6:.1f} um | {s['n_trapped'][-1]} |")
+    ns = sorted(runs)
+    lo, hi = runs[ns[0]]["series"], runs[ns[-1]]["series"]
+    h = {n: r["series"]["max_contraction"].max() / 1e-3 for n, r in runs.items()}
+    if len(ns) > 1:
+        k = ns[-1] / ns[0]
+        grow = (hi["max_displacement"].max() / lo["max_displacement"].max())
+        lines += ["", f"From N = {ns[0]} to N = {ns[-1]} (x{k:.1f} in size): P_in at percolation "
+                  f"{lo['p_in'][-1]:.0f} -> {hi['p_in'][-1]:.0f} Pa (x{hi['p_in'][-1] / lo['p_in'][-1]:.2f}), saturation at percolation "
+                  f"{lo['saturation'][-1]:.3f} -> {hi['saturation'][-1]:.3f}; the largest grain displacement grows "
+                  f"x{grow:.1f} (like N^{np.log(grow) / np.log(k):.2f}), while the largest contraction of a contact "
+                  f"stays between {min(h.values()):.2f} a and {max(h.values()):.2f} a, below the warning threshold "
+                  "`mechanics.warn_contraction` (0.5 a): the grains translate with their chains more than they "
+                  "squeeze their contacts."]
     u = {n: r["series"]["max_displacement"].max() / 2e-3 for n, r in runs.items()}
     strained = [n for n in sorted(u) if u[n] >= 0.5]
     lines += ["",
