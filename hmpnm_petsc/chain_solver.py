@@ -39,7 +39,8 @@ from scipy.linalg import lapack
 from .errors import SolverError
 from .lattice import Lattice
 
-_PAIR = MPI.DOUBLE.Create_contiguous(2).Commit()     # the SF unit: two values per chain end
+# SF units: per chain, the two end values of a segment (or the four of the set-up)
+_UNITS = {k: MPI.DOUBLE.Create_contiguous(k).Commit() for k in (2, 4)}
 
 
 def process_coordinates(lat: Lattice) -> tuple:
@@ -87,18 +88,20 @@ class _AxisChains:
         np.moveaxis(out[..., self.d], self.axis, -1)[...] = x.reshape(shape)
 
     def _to_solvers(self, ends: np.ndarray) -> np.ndarray:
-        """(C, 2) end values of this rank's segments -> (G, P, 2) for the chains this rank solves."""
-        roots = np.zeros((self.G * self.P, 2))
-        self.sf.reduceBegin(_PAIR, ends, roots, MPI.REPLACE)
-        self.sf.reduceEnd(_PAIR, ends, roots, MPI.REPLACE)
-        return roots.reshape(self.G, self.P, 2)
+        """(C, k) end values of this rank's segments -> (G, P, k) for the chains this rank solves."""
+        k = ends.shape[1]
+        roots = np.zeros((self.G * self.P, k))
+        ends = np.ascontiguousarray(ends)
+        self.sf.reduceBegin(_UNITS[k], ends, roots, MPI.REPLACE)
+        self.sf.reduceEnd(_UNITS[k], ends, roots, MPI.REPLACE)
+        return roots.reshape(self.G, self.P, k)
 
     def _from_solvers(self, roots: np.ndarray) -> np.ndarray:
         """(G, P, 2) values for each segment of the chains this rank solves -> (C, 2) for its own."""
         leaves = np.zeros((self.C, 2))
         roots = np.ascontiguousarray(roots).reshape(-1, 2)
-        self.sf.bcastBegin(_PAIR, roots, leaves, MPI.REPLACE)
-        self.sf.bcastEnd(_PAIR, roots, leaves, MPI.REPLACE)
+        self.sf.bcastBegin(_UNITS[2], roots, leaves, MPI.REPLACE)
+        self.sf.bcastEnd(_UNITS[2], roots, leaves, MPI.REPLACE)
         return leaves
 
     def _local_solve(self, b: np.ndarray) -> np.ndarray:
@@ -128,8 +131,8 @@ class _AxisChains:
             rhs[:, -1, 1] = Up[:, -1]
         vw = self._local_solve(rhs)
         self.v, self.w = vw[..., 0], vw[..., 1]
-        V = self._to_solvers(np.stack([self.v[:, 0], self.v[:, -1]], axis=1))    # (G, P, 2): v1, vm
-        W = self._to_solvers(np.stack([self.w[:, 0], self.w[:, -1]], axis=1))    # w1, wm
+        ends = self._to_solvers(np.stack([self.v[:, 0], self.v[:, -1], self.w[:, 0], self.w[:, -1]], axis=1))
+        V, W = ends[..., :2], ends[..., 2:]                  # (G, P, 2): v1, vm and w1, wm
         # Reduced matrix per chain: unknowns f_r = 2r, l_r = 2r + 1.
         P, G = self.P, self.G
         R = np.zeros((G, 2 * P, 2 * P))
