@@ -224,7 +224,7 @@ def part_table(series: dict, parts: list[tuple[str, str]]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------ document
-def document(work: str, sizes: list[int], np_: int, doc: str) -> None:
+def document(work: str, sizes: list[int], np_: int, doc: str, shared: bool = False) -> None:
     runs = {n: load(os.path.join(work, f"n{n}")) for n in sizes if percolated(os.path.join(work, f"n{n}"))}
     if not runs:
         sys.exit("no finished run to document")
@@ -265,6 +265,10 @@ def document(work: str, sizes: list[int], np_: int, doc: str) -> None:
               "not included). Peak memory is the largest part's sum of the ranks' peak resident set sizes "
               "(the `peak_memory` attribute).", ""]
     lines += part_table(runs[big]["series"], parts)
+    if shared:
+        lines += ["The machine was not reserved for these runs: during parts of the largest one its two cores "
+                  "also ran other work (test suites, benchmarks, other runs), so the seconds per step of a part are "
+                  "an upper bound of the run's own cost, and its wall time an upper bound of the run's.", ""]
     lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
               f"![series]({rel(figs[2])})", ""]
     lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "",
@@ -315,12 +319,14 @@ def main():
     ap.add_argument("--first-part", default="00:30:00", help="--walltime of the largest run's first part")
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "large-domain.md"))
     ap.add_argument("--doc-only", action="store_true")
+    ap.add_argument("--shared-machine", action="store_true",
+                    help="say in the document that other work shared the machine during the runs")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
     if not args.doc_only:
         for n in sorted(args.sizes):
             run(n, args.np_, args.work, args.first_part if n == max(args.sizes) else None)
-    document(args.work, sorted(args.sizes), args.np_, args.doc)
+    document(args.work, sorted(args.sizes), args.np_, args.doc, args.shared_machine)
 
 
 if __name__ == "__main__":
