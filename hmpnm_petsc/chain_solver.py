@@ -43,25 +43,15 @@ from .lattice import Lattice
 _UNITS = {k: MPI.DOUBLE.Create_contiguous(k).Commit() for k in (2, 4)}
 
 
-def process_coordinates(lat: Lattice) -> tuple:
-    """This rank's coordinates in the DMDA's process grid, x first (rank = i + px (j + py k))."""
-    coords, r = [], lat.comm.getRank()
-    for npr in lat.procs:
-        coords.append(r % npr)
-        r //= npr
-    return tuple(coords)
-
-
 class _AxisChains:
     """The chains along one axis d: this rank's segments, their share-out and the transpose SF."""
 
     def __init__(self, lat: Lattice, d: int):
-        self.d, self.dim = d, lat.dim
+        self.d = d
         self.axis = lat.dim - 1 - d                          # numpy axis of d in node_shape
         self.m = lat.node_sizes[d]                           # nodes of a segment
         self.C = int(np.prod(lat.node_sizes)) // self.m      # chains cut by this rank's line
-        coords = process_coordinates(lat)
-        self.P, self.r = lat.procs[d], coords[d]
+        self.P, self.r = lat.procs[d], lat.proc_coords[d]
         self.has_lo, self.has_hi = self.r > 0, self.r < self.P - 1
         # Chains of the line shared out: rank q of the line solves chains bounds[q]:bounds[q+1].
         self.bounds = np.array([self.C * q // self.P for q in range(self.P + 1)])
@@ -177,7 +167,6 @@ class ChainSolver:
         self.lat = lat
         self.axes = [_AxisChains(lat, d) for d in range(lat.dim)]
         self.rows = None
-        self.setups = 0
         self.pc = None
         _LIVE.add(self)
 
@@ -198,7 +187,6 @@ class ChainSolver:
             raise SolverError("mechanics chain solver", 0, "no stiffness", "set_rows() before the solve")
         for ax in self.axes:
             ax.set_up(*self.rows)
-        self.setups += 1
 
     def apply(self, pc, x: PETSc.Vec, y: PETSc.Vec) -> None:
         lat = self.lat

@@ -126,6 +126,11 @@ class Lattice:
         ranges = [np.asarray(r, dtype=int) for r in self.da_pore.getOwnershipRanges()]
         self.procs = tuple(len(r) for r in ranges)            #: process grid, x first
         self.proc_x, self.proc_y = self.procs[0], self.procs[1]
+        coords, r = [], comm.getRank()
+        for npr in self.procs:                                # DMDA ranks: x fastest
+            coords.append(r % npr)
+            r //= npr
+        self.proc_coords = tuple(coords)                      #: this rank's place in the grid, x first
         node_ranges = [r.copy() for r in ranges]
         for r in node_ranges:
             r[-1] += 1

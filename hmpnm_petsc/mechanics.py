@@ -121,11 +121,7 @@ def chain_subdomain(lat: Lattice) -> PETSc.IS:
     tridiagonal (no fill in ILU(0)).
     """
     n, dim = lat.n, lat.dim
-    rank = lat.comm.getRank()
-    pcoord, r = [], rank
-    for npr in lat.procs:
-        pcoord.append(r % npr)
-        r //= npr
+    pcoord = lat.proc_coords
     parts = []
     for d in range(dim):
         across = [np.arange(s, e) if e2 != d else np.arange(n + 1)

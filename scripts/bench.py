@@ -223,9 +223,9 @@ def large_run(directory: str) -> dict | None:
         n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
         out = dict(n=n, steps=int(h5["series/step"][-1]), wall=float(h5["series/wall_time"][-1]),
                    percolated=bool(h5.attrs.get("percolated", False)))
-    log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")   # large_domain.py's log
-    out["parts"] = 1 + (sum(line.startswith("hmpnm: restarted from") for line in open(log))
-                        if os.path.exists(log) else 0)
+    import large_domain                        # its log's parts, read as its document reads them
+    log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
+    out["parts"] = max(1, len(large_domain.parts_of(log)))
     return out
 
 

@@ -164,7 +164,8 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
             for p in ps:
                 r = by[(n, p)]
                 e = r["events"][ev]
-                per_rank = e["bytes"] / p / per_work(r, ev)
+                w = per_work(r, ev)
+                per_rank = e["bytes"] / p / w
                 # Boundary model: the cuts of a px x py process grid have the length N (px - 1) + N (py - 1),
                 # each shared by two ranks: 2 N (px + py - 2) / P per rank (N / sqrt(P) on square grids).
                 px, py = r["proc_grid"]
@@ -174,10 +175,11 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
                     if ref_bytes is None:
                         ref_bytes = (per_rank, model, p)
                     ratio_b = f"{(per_rank / ref_bytes[0]) / (model / ref_bytes[1]):.2f}"
-                eff = e["flops_max"] * p / per_work(r, ev) / f1 if f1 > 0 else float("nan")
+                work = e["flops_max"] * p / w
+                eff = work / f1 if f1 > 0 else float("nan")
                 if min(px, py) > 1 and f_all is None:
-                    f_all = e["flops_max"] * p / per_work(r, ev)
-                eff_all = e["flops_max"] * p / per_work(r, ev) / f_all if f_all else float("nan")
+                    f_all = work
+                eff_all = work / f_all if f_all else float("nan")
                 lines.append(f"| {short[ev]} | {p} | {r['proc_grid'][0]} x {r['proc_grid'][1]} | {e['flops_max']:.3g} | "
                              f"{eff:.2f} | {e['messages']:.0f} | {e['bytes'] / p:.3g} | {ratio_b} | {e['reductions']:.0f} |")
                 if p > 1 and f1 > 0:
@@ -218,10 +220,10 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
         area_like = sorted({short[e] for e, p, g in growth if g > 0.8 * k ** 2})
         lines += [f"- Growing like the area, not the boundary: {', '.join(area_like) or 'none'}."]
     if any(e == "hmpnm.flow.ksp" for _, e, *_ in bad_all):
-        lines += ["- The flow KSP's busiest rank at 16 ranks does more work per CG iteration than 1/P of one rank's, "
-                  "and its bytes grow faster than the cut: the likely cause is ML's aggregation, which by default "
-                  "(`-flow_pc_ml_CoarsenScheme Uncoupled`) does not aggregate across rank boundaries, so its coarse "
-                  "levels shrink less on more ranks; not changed here."]
+        lines += ["- The flow KSP's busiest rank does more work per CG iteration than 1/P of one rank's: every rank "
+                  "solves ML's whole coarsest level (PCREDUNDANT + LU, `-flow_ksp_view`), work that does not fall "
+                  "with P; pressure_ksp.py shrinks the coarse size like 2/P beyond 2 ranks for this "
+                  "(`-flow_pc_ml_maxCoarseSize` to try others)."]
     if asm:
         lines += mechanics_comparison(results, asm)
     lines += [""]
