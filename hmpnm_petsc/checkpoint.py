@@ -82,7 +82,8 @@ def _solver_blocks(sim) -> tuple[dict, dict, np.ndarray | None]:
     lat, flow = sim.lat, sim.flow
     mem = flow.memory()
     pores = (lat.n,) * lat.dim
-    attrs = dict(flow_rebuild=bool(mem["rebuild"]), flow_ref_its=np.int64(mem["ref_its"]),
+    attrs = dict(flow_rebuild=bool(mem["rebuild"]), flow_rebuild_tight=bool(mem["rebuild_tight"]),
+                 flow_ref_its=np.int64(mem["ref_its"]),
                  flow_pc_setups_total=np.int64(mem["pc_setups"]), flow_has_pc=mem["pc_matrix"] is not None)
     blocks = {}
     if mem["last_full"] is not None:
@@ -265,6 +266,7 @@ def load_state(path: str, lat, state) -> dict:
         memory = None
         if int(a["checkpoint_version"]) >= 2:
             memory = {"rebuild": bool(a["flow_rebuild"]), "ref_its": int(a["flow_ref_its"]),
+                      "rebuild_tight": bool(a.get("flow_rebuild_tight", False)),
                       "pc_setups": int(a["flow_pc_setups_total"]), "has_pc": bool(a["flow_has_pc"]),
                       "has_last_full": "solver/flow_last_full" in h5,
                       "long": h5["solver/flow_pc_long"][:] if "solver/flow_pc_long" in h5 else None}
@@ -291,4 +293,5 @@ def restore_flow_memory(flow, lat, stored: dict | None) -> None:
         flow.pattern.fill([slots[..., k].ravel() for k in range(slots.shape[-1])], long_values=long_values)
         pc_matrix = flow.pattern.values.copy()
     flow.restore_memory({"pc_matrix": pc_matrix, "rebuild": stored["rebuild"], "ref_its": stored["ref_its"],
+                         "rebuild_tight": stored["rebuild_tight"],
                          "last_full": last_full, "pc_setups": stored["pc_setups"]})

@@ -77,8 +77,9 @@ class SolverConfig:
     flow_atol: float = 1.0e-13      #: KSP absolute tolerance, as a fraction of q (flux units)
     flow_inexact_rtol: float = 1.0e-4  #: KSP rtol while the active set changes; 0 = always flow_rtol
     flow_pc: str = "auto"           #: pressure preconditioner: "auto" (ml if PETSc has it, else gamg), "gamg", "ml", "hypre"
-    flow_pc_rebuild: float = 1.5    #: rebuild the pressure preconditioner when a step's first full-tolerance solve needs
-                                    #: this factor more CG iterations than the fewest since the last rebuild; 0 = every solve
+    flow_pc_rebuild: float = 1.2    #: rebuild the pressure preconditioner (at the next step's first full-tolerance solve)
+                                    #: when a step's first full-tolerance solve needs this factor more CG iterations
+                                    #: (and 3 more) than the fewest since the last rebuild; 0 = every solve
     max_active_set_iterations: int = 100
     mech_atol: float = 1.0e-8       #: Newton stops when the rms force residual per unknown is below this fraction of F(h0)
     mech_pc: str = "chains"         #: mechanics preconditioner on > 1 rank: "chains" (parallel exact chain solve, traffic

@@ -182,8 +182,7 @@ class PressureSolver:
         drive = driving(self._predict(p_guess, full))
         open_ = tuple(f > 0 for f in drive)
         self._last_full = full
-        rebuilt = self.solver.rebuild_due
-        first_tight = None
+        first_tight, rebuilt = None, False
         history, loose_history = [], []
         ksp_its, cycled = 0, False
         # Inexact active set: while the set is being found only the signs of the driving forces
@@ -206,7 +205,7 @@ class PressureSolver:
             its = self.solver.solve(self.system.b, self.system.x, tight, loose)
             ksp_its += its
             if tight and first_tight is None:
-                first_tight = its
+                first_tight, rebuilt = its, self.solver.pc_setups > setups
             p_in = self.system.p_in(dirichlet, value0)
             p = lat.padded(lat.da_pore, self.system.x)
             drive = driving(p)

@@ -103,6 +103,7 @@ class PressureKSP:
         self.pc_type = ksp.getPC().getType()     # -flow_pc_type may have overridden it
         self.rtol = ksp.getTolerances()[0]      # solver.flow_rtol unless -flow_ksp_rtol overrides it
         self._rebuild = True                    # set up the preconditioner at the next solve
+        self._rebuild_tight = False             # ... or at the next full-tolerance solve (the policy's)
         self._ref_its = 0
         self._pc_matrix = None                  # CSR values the preconditioner was built from
         self._pc_stale = False                  # the live preconditioner is not built from them
@@ -120,22 +121,19 @@ class PressureKSP:
         self.destroy()
         self.ksp = self._make()
 
-    @property
-    def rebuild_due(self) -> bool:
-        """The next solve sets up the preconditioner afresh."""
-        return self._rebuild
 
     # ------------------------------------------------------------ memory
     def memory(self) -> dict:
         """The matrix the preconditioner was built from and the rebuild policy's state."""
-        return {"pc_matrix": self._pc_matrix, "rebuild": self._rebuild, "ref_its": self._ref_its,
-                "pc_setups": self.pc_setups}
+        return {"pc_matrix": self._pc_matrix, "rebuild": self._rebuild, "rebuild_tight": self._rebuild_tight,
+                "ref_its": self._ref_its, "pc_setups": self.pc_setups}
 
     def restore_memory(self, memory: dict) -> None:
         """Continue as a KSP with ``memory`` would: if the preconditioner is to be kept, the next
         solve first rebuilds it from the stored matrix."""
         self._pc_matrix = memory["pc_matrix"]
         self._rebuild = bool(memory["rebuild"]) or self._pc_matrix is None
+        self._rebuild_tight = bool(memory.get("rebuild_tight", False))
         self._ref_its = int(memory["ref_its"])
         self.pc_setups = int(memory.get("pc_setups", self.pc_setups))
         self._pc_stale = self._pc_matrix is not None
@@ -156,6 +154,8 @@ class PressureKSP:
         rebuild is due: the matrix changes only locally from one active-set iteration or step to
         the next, so the old one stays a good SPD preconditioner for CG."""
         self.ksp.setTolerances(rtol=self.rtol if tight else max(loose, self.rtol))
+        if tight and self._rebuild_tight:
+            self._rebuild, self._rebuild_tight = True, False
         reused = not self._rebuild
         if reused:
             if self._x0 is None:
@@ -193,11 +193,17 @@ class PressureKSP:
         """Rebuild policy (``solver.flow_pc_rebuild`` = g): ``its`` are the CG iterations of the
         step's first full-tolerance solve, which always starts from a loose-tolerance solution (or
         from the previous step's, with ``flow_inexact_rtol = 0``), so it is comparable from step to
-        step (later full-tolerance solves of a step may start almost converged).  Rebuild at the
-        next step if ``its > max(g ref, ref + 3)``, ``ref`` being the fewest such iterations since
-        the last rebuild (the step right after a rebuild can be unusually hard, e.g. the first one).
+        step (later full-tolerance solves of a step may start almost converged); ``rebuilt`` says
+        whether that solve had a fresh preconditioner.  If ``its > max(g ref, ref + 3)``, ``ref``
+        being the fewest such iterations since the last rebuild (the step right after a rebuild can
+        be unusually hard, e.g. the first one), the next step rebuilds it at its first
+        full-tolerance solve.  Not earlier: the loose solves before it open and close most of the
+        step's interface throats (a late batched step at N = 512: ~100 of ~300), each a change of
+        the matrix that a kept preconditioner answers with extra CG iterations, so one built at
+        the step's start fits its full-tolerance solve little better than the kept one.
         It depends only on iteration counts, so a run and its restart (which rebuilds at the
         checkpoint, as the run did) take the same decisions."""
         g = self.cfg.solver.flow_pc_rebuild
         self._ref_its = its if rebuilt else min(self._ref_its, its)
-        self._rebuild = g == 0 or its > max(g * self._ref_its, self._ref_its + 3)
+        self._rebuild = g == 0
+        self._rebuild_tight = g != 0 and its > max(g * self._ref_its, self._ref_its + 3)
