@@ -25,6 +25,8 @@ from __future__ import annotations
 import numpy as np
 from petsc4py import PETSc
 
+from .aij_values import AIJValues
+
 from .config import Config
 
 EAST, NORTH, TOP = 0, 1, 2      #: dof of the x-, y- and z-throat (and of u_x, u_y, u_z)
@@ -432,7 +434,12 @@ class FixedPattern:
         mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
         mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         mat.setOption(PETSc.Mat.Option.SPD, True)
+        mat.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)     # every rank sets its own rows only
         self.mat = mat
+        # Direct writes into PETSc's value arrays where possible (aij_values.py), then zeros again.
+        self._direct = AIJValues.make(mat, self.indptr, self.indices)
+        if self._direct is not None:
+            self._direct.load(self.values)
 
     def fill(self, slot_values, mat: PETSc.Mat | None = None, long_values=()) -> None:
         """Set and assemble the values.  ``slot_values[k]`` holds one value per owned row (any shape
@@ -449,6 +456,9 @@ class FixedPattern:
     def load(self, values: np.ndarray, mat: PETSc.Mat | None = None) -> None:
         """Set and assemble the CSR ``values`` (this rank's, in the pattern's order), e.g. a copy of
         :attr:`values` taken earlier."""
+        if (mat is None or mat == self.mat) and self._direct is not None:
+            self._direct.load(values)
+            return
         mat = self.mat if mat is None else mat
         mat.setValuesCSR(self.indptr, self.indices, values)
         mat.assemble()

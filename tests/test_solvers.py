@@ -42,6 +42,21 @@ def test_fixed_pattern_fill_matches_dense():
 
 
 @pytest.mark.mpi
+@pytest.mark.parametrize("np_", [1, 2, 3])
+def test_direct_fill_is_setvaluescsr(np_):
+    """Writing PETSc's value arrays directly (aij_values.py) gives the matrix setValuesCSR gives,
+    on every rank, and kept SOR and Jacobi preconditioners see each refill (the cached inverse
+    diagonal is dropped, the matrix's state advances): the same CG iterations and solutions as the
+    setValuesCSR path."""
+    out = json.loads(run_mpi_script("direct_fill_case.py", [13], np_).stdout.strip().splitlines()[-1])
+    assert out["direct_ranks"] == np_
+    assert out["diff"] == 0.0
+    assert out["its"]["direct"] == out["its"]["plain"] and min(out["its"]["plain"]) > 3
+    assert out["norms"]["direct"] == out["norms"]["plain"]
+    assert len(set(out["norms"]["plain"])) == 6              # the refills did change the matrix
+
+
+@pytest.mark.mpi
 @pytest.mark.parametrize("np_", [2, 3, 4])
 def test_chain_subdomains_hold_whole_chains_and_solve_exactly(np_):
     """Every unknown in exactly one subdomain, every chain on one rank, and so one CG iteration

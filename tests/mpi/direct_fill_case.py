@@ -1,0 +1,61 @@
+"""Direct writes into PETSc's value arrays (aij_values.py) against setValuesCSR (run under mpirun
+by test_solvers.py).
+
+Two pressure systems of one lattice: one filled directly, one through setValuesCSR.  Each is solved
+by kept CG solvers, with SOR and with Jacobi, whose matrix is refilled with new, diagonally changed
+values between solves: SOR caches the inverse diagonal in the matrix, Jacobi copies the diagonal at
+its set-up, which PETSc repeats only if the matrix's state says it changed, so a stale cache or a
+missed state change would show as other iterates.  Prints one JSON line
+(rank 0): whether the direct path is in use, the largest difference of the local CSR values, and
+the iteration counts and solution norms of both.
+"""
+import json
+import sys
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from hmpnm_petsc.config import Config
+from hmpnm_petsc.lattice import Lattice
+from hmpnm_petsc.pressure_system import PressureSystem
+
+n = int(sys.argv[1])
+cfg = Config.load(None, [f"lattice.n={n}"])
+lat = Lattice(cfg)
+direct, plain = PressureSystem(lat, cfg).pattern, PressureSystem(lat, cfg).pattern
+plain._direct = None                                 # the setValuesCSR path
+rows = np.repeat(np.arange(len(direct.indptr) - 1), np.diff(direct.indptr)) + direct.mat.getOwnershipRange()[0]
+on_diag = direct.indices == rows
+rng = np.random.default_rng(7 + lat.comm.rank)
+PCS = ("sor", "jacobi")
+kept = {}
+for name, pat in (("direct", direct), ("plain", plain)):
+    for pc in PCS:
+        ksp = PETSc.KSP().create(comm=lat.comm)
+        ksp.setOperators(pat.mat)
+        ksp.setType("cg")
+        ksp.getPC().setType(pc)
+        ksp.setTolerances(rtol=1e-10)
+        b = pat.mat.createVecLeft()
+        b.set(1.0)
+        kept[name, pc] = (ksp, b, b.duplicate())
+its = {"direct": [], "plain": []}
+norms = {"direct": [], "plain": []}
+diff = 0.0
+for trial in range(3):
+    # An SPD matrix on the pattern: symmetric off-diagonal -1, a diagonal that dominates and changes.
+    values = np.where(on_diag, 0.0, -1.0)
+    values[on_diag] = 10.0 * (1.0 + rng.random(on_diag.sum()))
+    for name, pat in (("direct", direct), ("plain", plain)):
+        pat.load(values)
+        for pc in PCS:
+            ksp, b, x = kept[name, pc]
+            ksp.solve(b, x)
+            its[name].append(ksp.getIterationNumber())
+            norms[name].append(x.norm())
+    diff = max(diff, float(np.abs(direct.mat.getValuesCSR()[2] - plain.mat.getValuesCSR()[2]).max()))
+diff = lat.mpi.allreduce(diff, op=MPI.MAX)
+uses = lat.mpi.allreduce(int(direct._direct is not None))
+if lat.comm.rank == 0:
+    print(json.dumps({"direct_ranks": uses, "diff": diff, "its": its, "norms": norms}))
