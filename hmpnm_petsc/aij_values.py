@@ -19,7 +19,10 @@ from __future__ import annotations
 import ctypes
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
+
+_MIN = MPI.MIN
 
 _LIB = None
 
@@ -52,29 +55,35 @@ class AIJValues:
 
     @classmethod
     def make(cls, mat: PETSc.Mat, indptr: np.ndarray, indices: np.ndarray):
+        """Collective: every rank writes directly, or none does (and the values are then zero)."""
         lib = _libpetsc()
-        if lib is None or mat.getType() != PETSc.Mat.Type.MPIAIJ or PETSc.ScalarType != np.float64:
-            return None
-        # The structure first (so that the blocks hold exactly the entries written below) ...
-        rows, cols, _ = mat.getValuesCSR()
-        if not (np.array_equal(rows, indptr) and np.array_equal(cols, indices)):
+        comm = mat.getComm().tompi4py()
+        ok = lib is not None and mat.getType() == PETSc.Mat.Type.MPIAIJ and PETSc.ScalarType == np.float64
+        if ok:
+            # The structure first (so that the blocks hold exactly the entries written below) ...
+            rows, cols, _ = mat.getValuesCSR()
+            ok = np.array_equal(rows, indptr) and np.array_equal(cols, indices)
+        ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
+        if ok:
+            ok = lib.MatMPIAIJGetSeqAIJ(ctypes.c_void_p(mat.handle), ctypes.byref(ad), ctypes.byref(ao), None) == 0
+        if not comm.allreduce(bool(ok), op=_MIN):
             return None
         cstart, cend = mat.getOwnershipRangeColumn()
         in_block = (indices >= cstart) & (indices < cend)
         diag, off = np.flatnonzero(in_block), np.flatnonzero(~in_block)
-        ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
-        if lib.MatMPIAIJGetSeqAIJ(ctypes.c_void_p(mat.handle), ctypes.byref(ad), ctypes.byref(ao), None) != 0:
-            return None
-        blocks = [(ad, diag), (ao, off)]
-        self = cls(mat, diag, off, blocks)
+        self = cls(mat, diag, off, [(ad, diag), (ao, off)])
         # ... then the order: distinct values written directly must read back in pattern order.
         probe = np.arange(1, len(indices) + 1, dtype=np.float64)
-        if not self._write(probe):
-            return None
+        ok = self._write(probe)
         mat.assemble()
-        rows, cols, vals = mat.getValuesCSR()
-        ok = (np.array_equal(rows, indptr) and np.array_equal(cols, indices) and np.array_equal(vals, probe))
-        return self if ok else None
+        if ok:
+            rows, cols, vals = mat.getValuesCSR()
+            ok = np.array_equal(rows, indptr) and np.array_equal(cols, indices) and np.array_equal(vals, probe)
+        if comm.allreduce(bool(ok), op=_MIN):
+            return self
+        mat.setValuesCSR(indptr, indices, np.zeros(len(indices)))      # no probe values left behind
+        mat.assemble()
+        return None
 
     def _write(self, values: np.ndarray) -> bool:
         lib = _libpetsc()

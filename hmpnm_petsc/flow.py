@@ -205,7 +205,8 @@ class PressureSolver:
             its = self.solver.solve(self.system.b, self.system.x, tight, loose)
             ksp_its += its
             if tight and first_tight is None:
-                first_tight, rebuilt = its, self.solver.pc_setups > setups
+                # The policy compares like with like: a retried solve counts its last attempt only.
+                first_tight, rebuilt = self.solver.last_its, self.solver.pc_setups > setups
             p_in = self.system.p_in(dirichlet, value0)
             p = lat.padded(lat.da_pore, self.system.x)
             drive = driving(p)

@@ -104,6 +104,7 @@ class PressureKSP:
         self.rtol = ksp.getTolerances()[0]      # solver.flow_rtol unless -flow_ksp_rtol overrides it
         self._rebuild = True                    # set up the preconditioner at the next solve
         self._rebuild_tight = False             # ... or at the next full-tolerance solve (the policy's)
+        self.last_its = 0                       # CG iterations of the last solve's last attempt
         self._ref_its = 0
         self._pc_matrix = None                  # CSR values the preconditioner was built from
         self._pc_stale = False                  # the live preconditioner is not built from them
@@ -150,7 +151,8 @@ class PressureKSP:
     # ------------------------------------------------------------ solving
     def solve(self, b: PETSc.Vec, x: PETSc.Vec, tight: bool, loose: float) -> int:
         """Solve to the full tolerance (``tight``) or to ``max(loose, rtol)``; ``x`` is the warm
-        start.  Returns the CG iterations.  Keeps the preconditioner of an earlier matrix unless a
+        start.  Returns the CG iterations (of both attempts, if the solve was retried; those of the
+        last attempt are :attr:`last_its`).  Keeps the preconditioner of an earlier matrix unless a
         rebuild is due: the matrix changes only locally from one active-set iteration or step to
         the next, so the old one stays a good SPD preconditioner for CG."""
         self.ksp.setTolerances(rtol=self.rtol if tight else max(loose, self.rtol))
@@ -161,14 +163,16 @@ class PressureKSP:
             if self._x0 is None:
                 self._x0 = x.duplicate()
             x.copy(self._x0)                      # the warm start, for a retry
-        its = self._solve_once(b, x)
+        its = self.last_its = self._solve_once(b, x)
         reason = self.ksp.getConvergedReason()
         if reason < 0 and reused:
             # A preconditioner built from an older matrix may no longer fit: rebuild it and try once
-            # more from the same warm start before calling the solve failed.
+            # more from the same warm start before calling the solve failed (that rebuild is also
+            # the one a pending policy rebuild asked for).
             self._x0.copy(x)
-            self._rebuild = True
-            its += self._solve_once(b, x)
+            self._rebuild, self._rebuild_tight = True, False
+            self.last_its = self._solve_once(b, x)
+            its += self.last_its
             reason = self.ksp.getConvergedReason()
         if reason < 0:
             raise SolverError("flow KSP", self.step, petsc_reason_name(PETSc.KSP.ConvergedReason, reason),

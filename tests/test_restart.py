@@ -170,6 +170,28 @@ def test_checkpoint_times_do_not_change_the_results(tmp_path):
         _fields_equal(runs[0][1], fields)
 
 
+def test_restart_with_a_pending_preconditioner_rebuild_is_exact(tmp_path):
+    """A checkpoint taken while a preconditioner rebuild is pending (due at the next step's first
+    full-tolerance solve, docs/model.md section 3) restarts into the run that wrote it."""
+    out = tmp_path / "every1"
+    run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=24", "--set", "lattice.seed=5",
+             "--set", "output.progress_seconds=0", "--set", "checkpoint.every_seconds=0",
+             "--set", "checkpoint.every_steps=1", "--set", "checkpoint.keep=1000", "--set", "run.max_steps=150"],
+            np_=2)
+    full, f_full, _ = read_run(out)
+    pending = []
+    for ck in sorted((out / "checkpoints").glob("ckpt_*.h5")):
+        with h5py.File(ck, "r") as h5:
+            if h5.attrs["flow_rebuild_tight"]:
+                pending.append(ck)
+    assert pending, "no checkpoint with a pending rebuild: the case no longer tests it"
+    cont = tmp_path / "from_pending"
+    run_cli(["run", "--restart", str(pending[len(pending) // 2]), "--output", str(cont)], np_=2)
+    series, fields, _ = read_run(cont)
+    _all_series_equal(full, series)
+    _fields_equal(f_full, fields)
+
+
 def test_restart_after_a_solver_failure_is_exact(reference36, tmp_path):
     """The checkpoint written after a failed step holds the state and the solver memory at the
     start of that step (a failed step may have rebuilt the preconditioner): restarted, the run is

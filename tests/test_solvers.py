@@ -45,9 +45,8 @@ def test_fixed_pattern_fill_matches_dense():
 @pytest.mark.parametrize("np_", [1, 2, 3])
 def test_direct_fill_is_setvaluescsr(np_):
     """Writing PETSc's value arrays directly (aij_values.py) gives the matrix setValuesCSR gives,
-    on every rank, and kept SOR and Jacobi preconditioners see each refill (the cached inverse
-    diagonal is dropped, the matrix's state advances): the same CG iterations and solutions as the
-    setValuesCSR path."""
+    on every rank, and kept SOR and Jacobi preconditioners see each refill (the matrix's state
+    advances): the same CG iterations and solutions as the setValuesCSR path."""
     out = json.loads(run_mpi_script("direct_fill_case.py", [13], np_).stdout.strip().splitlines()[-1])
     assert out["direct_ranks"] == np_
     assert out["diff"] == 0.0
