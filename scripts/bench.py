@@ -222,11 +222,33 @@ def large_run(directory: str) -> dict | None:
     with h5py.File(path, "r") as h5:
         n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
         out = dict(n=n, steps=int(h5["series/step"][-1]), wall=float(h5["series/wall_time"][-1]),
-                   percolated=bool(h5.attrs.get("percolated", False)))
+                   percolated=bool(h5.attrs.get("percolated", False)),
+                   saturation=float(h5["series/saturation"][-1]))
     import large_domain                        # its log's parts, read as its document reads them
     log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
     out["parts"] = max(1, len(large_domain.parts_of(log)))
     return out
+
+
+def run_progress(directory: str) -> dict | None:
+    """Where a long batched run stands (the 1024 x 1024 run, continued from session to session with
+    `hmpnm run --restart`): its steps, saturation and the own wall time of its last <= 1000 steps,
+    read from its run.h5 (open read-only while it runs); None if there is none."""
+    import h5py
+    path = os.path.join(directory, "run.h5")
+    if not os.path.exists(path):
+        return None
+    try:
+        with h5py.File(path, "r", locking=False) as h5:
+            n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))
+            steps, wall = h5["series/step"][:], h5["series/wall_time"][:]
+            sat = float(h5["series/saturation"][-1])
+            perc = bool(h5.attrs.get("percolated", False))
+    except (OSError, KeyError):
+        return None
+    k = min(1000, len(steps) - 1)
+    return dict(n=n, steps=int(steps[-1]), saturation=sat, percolated=perc, wall=float(wall[-1]),
+                last_steps=k, last_wall=float(wall[-1] - wall[-1 - k]) if k > 0 else 0.0)
 
 
 def fit(xs, ys):
@@ -249,6 +271,8 @@ def main() -> None:
     p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
     p.add_argument("--large-run", default=os.path.join(ROOT, "output", "large", "n512"),
                    help="run directory of the large batched run of scripts/large_domain.py (read, not rerun)")
+    p.add_argument("--mid-run", default=os.path.join(ROOT, "output", "large", "n1024"),
+                   help="run directory of the 1024 x 1024 batched run (read, not rerun): where it stands")
     p.add_argument("--step-worker", type=int, nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--rule", default="event", help=argparse.SUPPRESS)
     p.add_argument("--dim", type=int, default=2, help=argparse.SUPPRESS)
@@ -560,6 +584,19 @@ def main() -> None:
             target(f"coupled 1024x1024 to percolation < 2 h on 2 ranks ({rule} step; estimate, not run)",
                    f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if w
                    else f"wall-time fit only: ~{e['wall_fit'] / 3600:.2g} h", w < 7200 if w else None)
+    mid = run_progress(args.mid_run)
+    if mid:
+        name = (f"coupled {mid['n']}x{mid['n']} to percolation < 2 h on 2 ranks (the real run, "
+                f"{os.path.relpath(args.mid_run, ROOT)})")
+        if mid["percolated"]:
+            target(name, f"{mid['wall'] / 3600:.2g} h ({mid['steps']} steps, whole run)", mid["wall"] < 7200)
+        else:
+            s_perc = large["saturation"] if large and large.get("saturation") else None
+            where = f" of ~{s_perc:.2f} at percolation (N = {large['n']})" if s_perc else ""
+            target(name, f"in progress at step {mid['steps']}, S = {mid['saturation']:.3f}{where}; its last "
+                         f"{mid['last_steps']} steps {mid['last_wall'] / max(mid['last_steps'], 1):.2f} s per step "
+                         f"(own wall time); "
+                         f"{'past' if s_perc and mid['saturation'] >= 0.5 * s_perc else 'not yet at'} its middle", None)
     emit()
     load1 = os.getloadavg()
     emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
