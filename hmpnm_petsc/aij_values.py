@@ -8,11 +8,12 @@ every entry in PETSc's own storage is fixed: the owned-column ("diagonal") block
 off-process ("off-diagonal") block are SeqAIJ matrices whose value arrays hold, row after row, the
 row's entries in increasing global column (the off-diagonal block's compressed columns keep that
 order).  :class:`AIJValues` maps a pattern's CSR values onto those two arrays once and then writes
-them with two numpy gathers.
+them with a masked copy and a gather.
 
-The map is checked against ``Mat.getValuesCSR`` when it is made, and anything unexpected (no
-libpetsc in the process, a matrix that is not MPIAIJ, entry counts that differ) leaves the caller on
-``setValuesCSR``: this is a speed-up, never a second meaning of the values.
+When the map is made, each block's entry count is checked (MatGetInfo) before anything is written,
+and values written directly are read back through ``Mat.getValuesCSR``; anything unexpected (no
+libpetsc in the process, a matrix that is not MPIAIJ, counts or values that differ, on any rank)
+leaves every rank on ``setValuesCSR``: this is a speed-up, never a second meaning of the values.
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 _MIN = MPI.MIN
+_CHUNK = 1 << 16                  # entries per np.compress call
 
 _LIB = None
 
@@ -37,7 +39,7 @@ def _libpetsc():
                 paths = [line.split()[-1] for line in maps if "/libpetsc" in line and ".so" in line]
             if paths:
                 lib = ctypes.CDLL(paths[0])
-                for name in ("MatMPIAIJGetSeqAIJ", "MatSeqAIJGetArray", "MatSeqAIJRestoreArray"):
+                for name in ("MatMPIAIJGetSeqAIJ", "MatSeqAIJGetArray", "MatSeqAIJRestoreArray", "MatGetInfo"):
                     getattr(lib, name).restype = ctypes.c_int
                 _LIB = lib
         except (OSError, AttributeError):
@@ -50,8 +52,36 @@ class AIJValues:
     assembled MPIAIJ ``mat`` whose owned rows have column ``indices`` and owned column range
     ``[cstart, cend)``.  Use :meth:`make`, which returns None where direct writes are not possible."""
 
-    def __init__(self, mat, diag, off, blocks):
-        self.mat, self._diag, self._off, self._blocks = mat, diag, off, blocks
+    def __init__(self, mat, in_block, off):
+        # The owned-column block is written through a mask of the pattern's entries (1 byte per
+        # entry, not an 8-byte index: the 2 KB/pore budget at N = 1024), straight into PETSc's
+        # array; the off-process block, entries of the subdomain's boundary rows only, through
+        # their (few) positions.
+        self.mat, self._in_block, self._off = mat, in_block, off
+        self._n_in = int(in_block.sum())
+        # np.compress builds an 8-byte index of the mask's entries internally: in chunks, that
+        # temporary stays at 512 KB instead of 8 bytes per entry (+90 B/pore of peak memory at
+        # N = 1024, measured).
+        starts = np.arange(0, len(in_block), _CHUNK)
+        counts = np.add.reduceat(in_block, starts) if len(in_block) else np.zeros(0, dtype=np.int64)
+        self._chunks = list(zip(starts, np.concatenate([[0], np.cumsum(counts)])))
+
+    @staticmethod
+    def _blocks(mat):
+        """The SeqAIJ handles of the owned- and off-process-column blocks, or None."""
+        ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
+        lib = _libpetsc()
+        if lib.MatMPIAIJGetSeqAIJ(ctypes.c_void_p(mat.handle), ctypes.byref(ad), ctypes.byref(ao), None) != 0:
+            return None
+        return ad, ao
+
+    @staticmethod
+    def _entries(handle) -> int:
+        """Entries stored in a SeqAIJ block (MatGetInfo, MAT_LOCAL), or -1."""
+        info = (ctypes.c_double * 10)()           # struct MatInfo: ten PetscLogDouble, nz_used third
+        if _libpetsc().MatGetInfo(handle, ctypes.c_int(1), info) != 0:
+            return -1
+        return int(info[2])
 
     @classmethod
     def make(cls, mat: PETSc.Mat, indptr: np.ndarray, indices: np.ndarray):
@@ -59,26 +89,23 @@ class AIJValues:
         lib = _libpetsc()
         comm = mat.getComm().tompi4py()
         ok = lib is not None and mat.getType() == PETSc.Mat.Type.MPIAIJ and PETSc.ScalarType == np.float64
-        if ok:
-            # The structure first (so that the blocks hold exactly the entries written below) ...
-            rows, cols, _ = mat.getValuesCSR()
-            ok = np.array_equal(rows, indptr) and np.array_equal(cols, indices)
-        ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
-        if ok:
-            ok = lib.MatMPIAIJGetSeqAIJ(ctypes.c_void_p(mat.handle), ctypes.byref(ad), ctypes.byref(ao), None) == 0
-        if not comm.allreduce(bool(ok), op=_MIN):
+        blocks = cls._blocks(mat) if ok else None
+        if blocks is not None:
+            cstart, cend = mat.getOwnershipRangeColumn()
+            in_block = (indices >= cstart) & (indices < cend)
+            self = cls(mat, in_block, np.flatnonzero(~in_block).astype(PETSc.IntType))
+            # Each block holds exactly the entries written to it (never past its value array) ...
+            ok = (cls._entries(blocks[0]) == self._n_in and cls._entries(blocks[1]) == len(self._off))
+        if not comm.allreduce(bool(ok and blocks is not None), op=_MIN):
             return None
-        cstart, cend = mat.getOwnershipRangeColumn()
-        in_block = (indices >= cstart) & (indices < cend)
-        diag, off = np.flatnonzero(in_block), np.flatnonzero(~in_block)
-        self = cls(mat, diag, off, [(ad, diag), (ao, off)])
-        # ... then the order: distinct values written directly must read back in pattern order.
+        # ... and distinct values written directly read back through PETSc in pattern order.
         probe = np.arange(1, len(indices) + 1, dtype=np.float64)
         ok = self._write(probe)
         mat.assemble()
         if ok:
             rows, cols, vals = mat.getValuesCSR()
             ok = np.array_equal(rows, indptr) and np.array_equal(cols, indices) and np.array_equal(vals, probe)
+            del rows, cols, vals
         if comm.allreduce(bool(ok), op=_MIN):
             return self
         mat.setValuesCSR(indptr, indices, np.zeros(len(indices)))      # no probe values left behind
@@ -87,17 +114,25 @@ class AIJValues:
 
     def _write(self, values: np.ndarray) -> bool:
         lib = _libpetsc()
-        for handle, where in self._blocks:
-            if not len(where):
+        for handle, count, put in zip(self._blocks(self.mat), (self._n_in, len(self._off)),
+                                      (lambda out: self._put_in_block(values, out),
+                                       lambda out: np.take(values, self._off, out=out))):
+            if not count:
                 continue
             ptr = ctypes.POINTER(ctypes.c_double)()
             if lib.MatSeqAIJGetArray(handle, ctypes.byref(ptr)) != 0:
                 return False
             try:
-                np.ctypeslib.as_array(ptr, shape=(len(where),))[:] = values[where]
+                put(np.ctypeslib.as_array(ptr, shape=(count,)))
             finally:
                 lib.MatSeqAIJRestoreArray(handle, ctypes.byref(ptr))
         return True
+
+    def _put_in_block(self, values, out) -> None:
+        mask = self._in_block
+        ends = self._chunks[1:] + [(len(mask), self._n_in)]
+        for (a, o), (b, p) in zip(self._chunks, ends):
+            np.compress(mask[a:b], values[a:b], out=out[o:p])
 
     def load(self, values: np.ndarray) -> None:
         """Write ``values`` and assemble (which also drops the blocks' cached inverse diagonals, used

@@ -16,11 +16,13 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from hmpnm_petsc import aij_values
 from hmpnm_petsc.config import Config
 from hmpnm_petsc.lattice import Lattice
 from hmpnm_petsc.pressure_system import PressureSystem
 
 n = int(sys.argv[1])
+aij_values._CHUNK = 97          # many chunks of the masked copy, cut anywhere in a row
 cfg = Config.load(None, [f"lattice.n={n}"])
 lat = Lattice(cfg)
 direct, plain = PressureSystem(lat, cfg).pattern, PressureSystem(lat, cfg).pattern
