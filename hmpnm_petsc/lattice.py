@@ -26,7 +26,6 @@ import numpy as np
 from petsc4py import PETSc
 
 from .aij_values import AIJValues
-
 from .config import Config
 
 EAST, NORTH, TOP = 0, 1, 2      #: dof of the x-, y- and z-throat (and of u_x, u_y, u_z)
@@ -385,6 +384,8 @@ class FixedPattern:
     position of every slot entry is computed once here, so an assembly costs one scatter per slot
     and no (rows x slots) temporary.  The set-up itself needs no sort either (the CSR order of a
     row's entries is the rank of their columns), which keeps its peak memory near that of ``cols``.
+    ``load`` hands the values to PETSc by writing its MPIAIJ value arrays directly
+    (aij_values.py) where that was verified at set-up, through ``setValuesCSR`` otherwise.
     """
 
     def __init__(self, comm, cols: np.ndarray, nglob: int, long_row=None):
