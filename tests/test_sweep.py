@@ -1,9 +1,11 @@
 """hmpnm sweep: many cases in one mpirun, each exactly the lone run, continued after a stop."""
 import csv
+import json
 import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -116,9 +118,13 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     cmd = MPIRUN + ["-n", "2", sys.executable, "-m", "hmpnm_petsc.cli", "sweep", str(path), "--output",
                     str(tmp_path / "cut")]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    for line in proc.stdout:                       # a case finished: the sweep is well under way
-        if line.startswith("sweep: ") and not line.startswith("sweep: 0/"):
-            break
+    # Signal once a case has finished: the sweep is well under way.  Its status file, not its
+    # progress line, which comes every 10 s only: the whole sweep can end within that.
+    deadline = time.monotonic() + 300
+    while not any(json.loads(f.read_text()).get("status") == "finished"
+                  for f in (tmp_path / "cut").glob("**/status.json") if f.stat().st_size):
+        assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before a case finished"
+        time.sleep(0.05)
     proc.send_signal(signum)                      # what a batch system sends before the limit
     text = proc.communicate(timeout=300)[0]
     # mpirun forwards both; it returns the ranks' 4 after SIGUSR1, its own 1 after SIGTERM (README).
