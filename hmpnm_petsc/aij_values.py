@@ -61,17 +61,19 @@ class AIJValues:
         self._n_in = int(in_block.sum())
         # np.compress builds an 8-byte index of the mask's entries internally: in chunks, that
         # temporary stays at 512 KB instead of 8 bytes per entry (+90 B/pore of peak memory at
-        # N = 1024, measured).
+        # N = 1024, measured).  (a, b, o, p): entries a:b of the pattern fill o:p of the block.
         starts = np.arange(0, len(in_block), _CHUNK)
         counts = np.add.reduceat(in_block, starts) if len(in_block) else np.zeros(0, dtype=np.int64)
-        self._chunks = list(zip(starts, np.concatenate([[0], np.cumsum(counts)])))
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        self._chunks = [(int(a), int(min(a + _CHUNK, len(in_block))), int(o), int(p))
+                        for a, o, p in zip(starts, offsets[:-1], offsets[1:])]
 
     @staticmethod
-    def _blocks(mat):
+    def _seqaij_blocks(mat):
         """The SeqAIJ handles of the owned- and off-process-column blocks, or None."""
         ad, ao = ctypes.c_void_p(), ctypes.c_void_p()
-        lib = _libpetsc()
-        if lib.MatMPIAIJGetSeqAIJ(ctypes.c_void_p(mat.handle), ctypes.byref(ad), ctypes.byref(ao), None) != 0:
+        if _libpetsc().MatMPIAIJGetSeqAIJ(ctypes.c_void_p(mat.handle), ctypes.byref(ad), ctypes.byref(ao),
+                                          None) != 0:
             return None
         return ad, ao
 
@@ -86,57 +88,62 @@ class AIJValues:
     @classmethod
     def make(cls, mat: PETSc.Mat, indptr: np.ndarray, indices: np.ndarray):
         """Collective: every rank writes directly, or none does (and the values are then zero)."""
-        lib = _libpetsc()
         comm = mat.getComm().tompi4py()
-        ok = lib is not None and mat.getType() == PETSc.Mat.Type.MPIAIJ and PETSc.ScalarType == np.float64
-        blocks = cls._blocks(mat) if ok else None
+        ok = (_libpetsc() is not None and mat.getType() == PETSc.Mat.Type.MPIAIJ
+              and PETSc.ScalarType == np.float64)
+        blocks = cls._seqaij_blocks(mat) if ok else None
         if blocks is not None:
             cstart, cend = mat.getOwnershipRangeColumn()
             in_block = (indices >= cstart) & (indices < cend)
-            self = cls(mat, in_block, np.flatnonzero(~in_block).astype(PETSc.IntType))
+            aij = cls(mat, in_block, np.flatnonzero(~in_block).astype(PETSc.IntType))
             # Each block holds exactly the entries written to it (never past its value array) ...
-            ok = (cls._entries(blocks[0]) == self._n_in and cls._entries(blocks[1]) == len(self._off))
+            ok = (cls._entries(blocks[0]) == aij._n_in and cls._entries(blocks[1]) == len(aij._off))
         if not comm.allreduce(bool(ok and blocks is not None), op=_MIN):
             return None
         # ... and distinct values written directly read back through PETSc in pattern order.
         probe = np.arange(1, len(indices) + 1, dtype=np.float64)
-        ok = self._write(probe)
+        ok = aij._write(probe)
         mat.assemble()
         if ok:
             rows, cols, vals = mat.getValuesCSR()
             ok = np.array_equal(rows, indptr) and np.array_equal(cols, indices) and np.array_equal(vals, probe)
             del rows, cols, vals
         if comm.allreduce(bool(ok), op=_MIN):
-            return self
+            return aij
         mat.setValuesCSR(indptr, indices, np.zeros(len(indices)))      # no probe values left behind
         mat.assemble()
         return None
 
     def _write(self, values: np.ndarray) -> bool:
         lib = _libpetsc()
-        for handle, count, put in zip(self._blocks(self.mat), (self._n_in, len(self._off)),
-                                      (lambda out: self._put_in_block(values, out),
-                                       lambda out: np.take(values, self._off, out=out))):
+        # The block handles are asked for at every write (a few microseconds), not kept: PETSc
+        # would replace the off-process block if the matrix were ever disassembled.
+        blocks = self._seqaij_blocks(self.mat)
+        if blocks is None:
+            return False
+        ad, ao = blocks
+        for handle, count, copy in ((ad, self._n_in, self._copy_in_block), (ao, len(self._off), self._copy_off)):
             if not count:
                 continue
             ptr = ctypes.POINTER(ctypes.c_double)()
             if lib.MatSeqAIJGetArray(handle, ctypes.byref(ptr)) != 0:
                 return False
             try:
-                put(np.ctypeslib.as_array(ptr, shape=(count,)))
+                copy(values, np.ctypeslib.as_array(ptr, shape=(count,)))
             finally:
                 lib.MatSeqAIJRestoreArray(handle, ctypes.byref(ptr))
         return True
 
-    def _put_in_block(self, values, out) -> None:
-        mask = self._in_block
-        ends = self._chunks[1:] + [(len(mask), self._n_in)]
-        for (a, o), (b, p) in zip(self._chunks, ends):
-            np.compress(mask[a:b], values[a:b], out=out[o:p])
+    def _copy_in_block(self, values: np.ndarray, out: np.ndarray) -> None:
+        for a, b, o, p in self._chunks:
+            np.compress(self._in_block[a:b], values[a:b], out=out[o:p])
+
+    def _copy_off(self, values: np.ndarray, out: np.ndarray) -> None:
+        np.take(values, self._off, out=out)
 
     def load(self, values: np.ndarray) -> None:
-        """Write ``values`` and assemble (which also drops the blocks' cached inverse diagonals, used
-        by SOR, and marks the matrix changed for the preconditioner)."""
+        """Write ``values`` and assemble (the assembly advances the matrix's state, so a
+        preconditioner set up from it sees the change)."""
         if not self._write(values):
             raise PETSc.Error(1)
         self.mat.assemble()

@@ -122,7 +122,6 @@ class PressureKSP:
         self.destroy()
         self.ksp = self._make()
 
-
     # ------------------------------------------------------------ memory
     def memory(self) -> dict:
         """The matrix the preconditioner was built from and the rebuild policy's state."""

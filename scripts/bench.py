@@ -213,42 +213,28 @@ def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
 
 
 def large_run(directory: str) -> dict | None:
-    """Steps, own wall time and parts of the large batched run of scripts/large_domain.py (not
-    redone here: it takes hours), read from its run.h5; None if there is none."""
-    import h5py
-    path = os.path.join(directory, "run.h5")
-    if not os.path.exists(path):
-        return None
-    with h5py.File(path, "r") as h5:
-        n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
-        out = dict(n=n, steps=int(h5["series/step"][-1]), wall=float(h5["series/wall_time"][-1]),
-                   percolated=bool(h5.attrs.get("percolated", False)),
-                   saturation=float(h5["series/saturation"][-1]))
-    import large_domain                        # its log's parts, read as its document reads them
-    log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
-    out["parts"] = max(1, len(large_domain.parts_of(log)))
-    return out
-
-
-def run_progress(directory: str) -> dict | None:
-    """Where a long batched run stands (the 1024 x 1024 run, continued from session to session with
-    `hmpnm run --restart`): its steps, saturation and the own wall time of its last <= 1000 steps,
-    read from its run.h5 (open read-only while it runs); None if there is none."""
+    """Steps, saturation, own wall time (the whole, and that of the last <= 1000 steps) and parts
+    of a large batched run of scripts/large_domain.py (not redone here: it takes hours), read from
+    its run.h5, which may be open for writing by the run itself; None if there is none."""
     import h5py
     path = os.path.join(directory, "run.h5")
     if not os.path.exists(path):
         return None
     try:
         with h5py.File(path, "r", locking=False) as h5:
-            n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))
+            n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
             steps, wall = h5["series/step"][:], h5["series/wall_time"][:]
-            sat = float(h5["series/saturation"][-1])
-            perc = bool(h5.attrs.get("percolated", False))
-    except (OSError, KeyError):
+            out = dict(n=n, steps=int(steps[-1]), wall=float(wall[-1]),
+                       percolated=bool(h5.attrs.get("percolated", False)),
+                       saturation=float(h5["series/saturation"][-1]))
+    except (OSError, KeyError, IndexError):
         return None
     k = min(1000, len(steps) - 1)
-    return dict(n=n, steps=int(steps[-1]), saturation=sat, percolated=perc, wall=float(wall[-1]),
-                last_steps=k, last_wall=float(wall[-1] - wall[-1 - k]) if k > 0 else 0.0)
+    out.update(last_steps=k, last_wall=float(wall[-1] - wall[-1 - k]) if k > 0 else 0.0)
+    import large_domain                        # its log's parts, read as its document reads them
+    log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
+    out["parts"] = max(1, len(large_domain.parts_of(log)))
+    return out
 
 
 def fit(xs, ys):
@@ -584,7 +570,7 @@ def main() -> None:
             target(f"coupled 1024x1024 to percolation < 2 h on 2 ranks ({rule} step; estimate, not run)",
                    f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if w
                    else f"wall-time fit only: ~{e['wall_fit'] / 3600:.2g} h", w < 7200 if w else None)
-    mid = run_progress(args.mid_run)
+    mid = large_run(args.mid_run)
     if mid:
         name = (f"coupled {mid['n']}x{mid['n']} to percolation < 2 h on 2 ranks (the real run, "
                 f"{os.path.relpath(args.mid_run, ROOT)})")

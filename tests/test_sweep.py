@@ -1,6 +1,5 @@
 """hmpnm sweep: many cases in one mpirun, each exactly the lone run, continued after a stop."""
 import csv
-import json
 import os
 import signal
 import subprocess
@@ -9,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+
+from hmpnm_petsc import sweep
 
 from conftest import ENV, MPIRUN, ROOT, read_run, run_cli
 
@@ -120,9 +121,8 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # Signal once a case has finished: the sweep is well under way.  Its status file, not its
     # progress line, which comes every 10 s only: the whole sweep can end within that.
-    deadline = time.monotonic() + 300
-    while not any(json.loads(f.read_text()).get("status") == "finished"
-                  for f in (tmp_path / "cut").glob("**/status.json") if f.stat().st_size):
+    cases, deadline = sweep.load(str(path)).cases, time.monotonic() + 300
+    while not any(sweep.read_status(str(tmp_path / "cut"), c).get("status") == "finished" for c in cases):
         assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before a case finished"
         time.sleep(0.05)
     proc.send_signal(signum)                      # what a batch system sends before the limit

@@ -5,8 +5,8 @@ Two pressure systems of one lattice: one filled directly, one through setValuesC
 by kept CG solvers, with SOR and with Jacobi, whose matrix is refilled with new, diagonally changed
 and off-diagonal values between solves: Jacobi copies the diagonal at its set-up, which PETSc
 repeats only if the matrix's state says it changed, so a missed state change shows as other
-iterates; a block left unwritten (the off-process columns) shows in the values and the iterates.  Prints one JSON line
-(rank 0): whether the direct path is in use, the largest difference of the local CSR values, and
+iterates; a block left unwritten (the off-process columns) shows in the values and the iterates.
+Prints one JSON line (rank 0): whether the direct path is in use, the largest difference of the local CSR values, and
 the iteration counts and solution norms of both.
 """
 import json
@@ -46,7 +46,8 @@ its = {"direct": [], "plain": []}
 norms = {"direct": [], "plain": []}
 diff = 0.0
 for trial in range(3):
-    # An SPD matrix on the pattern: symmetric off-diagonal -1, a diagonal that dominates and changes.
+    # A symmetric matrix on the pattern: off-diagonal entries that change with the trial, a diagonal
+    # that dominates them and changes per entry.
     values = np.where(on_diag, 0.0, -(1.0 + 0.5 * trial))      # every entry changes between fills
     values[on_diag] = 10.0 * (1.0 + rng.random(on_diag.sum()))
     for name, pat in (("direct", direct), ("plain", plain)):
