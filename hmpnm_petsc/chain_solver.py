@@ -100,19 +100,22 @@ class _AxisChains:
         PETSc.Log.logFlops(5.0 * b.size)                      # L D L^T solve: 5 flops per entry
         return x.reshape(self.C, self.m, -1)
 
-    def set_up(self, diag, lower, upper) -> None:
-        """Factorise the segments and the reduced systems from the stiffness rows (owned node fields:
-        diagonal, coupling to the lower and to the upper neighbour along d)."""
-        D, Lo, Up = self.chains(diag), self.chains(lower), self.chains(upper)
+    def factorise(self, diag, upper) -> int:
+        """Factorise this rank's segments from the stiffness rows (owned node fields: diagonal and
+        coupling to the upper neighbour along d).  Returns LAPACK's info (0: positive definite)."""
+        D, Up = self.chains(diag), self.chains(upper)
         e = Up.copy()
         e[:, -1] = 0.0                                       # no coupling between chains, or across ranks
         self.df, self.ef, info = lapack.dpttrf(D.ravel(), e.ravel()[:-1])
         PETSc.Log.logFlops(3.0 * D.size)
-        if info != 0:
-            raise SolverError("mechanics chain solver", 0, "stiffness not positive definite",
-                              f"LAPACK dpttrf info {info} on axis {self.d}")
+        return int(info)
+
+    def couple(self, lower, upper) -> None:
+        """The reduced systems of the chains this rank solves (after :meth:`factorise` on every
+        rank of the line): couplings to the neighbouring ranks' end nodes."""
         if self.P == 1:
             return
+        Lo, Up = self.chains(lower), self.chains(upper)
         # Couplings to the neighbouring ranks' end nodes; none at the ends of the line.
         rhs = np.zeros((self.C, self.m, 2))
         if self.has_lo:
@@ -167,6 +170,7 @@ class ChainSolver:
         self.lat = lat
         self.axes = [_AxisChains(lat, d) for d in range(lat.dim)]
         self.rows = None
+        self.step = 0                    #: the step being solved (MechanicsSolver sets it; for errors)
         self.pc = None
         _LIVE.add(self)
 
@@ -184,9 +188,19 @@ class ChainSolver:
     # PETSc's python-PC interface
     def setUp(self, pc) -> None:
         if self.rows is None:
-            raise SolverError("mechanics chain solver", 0, "no stiffness", "set_rows() before the solve")
+            raise SolverError("mechanics chain solver", self.step, "no stiffness", "set_rows() before the solve")
+        diag, lower, upper = self.rows
+        infos = np.array([ax.factorise(diag, upper) for ax in self.axes], dtype=np.int64)
+        # All ranks decide together: one that stopped here alone would leave the others waiting in
+        # the transposes of couple() (a hang instead of an error).
+        worst = np.empty_like(infos)
+        self.lat.mpi.Allreduce(np.abs(infos), worst, op=MPI.MAX)
+        if worst.any():
+            axes = ", ".join("xyz"[d] for d in np.flatnonzero(worst))
+            raise SolverError("mechanics chain solver", self.step, "stiffness not positive definite",
+                              f"LAPACK dpttrf on the chains along {axes}, largest |info| {int(worst.max())}")
         for ax in self.axes:
-            ax.set_up(*self.rows)
+            ax.couple(lower, upper)
 
     def apply(self, pc, x: PETSc.Vec, y: PETSc.Vec) -> None:
         lat = self.lat

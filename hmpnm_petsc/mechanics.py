@@ -305,6 +305,8 @@ class MechanicsSolver:
         """Equilibrium under the pore pressure ``p`` (pore Vec) [Pa]; ``u`` (node Vec) [m] is the
         warm start and receives the solution."""
         self.step = step
+        if self.chain_solver is not None:
+            self.chain_solver.step = step
         self.u = u
         lat = self.lat
         self._p_pad = lat.padded(lat.da_pore, p)

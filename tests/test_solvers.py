@@ -80,6 +80,18 @@ def test_chain_solver_is_exact_across_ranks(np_, dim, n):
     assert max(out["procs"]) > 1
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("np_", [2, 3])
+def test_chain_solver_failure_on_one_rank_stops_every_rank(np_):
+    """A stiffness that is not positive definite on one rank only: every rank raises the same
+    SolverError, naming the step being solved, instead of the others hanging in the transposes."""
+    proc = run_mpi_script("chain_failure_case.py", [9], np_, timeout=120)
+    lines = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert sorted(r["rank"] for r in lines) == list(range(np_))
+    assert all(r["raised"] and r["step"] == 7 for r in lines)
+    assert len({r["message"] for r in lines}) == 1
+    assert "step 7: stiffness not positive definite" in lines[0]["message"]
+
 def _run(overrides, steps):
     cfg = Config.load(None, ["lattice.n=24", "lattice.seed=5", "output.progress_seconds=0"] + overrides)
     sim = Simulation(cfg, Lattice(cfg))
