@@ -254,6 +254,7 @@ class PressureSolver:
             raise SolverError("flow active set", step, "DIVERGED_ITS",
                               f"no stable set of open interface throats after {it} iterations")
 
+        self.system.forget()
         self.solver.schedule_rebuild(rebuilt, first_tight if first_tight is not None else its)
         # Interface inflows into non-full pores at the converged set (one-sided: max(0, .)), summed
         # per axis over the lower then the upper face.

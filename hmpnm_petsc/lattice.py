@@ -454,6 +454,24 @@ class FixedPattern:
             vals[self._long] = long_values
         self.load(self.values, mat)
 
+    def set_rows(self, rows: np.ndarray, slot_values) -> None:
+        """Write the values of some rows into :attr:`values` (not yet into PETSc: :meth:`load`).
+        ``rows``: sorted owned row indices; ``slot_values[k]``: one value per such row for slot k
+        (rows without the slot, and the long row, are ignored)."""
+        vals = self._values
+        for (dst, have), v in zip(self.slots, slot_values):
+            if have is None:
+                vals[dst[rows]] = v
+            else:
+                i = np.minimum(np.searchsorted(have, rows), max(len(have) - 1, 0))
+                hit = (have[i] == rows) if len(have) else np.zeros(len(rows), dtype=bool)
+                vals[dst[i[hit]]] = np.asarray(v)[hit]
+
+    def set_long(self, long_values) -> None:
+        """Write the long row's values into :attr:`values` (in its column order)."""
+        if len(self._long):
+            self._values[self._long] = long_values
+
     def load(self, values: np.ndarray, mat: PETSc.Mat | None = None) -> None:
         """Set and assemble the CSR ``values`` (this rank's, in the pattern's order), e.g. a copy of
         :attr:`values` taken earlier."""

@@ -30,6 +30,18 @@ def reference_conductance(cfg: Config) -> float:
     return float(math.pi * np.asarray(0.5 * cfg.a) ** 4 / (16.0 * cfg.a * cfg.fluids.mu_def))
 
 
+def _conductance(th, open_, d: int, idx=Ellipsis):
+    """Conductance [m^3/(s Pa)] of the throats along d (at ``idx`` of the padded throat arrays):
+    those that conduct whatever the active set, and open interface throats."""
+    return th.g_on[d][idx] + np.where(open_[d][idx], th.g[d][idx], 0.0)
+
+
+def _capillary_source(th, open_, d: int, idx=Ellipsis):
+    """g Pc [m^3/s] of the open interface throats along d, signed by their orientation (0 elsewhere)."""
+    pc = th.pc[d][idx]
+    return np.where(open_[d][idx], th.g[d][idx] * np.where(np.isfinite(pc), pc, 0.0) * th.orient[d][idx], 0.0)
+
+
 class PressureSystem:
     """Matrix, right-hand side and solution Vecs of the pressure problem on ``lat``.
 
@@ -61,6 +73,7 @@ class PressureSystem:
         self.g_ref = reference_conductance(cfg)
         self.b = self.mat.createVecLeft()
         self.x = lat.pore_vec()
+        self._kept = None                       # (inputs, open set) of the last assembly in this step
 
     def destroy(self) -> None:
         for obj in (self.mat, self.b, self.x):
@@ -99,7 +112,7 @@ class PressureSystem:
         self._ext_pos = pos[own]              # padded (k,) j, i of the inlet pore
         self._ext_slot = slots[own]
 
-    def _ext_values(self, g, cs, dirichlet):
+    def _ext_values(self, th, open_, dirichlet):
         """Conductance, capillary source (at the inlet side) and Dirichlet flag of each external
         throat, summed over ranks (each entry comes from exactly one rank, so the sum is exact)."""
         lat = self.lat
@@ -117,8 +130,9 @@ class PressureSystem:
             if side < 0:
                 face[:, ax] -= 1              # the throat on the lower face is stored one cell down
             nb[sel, ax] += side
-            gv[sel] = g[d][tuple(face.T)]
-            cv[sel] = side * cs[d][tuple(face.T)] if np.ndim(cs[d]) else 0.0
+            idx = tuple(face.T)
+            gv[sel] = _conductance(th, open_, d, idx)
+            cv[sel] = side * _capillary_source(th, open_, d, idx)
         out_g, out_c, out_d = np.zeros(m), np.zeros(m), np.zeros(m)
         out_g[self._ext_own] = gv
         out_c[self._ext_own] = cv
@@ -129,13 +143,34 @@ class PressureSystem:
         return out[:m], out[m:2 * m], out[2 * m:] > 0.5
 
     # ------------------------------------------------------------ assembly
-    def assemble(self, th, open_, dirichlet, value0, p_guess):
+    def assemble(self, th, open_, dirichlet, value0, p_guess) -> None:
         """Matrix and right-hand side for the throat data ``th`` (flow.Throats) and the open interface
         throats ``open_`` (one padded mask per axis); ``dirichlet`` and ``value0`` padded pore arrays
-        (p fixed to value0 where dirichlet), ``p_guess`` the warm start of the inlet rows."""
+        (p fixed to value0 where dirichlet), ``p_guess`` the warm start of the inlet rows.
+
+        Within one step only the open set changes from one active-set iteration to the next (the
+        same ``th``, ``dirichlet``, ``value0`` and ``p_guess``): then only the rows of the pores at
+        the throats that opened or closed are computed again, with the same operations in the
+        same order as a whole assembly, so the matrix and right-hand side are bit for bit those of
+        one (tests/test_solvers.py).  At N = 1024 the whole one is ~0.15 s per active-set
+        iteration on one rank, of 7-10 iterations per late batched step.  :meth:`forget` ends the
+        step (it drops the references to the step's arrays)."""
+        key = (th, dirichlet, value0, p_guess)
+        kept = self._kept
+        if kept is not None and all(a is b for a, b in zip(kept[0], key)):
+            self._assemble_changed(th, open_, dirichlet, value0, p_guess, kept[1])
+        else:
+            self._assemble_all(th, open_, dirichlet, value0, p_guess)
+        self._kept = (key, open_)
+
+    def forget(self) -> None:
+        """The next assembly is a whole one (the end of a step's pressure solve)."""
+        self._kept = None
+
+    def _assemble_all(self, th, open_, dirichlet, value0, p_guess) -> None:
         lat = self.lat
         dim = lat.dim
-        g = [th.g_on[d] + np.where(open_[d], th.g[d], 0.0) for d in range(dim)]
+        g = [_conductance(th, open_, d) for d in range(dim)]
         stencil = lat.stencil
         g_nb = [g[d][lat.face_lo(d) if side < 0 else lat.face_hi(d)] for d, side in stencil]
         d_nb = [dirichlet[lat.nb_lo(d) if side < 0 else lat.nb_hi(d)] for d, side in stencil]
@@ -149,8 +184,7 @@ class PressureSystem:
         vals.insert(self.centre, np.where(decoupled, self.g_ref, diag))
 
         # Capillary sources of open interface throats: b_full += g Pc, b_nonfull -= g Pc.
-        cs = [np.where(open_[d], th.g[d] * np.where(np.isfinite(th.pc[d]), th.pc[d], 0.0) * th.orient[d], 0.0)
-              for d in range(dim)]
+        cs = [_capillary_source(th, open_, d) for d in range(dim)]
         cap = cs[0][lat.face_hi(0)] - cs[0][lat.face_lo(0)]
         for d in range(1, dim):
             cap = cap + cs[d][lat.face_hi(d)] - cs[d][lat.face_lo(d)]
@@ -158,16 +192,74 @@ class PressureSystem:
         b = np.where(d_own, self.g_ref * lat.owned(value0),
                      np.where(inlet_own, self.g_ref * lat.owned(p_guess), cap))
 
-        g_x, cap_x, dir_x = self._ext_values(g, cs, dirichlet)
-        row = ()
-        if self.rep_local is not None:
-            # The super-node row, in the column order of its long row: [P_in, external neighbours].
-            row = np.concatenate([[g_x.sum()], np.where(dir_x, 0.0, -g_x)])
-            b[self.rep_local] = self.cfg.injection.rate + cap_x.sum()
+        row, b_rep = self._super_node(th, open_, dirichlet)
+        if b_rep is not None:
+            b[self.rep_local] = b_rep
         self.pattern.fill(vals, long_values=row)
         self.b.getArray()[:] = b.ravel()
         self.b.assemble()
-        return cs
+
+    def _super_node(self, th, open_, dirichlet):
+        """The super-node row's values, in the column order of its long row ([P_in, external
+        neighbours]), and its right-hand side; () and None on ranks without it.  Collective."""
+        g_x, cap_x, dir_x = self._ext_values(th, open_, dirichlet)
+        if self.rep_local is None:
+            return (), None
+        return (np.concatenate([[g_x.sum()], np.where(dir_x, 0.0, -g_x)]),
+                self.cfg.injection.rate + cap_x.sum())
+
+    def _assemble_changed(self, th, open_, dirichlet, value0, p_guess, before) -> None:
+        """Rows of the pores at the throats whose open state differs from ``before``."""
+        lat = self.lat
+        dim = lat.dim
+        rows = []
+        for d in range(dim):
+            ax = lat.np_axis(d)
+            changed = np.nonzero(open_[d] != before[d])         # padded coordinates of the throats
+            for side in (0, 1):                                  # the throat's lower, upper cell
+                cell = [c + (side if a == ax else 0) for a, c in enumerate(changed)]
+                inside = np.logical_and.reduce([(c >= 1) & (c <= n) for c, n in zip(cell, lat.shape)])
+                rows.append(np.ravel_multi_index([c[inside] - 1 for c in cell], lat.shape))
+        flat = np.unique(np.concatenate(rows)) if rows else np.zeros(0, dtype=np.int64)
+        R = np.unravel_index(flat, lat.shape)                      # owned coordinates
+        if flat.size:
+            def at(arr, along, d):
+                """``arr`` at the rows R shifted by ``along`` along axis d and by 1 across it."""
+                ax = lat.np_axis(d)
+                return arr[tuple(r + (along if a == ax else 1) for a, r in enumerate(R))]
+
+            def face(d, side):                         # throat coordinates of face_lo / face_hi
+                ax = lat.np_axis(d)
+                return tuple(r + ((1 if side > 0 else 0) if a == ax else 1) for a, r in enumerate(R))
+            stencil = lat.stencil
+            g_nb = [_conductance(th, open_, d, face(d, side)) for d, side in stencil]
+            d_nb = [at(dirichlet, 0 if side < 0 else 2, d) for d, side in stencil]
+            cell = tuple(r + 1 for r in R)
+            d_own = dirichlet[cell]
+            inlet_own = lat.inlet[cell]
+            decoupled = d_own | inlet_own
+            vals = [np.where(decoupled | dn, 0.0, -gk) for gk, dn in zip(g_nb, d_nb)]
+            diag = g_nb[0]
+            for gk in g_nb[1:]:                   # the order of assemble_all's additions
+                diag = diag + gk
+            vals.insert(self.centre, np.where(decoupled, self.g_ref, diag))
+            cs_hi = [_capillary_source(th, open_, d, face(d, 1)) for d in range(dim)]
+            cs_lo = [_capillary_source(th, open_, d, face(d, -1)) for d in range(dim)]
+            cap = cs_hi[0] - cs_lo[0]
+            for d in range(1, dim):
+                cap = cap + cs_hi[d] - cs_lo[d]
+            b = np.where(d_own, self.g_ref * value0[cell],
+                         np.where(inlet_own, self.g_ref * p_guess[cell], cap))
+            self.pattern.set_rows(flat, vals)
+        row, b_rep = self._super_node(th, open_, dirichlet)
+        self.pattern.set_long(row)
+        self.pattern.load(self.pattern.values)
+        barr = self.b.getArray()
+        if flat.size:
+            barr[flat] = b
+        if b_rep is not None:
+            barr[np.ravel_multi_index(self.rep_local, lat.shape)] = b_rep
+        self.b.assemble()
 
     def p_in(self, dirichlet, value0) -> float:
         """P_in from the super-node; set inlet and Dirichlet pores to their exact values (the KSP

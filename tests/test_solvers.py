@@ -92,6 +92,19 @@ def test_chain_solver_failure_on_one_rank_stops_every_rank(np_):
     assert len({r["message"] for r in lines}) == 1
     assert "step 7: stiffness not positive definite" in lines[0]["message"]
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("np_", [1, 2, 3])
+def test_assembly_of_changed_rows_is_the_whole_assembly(np_):
+    """Within a step only the rows at the throats that opened or closed are assembled again: the
+    CSR values, PETSc's matrix and the right-hand side equal a whole assembly bit for bit, for open
+    sets that add and drop throats (the super-node's own throats among them, on the initial state),
+    with one whole assembly per classification."""
+    out = json.loads(run_mpi_script("incremental_assembly_case.py", [24], np_).stdout.strip().splitlines()[-1])
+    assert out["whole_assemblies"] == 2
+    assert all(s["values"] and s["matrix"] and s["rhs"] for s in out["sets"])
+    changed = [s["changed_entries"] for s in out["sets"]]
+    assert changed[2] == changed[8] == 0 and min(changed[1:2] + changed[3:8] + changed[9:]) > 0
+
 def _run(overrides, steps):
     cfg = Config.load(None, ["lattice.n=24", "lattice.seed=5", "output.progress_seconds=0"] + overrides)
     sim = Simulation(cfg, Lattice(cfg))
