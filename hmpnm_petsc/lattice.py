@@ -112,6 +112,7 @@ class Lattice:
         self.cfg = cfg
         self.comm = comm
         self.mpi = comm.tompi4py()
+        self.serial = comm.getSize() == 1        #: one rank: the reductions below are the local values
         n = self.n = cfg.lattice.n
         dim = self.dim = cfg.lattice.dim
         self.a = cfg.a
@@ -315,15 +316,22 @@ class Lattice:
         """Owned block plus a one-cell halo (ghost values inside the lattice, ``fill`` outside)."""
         lvec = self._lvec[id(da)]
         da.globalToLocal(gvec, lvec)
+        dof, local_shape, shape, where = self._cached(("padded", id(da)), lambda: self._padded_layout(da))
+        out = np.full(shape, fill, dtype=float)
+        out[where] = lvec.getArray(readonly=True).reshape(local_shape)
+        return out[..., 0] if dof == 1 else out
+
+    @staticmethod
+    def _padded_layout(da: PETSc.DMDA):
+        """Shapes of the ghosted local array and of the padded block, and where the first sits in
+        the second (a ghost exchange is asked for ~17 times per step: built once per DM)."""
         dof = da.getDof()
         gcorner, gsize = da.getGhostCorners()
         rng = da.getRanges()
-        local = lvec.getArray(readonly=True).reshape(tuple(reversed(gsize)) + (dof,))
-        out = np.full(tuple(e - s + 2 for s, e in reversed(rng)) + (dof,), fill, dtype=float)
         where = tuple(slice(g - (s - 1), g - (s - 1) + w)
                       for g, w, (s, e) in zip(reversed(gcorner), reversed(gsize), reversed(rng)))
-        out[where] = local
-        return out[..., 0] if dof == 1 else out
+        return (dof, tuple(reversed(gsize)) + (dof,), tuple(e - s + 2 for s, e in reversed(rng)) + (dof,),
+                where + (slice(None),))
 
     # ---------------------------------------------------------------- disorder
     def initial_apertures(self) -> tuple[np.ndarray, ...]:
@@ -341,29 +349,36 @@ class Lattice:
         return tuple(out)
 
     # ---------------------------------------------------------------- reductions
+    # On one rank each is the local value itself (the same number an allreduce would return):
+    # ~20 of them per step, a few microseconds each through mpi4py.
     def sum(self, value) -> float:
-        return self.mpi.allreduce(float(value))
+        return float(value) if self.serial else self.mpi.allreduce(float(value))
 
     def isum(self, value) -> int:
-        return self.mpi.allreduce(int(value))
+        return int(value) if self.serial else self.mpi.allreduce(int(value))
 
     def max(self, value) -> float:
-        return self.mpi.allreduce(float(value), op=_MPI().MAX)
+        return float(value) if self.serial else self.mpi.allreduce(float(value), op=_MPI().MAX)
 
     def min(self, value) -> float:
-        return self.mpi.allreduce(float(value), op=_MPI().MIN)
+        return float(value) if self.serial else self.mpi.allreduce(float(value), op=_MPI().MIN)
 
     def any(self, flag) -> bool:
-        return bool(self.mpi.allreduce(bool(flag), op=_MPI().LOR))
+        return bool(flag) if self.serial else bool(self.mpi.allreduce(bool(flag), op=_MPI().LOR))
 
     def all_of(self, flags: np.ndarray) -> np.ndarray:
         """Element-wise logical AND of a boolean array of the same length on every rank."""
+        local = np.ascontiguousarray(flags, dtype=np.int32)
+        if self.serial:
+            return local.astype(bool)
         out = np.empty(len(flags), dtype=np.int32)
-        self.mpi.Allreduce(np.ascontiguousarray(flags, dtype=np.int32), out, op=_MPI().MIN)
+        self.mpi.Allreduce(local, out, op=_MPI().MIN)
         return out.astype(bool)
 
     def minloc(self, value: float, index: int) -> tuple[float, int]:
         """Global minimum of ``(value, index)`` pairs, ties broken by the lower index."""
+        if self.serial:
+            return float(value), int(index)
         pairs = self.mpi.allgather((float(value), int(index)))
         return min(pairs)
 

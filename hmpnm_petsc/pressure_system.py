@@ -111,16 +111,12 @@ class PressureSystem:
         self._ext_own = own
         self._ext_pos = pos[own]              # padded (k,) j, i of the inlet pore
         self._ext_slot = slots[own]
-
-    def _ext_values(self, th, open_, dirichlet):
-        """Conductance, capillary source (at the inlet side) and Dirichlet flag of each external
-        throat, summed over ranks (each entry comes from exactly one rank, so the sum is exact)."""
-        lat = self.lat
-        m = len(self.ext)
+        # Per stencil slot: which external throats, their axis and side, and where they sit in the
+        # padded throat arrays (the throat on a lower face is stored one cell down); and the
+        # padded cell of each one's outer neighbour.
         pos, slots = self._ext_pos, self._ext_slot
-        gv = np.zeros(len(slots))
-        cv = np.zeros(len(slots))
         nb = pos.copy()
+        self._ext_faces = []
         for slot, (d, side) in enumerate(lat.stencil):
             sel = slots == slot
             if not sel.any():
@@ -128,15 +124,25 @@ class PressureSystem:
             ax = lat.np_axis(d)
             face = pos[sel].copy()
             if side < 0:
-                face[:, ax] -= 1              # the throat on the lower face is stored one cell down
+                face[:, ax] -= 1
             nb[sel, ax] += side
-            idx = tuple(face.T)
+            self._ext_faces.append((sel, d, side, tuple(face.T)))
+        self._ext_nb = tuple(nb.T)
+
+    def _ext_values(self, th, open_, dirichlet):
+        """Conductance, capillary source (at the inlet side) and Dirichlet flag of each external
+        throat, summed over ranks (each entry comes from exactly one rank, so the sum is exact)."""
+        lat = self.lat
+        m = len(self.ext)
+        gv = np.zeros(len(self._ext_slot))
+        cv = np.zeros(len(self._ext_slot))
+        for sel, d, side, idx in self._ext_faces:
             gv[sel] = _conductance(th, open_, d, idx)
             cv[sel] = side * _capillary_source(th, open_, d, idx)
         out_g, out_c, out_d = np.zeros(m), np.zeros(m), np.zeros(m)
         out_g[self._ext_own] = gv
         out_c[self._ext_own] = cv
-        out_d[self._ext_own] = dirichlet[tuple(nb.T)] if len(slots) else []
+        out_d[self._ext_own] = dirichlet[self._ext_nb] if len(self._ext_slot) else []
         packed = np.concatenate([out_g, out_c, out_d])
         out = np.empty_like(packed)
         lat.mpi.Allreduce(packed, out)
