@@ -159,7 +159,7 @@ class PressureSystem:
         the throats that opened or closed are computed again, with the same operations in the
         same order as a whole assembly, so the matrix and right-hand side are bit for bit those of
         one (tests/test_solvers.py).  At N = 1024 the whole one is ~0.15 s per active-set
-        iteration on one rank, of 7-10 iterations per late batched step.  :meth:`forget` ends the
+        iteration on one rank, of 6-10 iterations per late batched step.  :meth:`forget` ends the
         step (it drops the references to the step's arrays)."""
         key = (th, dirichlet, value0, p_guess)
         kept = self._kept
@@ -226,7 +226,7 @@ class PressureSystem:
                 cell = [c + (side if a == ax else 0) for a, c in enumerate(changed)]
                 inside = np.logical_and.reduce([(c >= 1) & (c <= n) for c, n in zip(cell, lat.shape)])
                 rows.append(np.ravel_multi_index([c[inside] - 1 for c in cell], lat.shape))
-        flat = np.unique(np.concatenate(rows)) if rows else np.zeros(0, dtype=np.int64)
+        flat = np.unique(np.concatenate(rows))
         R = np.unravel_index(flat, lat.shape)                      # owned coordinates
         if flat.size:
             def at(arr, along, d):

@@ -93,13 +93,13 @@ def test_chain_solver_failure_on_one_rank_stops_every_rank(np_):
     assert "step 7: stiffness not positive definite" in lines[0]["message"]
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("np_", [1, 2, 3])
-def test_assembly_of_changed_rows_is_the_whole_assembly(np_):
+@pytest.mark.parametrize("np_, dim, n", [(1, 2, 24), (2, 2, 24), (3, 2, 24), (1, 3, 10), (2, 3, 10)])
+def test_assembly_of_changed_rows_is_the_whole_assembly(np_, dim, n):
     """Within a step only the rows at the throats that opened or closed are assembled again: the
     CSR values, PETSc's matrix and the right-hand side equal a whole assembly bit for bit, for open
     sets that add and drop throats (the super-node's own throats among them, on the initial state),
     with one whole assembly per classification."""
-    out = json.loads(run_mpi_script("incremental_assembly_case.py", [24], np_).stdout.strip().splitlines()[-1])
+    out = json.loads(run_mpi_script("incremental_assembly_case.py", [n, dim], np_).stdout.strip().splitlines()[-1])
     assert out["whole_assemblies"] == 2
     assert all(s["values"] and s["matrix"] and s["rhs"] for s in out["sets"])
     changed = [s["changed_entries"] for s in out["sets"]]

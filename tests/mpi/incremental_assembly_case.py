@@ -1,7 +1,8 @@
 """The pressure system assembled for the changed rows only against a whole assembly (run under
 mpirun by test_solvers.py).
 
-One throat classification of a lattice with a disc of full pores around the inlet, and a sequence
+One throat classification of a lattice (square or cubic) with a disc (a cylinder) of full pores
+around the inlet, and a sequence
 of open sets of its interface throats, each a different selection by global throat number (so
 that every rank's halo copies agree).  One PressureSystem assembles the sequence (the first
 whole, the rest for the changed rows only); for each open set a fresh PressureSystem assembles it
@@ -19,8 +20,8 @@ from hmpnm_petsc.config import Config
 from hmpnm_petsc.lattice import Lattice
 from hmpnm_petsc.pressure_system import PressureSystem
 
-n = int(sys.argv[1])
-cfg = Config.load(None, [f"lattice.n={n}"])
+n, dim = int(sys.argv[1]), int(sys.argv[2])
+cfg = Config.load(None, [f"lattice.n={n}", f"lattice.dim={dim}"])
 lat = Lattice(cfg)
 x, y = (c - (n - 1) / 2.0 for c in lat.coords[:2])
 trapped = np.zeros(x.shape, dtype=bool)
