@@ -110,18 +110,22 @@ class _AxisChains:
         PETSc.Log.logFlops(3.0 * D.size)
         return int(info)
 
+    def segment_ends(self, field: np.ndarray, last: bool) -> np.ndarray:
+        """(C,) component d of an owned node field at the first (or last) node of every segment,
+        in the order of :meth:`chains` (without copying the whole field)."""
+        return np.moveaxis(field[..., self.d], self.axis, -1)[..., -1 if last else 0].reshape(self.C)
+
     def couple(self, lower, upper) -> None:
         """The reduced systems of the chains this rank solves (after :meth:`factorise` on every
         rank of the line): couplings to the neighbouring ranks' end nodes."""
         if self.P == 1:
             return
-        Lo, Up = self.chains(lower), self.chains(upper)
         # Couplings to the neighbouring ranks' end nodes; none at the ends of the line.
         rhs = np.zeros((self.C, self.m, 2))
         if self.has_lo:
-            rhs[:, 0, 0] = Lo[:, 0]
+            rhs[:, 0, 0] = self.segment_ends(lower, last=False)
         if self.has_hi:
-            rhs[:, -1, 1] = Up[:, -1]
+            rhs[:, -1, 1] = self.segment_ends(upper, last=True)
         vw = self._local_solve(rhs)
         self.v, self.w = vw[..., 0], vw[..., 1]
         ends = self._to_solvers(np.stack([self.v[:, 0], self.v[:, -1], self.w[:, 0], self.w[:, -1]], axis=1))

@@ -174,30 +174,7 @@ class PressureSystem:
         self._kept = None
 
     def _assemble_all(self, th, open_, dirichlet, value0, p_guess) -> None:
-        lat = self.lat
-        dim = lat.dim
-        g = [_conductance(th, open_, d) for d in range(dim)]
-        stencil = lat.stencil
-        g_nb = [g[d][lat.face_lo(d) if side < 0 else lat.face_hi(d)] for d, side in stencil]
-        d_nb = [dirichlet[lat.nb_lo(d) if side < 0 else lat.nb_hi(d)] for d, side in stencil]
-        d_own = lat.owned(dirichlet)
-        inlet_own = lat.owned(lat.inlet)
-        decoupled = d_own | inlet_own
-        vals = [np.where(decoupled | dn, 0.0, -gk) for gk, dn in zip(g_nb, d_nb)]
-        diag = g_nb[0]
-        for gk in g_nb[1:]:                   # one fixed order of addition (the stencil's)
-            diag = diag + gk
-        vals.insert(self.centre, np.where(decoupled, self.g_ref, diag))
-
-        # Capillary sources of open interface throats: b_full += g Pc, b_nonfull -= g Pc.
-        cs = [_capillary_source(th, open_, d) for d in range(dim)]
-        cap = cs[0][lat.face_hi(0)] - cs[0][lat.face_lo(0)]
-        for d in range(1, dim):
-            cap = cap + cs[d][lat.face_hi(d)] - cs[d][lat.face_lo(d)]
-        # Decoupled inlet rows take the warm-start value, so they start with zero residual.
-        b = np.where(d_own, self.g_ref * lat.owned(value0),
-                     np.where(inlet_own, self.g_ref * lat.owned(p_guess), cap))
-
+        vals, b = self._row_values(th, open_, dirichlet, value0, p_guess)
         row, b_rep = self._super_node(th, open_, dirichlet)
         if b_rep is not None:
             b[self.rep_local] = b_rep
@@ -205,21 +182,11 @@ class PressureSystem:
         self.b.getArray()[:] = b.ravel()
         self.b.assemble()
 
-    def _super_node(self, th, open_, dirichlet):
-        """The super-node row's values, in the column order of its long row ([P_in, external
-        neighbours]), and its right-hand side; () and None on ranks without it.  Collective."""
-        g_x, cap_x, dir_x = self._ext_values(th, open_, dirichlet)
-        if self.rep_local is None:
-            return (), None
-        return (np.concatenate([[g_x.sum()], np.where(dir_x, 0.0, -g_x)]),
-                self.cfg.injection.rate + cap_x.sum())
-
     def _assemble_changed(self, th, open_, dirichlet, value0, p_guess, before) -> None:
         """Rows of the pores at the throats whose open state differs from ``before``."""
         lat = self.lat
-        dim = lat.dim
         rows = []
-        for d in range(dim):
+        for d in range(lat.dim):
             ax = lat.np_axis(d)
             changed = np.nonzero(open_[d] != before[d])         # padded coordinates of the throats
             for side in (0, 1):                                  # the throat's lower, upper cell
@@ -227,35 +194,9 @@ class PressureSystem:
                 inside = np.logical_and.reduce([(c >= 1) & (c <= n) for c, n in zip(cell, lat.shape)])
                 rows.append(np.ravel_multi_index([c[inside] - 1 for c in cell], lat.shape))
         flat = np.unique(np.concatenate(rows))
-        R = np.unravel_index(flat, lat.shape)                      # owned coordinates
         if flat.size:
-            def at(arr, along, d):
-                """``arr`` at the rows R shifted by ``along`` along axis d and by 1 across it."""
-                ax = lat.np_axis(d)
-                return arr[tuple(r + (along if a == ax else 1) for a, r in enumerate(R))]
-
-            def face(d, side):                         # throat coordinates of face_lo / face_hi
-                ax = lat.np_axis(d)
-                return tuple(r + ((1 if side > 0 else 0) if a == ax else 1) for a, r in enumerate(R))
-            stencil = lat.stencil
-            g_nb = [_conductance(th, open_, d, face(d, side)) for d, side in stencil]
-            d_nb = [at(dirichlet, 0 if side < 0 else 2, d) for d, side in stencil]
-            cell = tuple(r + 1 for r in R)
-            d_own = dirichlet[cell]
-            inlet_own = lat.inlet[cell]
-            decoupled = d_own | inlet_own
-            vals = [np.where(decoupled | dn, 0.0, -gk) for gk, dn in zip(g_nb, d_nb)]
-            diag = g_nb[0]
-            for gk in g_nb[1:]:                   # the order of assemble_all's additions
-                diag = diag + gk
-            vals.insert(self.centre, np.where(decoupled, self.g_ref, diag))
-            cs_hi = [_capillary_source(th, open_, d, face(d, 1)) for d in range(dim)]
-            cs_lo = [_capillary_source(th, open_, d, face(d, -1)) for d in range(dim)]
-            cap = cs_hi[0] - cs_lo[0]
-            for d in range(1, dim):
-                cap = cap + cs_hi[d] - cs_lo[d]
-            b = np.where(d_own, self.g_ref * value0[cell],
-                         np.where(inlet_own, self.g_ref * p_guess[cell], cap))
+            vals, b = self._row_values(th, open_, dirichlet, value0, p_guess,
+                                       np.unravel_index(flat, lat.shape))
             self.pattern.set_rows(flat, vals)
         row, b_rep = self._super_node(th, open_, dirichlet)
         self.pattern.set_long(row)
@@ -266,6 +207,65 @@ class PressureSystem:
         if b_rep is not None:
             barr[np.ravel_multi_index(self.rep_local, lat.shape)] = b_rep
         self.b.assemble()
+
+    def _row_values(self, th, open_, dirichlet, value0, p_guess, rows=None):
+        """Slot values and right-hand side of every owned row (``rows`` None: views of the padded
+        arrays through the lattice's index ranges) or of the owned rows ``rows`` (numpy-order
+        coordinate arrays: the same index ranges shifted to those rows).  One formula for both, so
+        that an assembly of the changed rows is a whole one's bit for bit.  The super-node row is
+        :meth:`_super_node`'s."""
+        lat = self.lat
+        dim = lat.dim
+        if rows is None:
+            def pick(where):
+                return where
+            g = [_conductance(th, open_, d) for d in range(dim)]
+            cs = [_capillary_source(th, open_, d) for d in range(dim)]
+
+            def g_at(d, where):
+                return g[d][where]
+
+            def cs_at(d, where):
+                return cs[d][where]
+        else:
+            def pick(where):                  # a range's start, shifted to each of the rows
+                return tuple(r + s.start for r, s in zip(rows, where))
+
+            def g_at(d, where):
+                return _conductance(th, open_, d, pick(where))
+
+            def cs_at(d, where):
+                return _capillary_source(th, open_, d, pick(where))
+        stencil = lat.stencil
+        g_nb = [g_at(d, lat.face_lo(d) if side < 0 else lat.face_hi(d)) for d, side in stencil]
+        d_nb = [dirichlet[pick(lat.nb_lo(d) if side < 0 else lat.nb_hi(d))] for d, side in stencil]
+        own = pick((slice(1, -1),) * dim)                      # lat.owned
+        d_own = dirichlet[own]
+        inlet_own = lat.inlet[own]
+        decoupled = d_own | inlet_own
+        vals = [np.where(decoupled | dn, 0.0, -gk) for gk, dn in zip(g_nb, d_nb)]
+        diag = g_nb[0]
+        for gk in g_nb[1:]:                   # one fixed order of addition (the stencil's)
+            diag = diag + gk
+        vals.insert(self.centre, np.where(decoupled, self.g_ref, diag))
+
+        # Capillary sources of open interface throats: b_full += g Pc, b_nonfull -= g Pc.
+        cap = cs_at(0, lat.face_hi(0)) - cs_at(0, lat.face_lo(0))
+        for d in range(1, dim):
+            cap = cap + cs_at(d, lat.face_hi(d)) - cs_at(d, lat.face_lo(d))
+        # Decoupled inlet rows take the warm-start value, so they start with zero residual.
+        b = np.where(d_own, self.g_ref * value0[own],
+                     np.where(inlet_own, self.g_ref * p_guess[own], cap))
+        return vals, b
+
+    def _super_node(self, th, open_, dirichlet):
+        """The super-node row's values, in the column order of its long row ([P_in, external
+        neighbours]), and its right-hand side; () and None on ranks without it.  Collective."""
+        g_x, cap_x, dir_x = self._ext_values(th, open_, dirichlet)
+        if self.rep_local is None:
+            return (), None
+        return (np.concatenate([[g_x.sum()], np.where(dir_x, 0.0, -g_x)]),
+                self.cfg.injection.rate + cap_x.sum())
 
     def p_in(self, dirichlet, value0) -> float:
         """P_in from the super-node; set inlet and Dirichlet pores to their exact values (the KSP

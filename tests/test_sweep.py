@@ -118,7 +118,9 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     _sweep(path, tmp_path / "whole", 2)
     cmd = MPIRUN + ["-n", "2", sys.executable, "-m", "hmpnm_petsc.cli", "sweep", str(path), "--output",
                     str(tmp_path / "cut")]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # Its output to a file: a pipe nobody reads while the test waits could fill and stall the sweep.
+    log = open(tmp_path / "cut.log", "w")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=log, stderr=subprocess.STDOUT, text=True)
     # Signal once a case has finished: the sweep is well under way.  Its status file, not its
     # progress line, which comes every 10 s only: the whole sweep can end within that.
     cases, deadline = sweep.load(str(path)).cases, time.monotonic() + 300
@@ -126,7 +128,9 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
         assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before a case finished"
         time.sleep(0.05)
     proc.send_signal(signum)                      # what a batch system sends before the limit
-    text = proc.communicate(timeout=300)[0]
+    proc.wait(timeout=300)
+    log.close()
+    text = (tmp_path / "cut.log").read_text()
     # mpirun forwards both; it returns the ranks' 4 after SIGUSR1, its own 1 after SIGTERM (README).
     assert proc.returncode == (4 if signum == signal.SIGUSR1 else 1), text
     assert "sweep stopped before its end" in text or signum == signal.SIGTERM, text
