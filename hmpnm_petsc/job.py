@@ -270,9 +270,12 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
     else:
         state = State.initial(lat)
         restored = load_state(ckpt, lat, state)
-        probe = Simulation(cfg, lat, None, state=state, series=restored["series"], say=say)
-        probe.restore_flags(restored["flags"])
-        if probe.finished():
+        # One Simulation, built before its writer: a second one (a probe for finished()) cost
+        # ~120 MiB per rank at N = 1024 that its destroy() did not give back to the system.
+        sim = Simulation(cfg, lat, None, state=state, series=restored["series"],
+                         wall_offset=restored["wall_time"], say=say)
+        sim.restore_flags(restored["flags"])
+        if sim.finished():
             say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
                 f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
             run_h5 = os.path.join(outdir, "run.h5")
@@ -282,20 +285,17 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
                 # end: the checkpoint holds the series and the final state.
                 writer = Writer(outdir, cfg, lat, resume_step=None if state_of_file == "missing" else state.step)
                 writer.restore_series(restored["series"])
-                probe.writer = writer
+                sim.writer = writer
                 if writer.created:
-                    writer.initial(probe)
-                writer.close(probe)
+                    writer.initial(sim)
+                writer.close(sim)
                 say(f"hmpnm: {'rebuilt' if writer.created else 'completed'} {run_h5} (series and final fields) "
                     f"from {ckpt}")
-            probe.destroy()
+            sim.destroy()
             return EXIT_OK
-        probe.destroy(state_too=False)           # the state goes on in the simulation below
         writer = Writer(outdir, cfg, lat, resume_step=state.step)
         writer.restore_series(restored["series"])
-        sim = Simulation(cfg, lat, writer, state=state, series=restored["series"],
-                         wall_offset=restored["wall_time"], say=say)
-        sim.restore_flags(restored["flags"])
+        sim.writer = writer
         if writer.created:
             writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
         # Checkpoints after this one belong to the abandoned continuation: never restart from them.
@@ -306,6 +306,7 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
         sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
         sim.flow.x.assemble()
         restore_flow_memory(sim.flow, lat, restored["flow_memory"])
+        del restored                              # the checkpoint's arrays, no longer needed
         say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
     grid = f" (process grid {' x '.join(map(str, lat.procs))})" if comm.Get_size() > 1 else ""
     say(f"hmpnm: {' x '.join([str(cfg.lattice.n)] * cfg.lattice.dim)} pores on {comm.Get_size()} rank(s){grid}, "
