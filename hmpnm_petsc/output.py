@@ -61,19 +61,26 @@ def aperture_blocks(lat, rvec, suffix="") -> dict:
     return out
 
 
-def open_h5(path: str, mode: str, comm):
+def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):
     """Open an HDF5 file for collective use: mpio driver when several ranks run and h5py has MPI,
     else on rank 0 only (other ranks get None).  Returns (handle, gather) where gather says that
     blocks must be sent to rank 0.
 
     HDF5's own file locking is off: a reader (``hmpnm info``, ParaView) that holds run.h5 open
     would otherwise make the job's next write fail, and MPI-IO takes no HDF5 lock anyway.  Two
-    writers are kept apart by the run directory's lock (rundir.py)."""
+    writers are kept apart by the run directory's lock (rundir.py).
+
+    ``reuse_freed_space`` (for a file created with mode "w" that later drops data: run.h5) keeps
+    HDF5's free-space records in the file, so that space freed in one open (the "final" fields of
+    a stopped run, deleted when it is restarted) is reused by a later open.  Without them HDF5
+    forgets freed space at close: the 1024 x 1024 run's run.h5, stopped and restarted a dozen
+    times, held 345 MB of data in 832 MB.  Such a file needs HDF5 >= 1.10 to read."""
     size, rank = comm.Get_size(), comm.Get_rank()
     parallel = size > 1 and h5py.get_config().mpi
+    create = dict(fs_strategy="fsm", fs_persist=True, fs_threshold=1) if reuse_freed_space and mode == "w" else {}
     if parallel:
-        return h5py.File(path, mode, driver="mpio", comm=comm, locking=False), False
-    return (h5py.File(path, mode, locking=False) if rank == 0 else None), size > 1
+        return h5py.File(path, mode, driver="mpio", comm=comm, locking=False, **create), False
+    return (h5py.File(path, mode, locking=False, **create) if rank == 0 else None), size > 1
 
 
 def _hyperslab(ranges) -> tuple:
@@ -264,7 +271,7 @@ class Writer:
     @contextmanager
     def _file(self, mode: str = "a"):
         with _EV_OUTPUT:
-            h5, self.gather = open_h5(self.path, mode, self.comm)
+            h5, self.gather = open_h5(self.path, mode, self.comm, reuse_freed_space=True)
             try:
                 yield h5
             finally:

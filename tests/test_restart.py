@@ -50,6 +50,12 @@ def test_restart_same_ranks_is_exact(runs, tmp_path):
     np.testing.assert_array_equal(fc["final"]["saturation"], ff["final"]["saturation"])
     np.testing.assert_array_equal(fc["final"]["displacement"], ff["final"]["displacement"])
     assert sorted(fc) == sorted(ff)                          # the same snapshots, none duplicated
+    # The first part's "final" fields, deleted by the restart, leave no dead space behind: the
+    # continued run.h5 is no larger than the uninterrupted one by anything like one snapshot.
+    with h5py.File(part / "run.h5", "r") as h5:
+        final = sum(ds.id.get_storage_size() for ds in h5["fields/final"].values())
+    grown = os.path.getsize(part / "run.h5") - os.path.getsize(runs / "full" / "run.h5")
+    assert grown < final / 2, (grown, final)
 
 
 def test_restart_other_rank_count(runs, tmp_path):
