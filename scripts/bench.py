@@ -237,6 +237,30 @@ def large_run(directory: str) -> dict | None:
     return out
 
 
+def restart_memory(directory: str, steps: int = 3, ranks: int = 2) -> dict | None:
+    """Peak resident memory of all ranks [bytes] over ``steps`` steps restarted from the newest
+    checkpoint of a large run (the real run's late state: its open set, trapped clusters and
+    preconditioner, and what a restart loads), as the job itself reports it; None without a
+    checkpoint.  Written into a scratch directory: the run's own directory is not touched."""
+    import glob
+    ckpts = sorted(glob.glob(os.path.join(directory, "checkpoints", "ckpt_*.h5")))
+    if not ckpts:
+        return None
+    ckpt = ckpts[-1]
+    step = int(re.search(r"ckpt_(\d+)\.h5$", ckpt).group(1))
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = bench_flow.MPIRUN + ["-n", str(ranks), PY, "-m", "hmpnm_petsc.cli", "run", "--restart", ckpt,
+                                   "--output", os.path.join(tmp, "run"), "--set", f"run.max_steps={step + steps}",
+                                   "--set", "checkpoint.at_end=false", "--set", "checkpoint.every_seconds=0"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    m = re.search(r"peak memory (\d+) MiB", proc.stdout)
+    if proc.returncode != 0 or not m:
+        print(f"restart memory: {' '.join(cmd)} failed:\n{proc.stdout[-2000:]}{proc.stderr[-2000:]}", file=sys.stderr)
+        return None
+    n = int(re.search(r"(\d+) x \d+ pores", proc.stdout).group(1))
+    return dict(n=n, step=step, steps=steps, ranks=ranks, rss=int(m.group(1)) * 2**20)
+
+
 def fit(xs, ys):
     import numpy as np
     k, c = np.polyfit(np.log(xs), np.log(ys), 1)
@@ -549,6 +573,11 @@ def main() -> None:
         target(f"<= 2 KB memory per pore at N=1024 (all ranks, {rr['ranks']} rank(s))",
                f"{rr['rss'] / 1024**2:.0f} B/pore",
                rr["rss"] / 1024**2 <= 2048)
+    late = restart_memory(args.mid_run) if not args.quick else None
+    if late:
+        target(f"<= 2 KB memory per pore at N={late['n']} late in the real run (all ranks, {late['ranks']} "
+               f"rank(s), {late['steps']} steps restarted from its step {late['step']}, the restart included)",
+               f"{late['rss'] / late['n'] ** 2:.0f} B/pore", late["rss"] / late["n"] ** 2 <= 2048)
     ref = [r for r in perc if r["n"] == 50 and r["rule"] == "event"]
     target("reference case (50x50) to percolation < 20 s (2 ranks)",
            f"{ref[0]['wall']:.1f} s ({ref[0]['steps']} steps)" if ref else "-",
