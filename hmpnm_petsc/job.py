@@ -262,52 +262,60 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
     comm = lat.mpi
     say = console.say
     jobs = JobControl(cfg, outdir, walltime, start=start, tick=tick)
-    if ckpt is None:
-        writer = Writer(outdir, cfg, lat)
-        sim = Simulation(cfg, lat, writer, say=say)
-        writer.initial(sim)
-        jobs.checkpoint(sim)                  # step 0: a run killed at once can still be restarted
-    else:
-        state = State.initial(lat)
-        restored = load_state(ckpt, lat, state)
-        # One Simulation, built before its writer: a second one (a probe for finished()) cost
-        # ~120 MiB per rank at N = 1024 that its destroy() did not give back to the system.
-        sim = Simulation(cfg, lat, None, state=state, series=restored["series"],
-                         wall_offset=restored["wall_time"], say=say)
-        sim.restore_flags(restored["flags"])
-        if sim.finished():
-            say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
-                f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
-            run_h5 = os.path.join(outdir, "run.h5")
-            state_of_file = comm.bcast(_completeness(run_h5, state.step) if comm.Get_rank() == 0 else None, root=0)
-            if state_of_file != "complete":
-                # Moved aside as damaged, deleted, or cut short between the last checkpoint and its
-                # end: the checkpoint holds the series and the final state.
-                writer = Writer(outdir, cfg, lat, resume_step=None if state_of_file == "missing" else state.step)
-                writer.restore_series(restored["series"])
-                sim.writer = writer
-                if writer.created:
-                    writer.initial(sim)
-                writer.close(sim)
-                say(f"hmpnm: {'rebuilt' if writer.created else 'completed'} {run_h5} (series and final fields) "
-                    f"from {ckpt}")
+    sim = None
+    try:
+        if ckpt is None:
+            writer = Writer(outdir, cfg, lat)
+            sim = Simulation(cfg, lat, writer, say=say)
+            writer.initial(sim)
+            jobs.checkpoint(sim)                  # step 0: a run killed at once can still be restarted
+        else:
+            state = State.initial(lat)
+            restored = load_state(ckpt, lat, state)
+            # One Simulation, built before its writer: a second one (a probe for finished()) cost
+            # ~120 MiB per rank at N = 1024 that its destroy() did not give back to the system.
+            sim = Simulation(cfg, lat, None, state=state, series=restored["series"],
+                             wall_offset=restored["wall_time"], say=say)
+            sim.restore_flags(restored["flags"])
+            if sim.finished():
+                say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
+                    f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
+                run_h5 = os.path.join(outdir, "run.h5")
+                state_of_file = comm.bcast(_completeness(run_h5, state.step) if comm.Get_rank() == 0 else None, root=0)
+                if state_of_file != "complete":
+                    # Moved aside as damaged, deleted, or cut short between the last checkpoint and its
+                    # end: the checkpoint holds the series and the final state.
+                    writer = Writer(outdir, cfg, lat, resume_step=None if state_of_file == "missing" else state.step)
+                    writer.restore_series(restored["series"])
+                    sim.writer = writer
+                    if writer.created:
+                        writer.initial(sim)
+                    writer.close(sim)
+                    say(f"hmpnm: {'rebuilt' if writer.created else 'completed'} {run_h5} (series and final fields) "
+                        f"from {ckpt}")
+                sim.destroy()
+                return EXIT_OK
+            writer = Writer(outdir, cfg, lat, resume_step=state.step)
+            writer.restore_series(restored["series"])
+            sim.writer = writer
+            if writer.created:
+                writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
+            # Checkpoints after this one belong to the abandoned continuation: never restart from them.
+            moved = set_aside_after(os.path.join(outdir, "checkpoints"), state.step, comm)
+            if moved:
+                say(f"hmpnm: moved {len(moved)} later checkpoint(s) of the abandoned continuation "
+                    f"to {os.path.join(outdir, 'checkpoints', 'abandoned')}")
+            sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
+            sim.flow.x.assemble()
+            restore_flow_memory(sim.flow, lat, restored["flow_memory"])
+            del restored                              # the checkpoint's arrays, no longer needed
+            say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
+    except BaseException:
+        # Set-up failed (an output error, a signal): free the solvers before the caller frees the
+        # lattice they live on; the step loop's own errors are handled below.
+        if sim is not None:
             sim.destroy()
-            return EXIT_OK
-        writer = Writer(outdir, cfg, lat, resume_step=state.step)
-        writer.restore_series(restored["series"])
-        sim.writer = writer
-        if writer.created:
-            writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
-        # Checkpoints after this one belong to the abandoned continuation: never restart from them.
-        moved = set_aside_after(os.path.join(outdir, "checkpoints"), state.step, comm)
-        if moved:
-            say(f"hmpnm: moved {len(moved)} later checkpoint(s) of the abandoned continuation "
-                f"to {os.path.join(outdir, 'checkpoints', 'abandoned')}")
-        sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
-        sim.flow.x.assemble()
-        restore_flow_memory(sim.flow, lat, restored["flow_memory"])
-        del restored                              # the checkpoint's arrays, no longer needed
-        say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
+        raise
     grid = f" (process grid {' x '.join(map(str, lat.procs))})" if comm.Get_size() > 1 else ""
     say(f"hmpnm: {' x '.join([str(cfg.lattice.n)] * cfg.lattice.dim)} pores on {comm.Get_size()} rank(s){grid}, "
         f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "

@@ -74,10 +74,13 @@ def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):
     HDF5's free-space records in the file, so that space freed in one open (the "final" fields of
     a stopped run, deleted when it is restarted) is reused by a later open.  Without them HDF5
     forgets freed space at close: the 1024 x 1024 run's run.h5, stopped and restarted a dozen
-    times, held 345 MB of data in 832 MB.  Such a file needs HDF5 >= 1.10 to read."""
+    times, held 345 MB of data in 832 MB.  Such a file needs HDF5 >= 1.10 to read.  The records are
+    written at close: a writer must not flush() such a file and keep it open (a process killed
+    after a flush left a file that opened read-only but not for writing, with h5py 3.7 and HDF5
+    1.10.8); 45 kill -9 at random moments of a run that closes after each batch left none."""
     size, rank = comm.Get_size(), comm.Get_rank()
     parallel = size > 1 and h5py.get_config().mpi
-    create = dict(fs_strategy="fsm", fs_persist=True, fs_threshold=1) if reuse_freed_space and mode == "w" else {}
+    create = dict(fs_strategy="fsm", fs_persist=True) if reuse_freed_space and mode == "w" else {}
     if parallel:
         return h5py.File(path, mode, driver="mpio", comm=comm, locking=False, **create), False
     return (h5py.File(path, mode, locking=False, **create) if rank == 0 else None), size > 1

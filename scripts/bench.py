@@ -243,7 +243,9 @@ def restart_memory(directory: str, steps: int = 3, ranks: int = 2) -> dict | Non
     preconditioner, and what a restart loads), as the job itself reports it; None without a
     checkpoint.  Written into a scratch directory: the run's own directory is not touched."""
     import glob
-    ckpts = sorted(glob.glob(os.path.join(directory, "checkpoints", "ckpt_*.h5")))
+    # The newest whole one: a live run renames a checkpoint into place before writing its digest.
+    ckpts = [c for c in sorted(glob.glob(os.path.join(directory, "checkpoints", "ckpt_*.h5")))
+             if os.path.isfile(c + ".sha256")]
     if not ckpts:
         return None
     ckpt = ckpts[-1]
@@ -254,6 +256,8 @@ def restart_memory(directory: str, steps: int = 3, ranks: int = 2) -> dict | Non
                                    "--set", "checkpoint.at_end=false", "--set", "checkpoint.every_seconds=0"]
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     m = re.search(r"peak memory (\d+) MiB", proc.stdout)
+    if "nothing to do" in proc.stdout:
+        return None                              # the run has finished: its own peak is in run.h5
     if proc.returncode != 0 or not m:
         print(f"restart memory: {' '.join(cmd)} failed:\n{proc.stdout[-2000:]}{proc.stderr[-2000:]}", file=sys.stderr)
         return None
