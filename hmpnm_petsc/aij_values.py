@@ -25,6 +25,7 @@ from petsc4py import PETSc
 
 _MIN = MPI.MIN
 _CHUNK = 1 << 16                  # entries per np.compress call
+_MIN_RUN = 256                    # mean run length from which runs are copied as slices
 
 _LIB = None
 
@@ -67,6 +68,16 @@ class AIJValues:
         offsets = np.concatenate([[0], np.cumsum(counts)])
         self._chunks = [(int(a), int(min(a + _CHUNK, len(in_block))), int(o), int(p))
                         for a, o, p in zip(starts, offsets[:-1], offsets[1:])]
+        # The owned-column entries come in runs between the few off-process ones (the boundary
+        # rows'): where the runs are long, plain slice copies (memcpy, no mask to read) are ~10x
+        # faster than the masked copy.  (a, o, k): pattern entries a:a+k fill o:o+k of the block.
+        zero = np.zeros(1, dtype=np.int8)                   # int8 throughout: 1 byte per entry
+        edges = np.diff(np.concatenate([zero, in_block.view(np.int8), zero]))
+        run_a = np.flatnonzero(edges == 1)
+        run_k = np.flatnonzero(edges == -1) - run_a
+        self._runs = None
+        if len(run_a) * _MIN_RUN <= self._n_in:
+            self._runs = list(zip(run_a.tolist(), (np.cumsum(run_k) - run_k).tolist(), run_k.tolist()))
 
     @staticmethod
     def _seqaij_blocks(mat):
@@ -135,6 +146,10 @@ class AIJValues:
         return True
 
     def _copy_in_block(self, values: np.ndarray, out: np.ndarray) -> None:
+        if self._runs is not None:
+            for a, o, k in self._runs:
+                out[o:o + k] = values[a:a + k]
+            return
         for a, b, o, p in self._chunks:
             np.compress(self._in_block[a:b], values[a:b], out=out[o:p])
 

@@ -50,8 +50,9 @@ def test_direct_fill_is_setvaluescsr(np_):
     out = json.loads(run_mpi_script("direct_fill_case.py", [13], np_).stdout.strip().splitlines()[-1])
     assert out["direct_ranks"] == np_
     assert out["diff"] == 0.0
-    assert out["its"]["direct"] == out["its"]["plain"] and min(out["its"]["plain"]) > 3
-    assert out["norms"]["direct"] == out["norms"]["plain"]
+    for copy in ("direct", "runs"):                          # masked copy, slice copies of runs
+        assert out["its"][copy] == out["its"]["plain"] and min(out["its"]["plain"]) > 3
+        assert out["norms"][copy] == out["norms"]["plain"]
     assert len(set(out["norms"]["plain"])) == 6              # the refills did change the matrix
 
 

@@ -1,7 +1,8 @@
 """Direct writes into PETSc's value arrays (aij_values.py) against setValuesCSR (run under mpirun
 by test_solvers.py).
 
-Two pressure systems of one lattice: one filled directly, one through setValuesCSR.  Each is solved
+Three pressure systems of one lattice: two filled directly (the owned-column block by a masked
+copy, and by slice copies of its runs), one through setValuesCSR.  Each is solved
 by kept CG solvers, with SOR and with Jacobi, whose matrix is refilled with new, diagonally changed
 and off-diagonal values between solves: Jacobi copies the diagonal at its set-up, which PETSc
 repeats only if the matrix's state says it changed, so a missed state change shows as other
@@ -22,17 +23,24 @@ from hmpnm_petsc.lattice import Lattice
 from hmpnm_petsc.pressure_system import PressureSystem
 
 n = int(sys.argv[1])
-aij_values._CHUNK = 97          # many chunks of the masked copy, cut anywhere in a row
 cfg = Config.load(None, [f"lattice.n={n}"])
 lat = Lattice(cfg)
-direct, plain = PressureSystem(lat, cfg).pattern, PressureSystem(lat, cfg).pattern
+# Both copies of the owned-column block: the masked copy in many chunks cut anywhere in a row, and
+# the slice copies of its runs (which a lattice this small would not choose by itself).
+aij_values._CHUNK, aij_values._MIN_RUN = 97, 10**9
+direct = PressureSystem(lat, cfg).pattern
+aij_values._MIN_RUN = 1
+runs = PressureSystem(lat, cfg).pattern
+plain = PressureSystem(lat, cfg).pattern
 plain._direct = None                                 # the setValuesCSR path
+assert direct._direct._runs is None and runs._direct._runs is not None
 rows = np.repeat(np.arange(len(direct.indptr) - 1), np.diff(direct.indptr)) + direct.mat.getOwnershipRange()[0]
 on_diag = direct.indices == rows
 rng = np.random.default_rng(7 + lat.comm.rank)
 PCS = ("sor", "jacobi")
 kept = {}
-for name, pat in (("direct", direct), ("plain", plain)):
+SYSTEMS = (("direct", direct), ("runs", runs), ("plain", plain))
+for name, pat in SYSTEMS:
     for pc in PCS:
         ksp = PETSc.KSP().create(comm=lat.comm)
         ksp.setOperators(pat.mat)
@@ -42,23 +50,24 @@ for name, pat in (("direct", direct), ("plain", plain)):
         b = pat.mat.createVecLeft()
         b.set(1.0)
         kept[name, pc] = (ksp, b, b.duplicate())
-its = {"direct": [], "plain": []}
-norms = {"direct": [], "plain": []}
+its = {name: [] for name, _ in SYSTEMS}
+norms = {name: [] for name, _ in SYSTEMS}
 diff = 0.0
 for trial in range(3):
     # A symmetric matrix on the pattern: off-diagonal entries that change with the trial, a diagonal
     # that dominates them and changes per entry.
     values = np.where(on_diag, 0.0, -(1.0 + 0.5 * trial))      # every entry changes between fills
     values[on_diag] = 10.0 * (1.0 + rng.random(on_diag.sum()))
-    for name, pat in (("direct", direct), ("plain", plain)):
+    for name, pat in SYSTEMS:
         pat.load(values)
         for pc in PCS:
             ksp, b, x = kept[name, pc]
             ksp.solve(b, x)
             its[name].append(ksp.getIterationNumber())
             norms[name].append(x.norm())
-    diff = max(diff, float(np.abs(direct.mat.getValuesCSR()[2] - plain.mat.getValuesCSR()[2]).max()))
+    ref = plain.mat.getValuesCSR()[2]
+    diff = max(diff, *(float(np.abs(pat.mat.getValuesCSR()[2] - ref).max()) for pat in (direct, runs)))
 diff = lat.mpi.allreduce(diff, op=MPI.MAX)
-uses = lat.mpi.allreduce(int(direct._direct is not None))
+uses = lat.mpi.allreduce(int(direct._direct is not None and runs._direct is not None))
 if lat.comm.rank == 0:
     print(json.dumps({"direct_ranks": uses, "diff": diff, "its": its, "norms": norms}))
