@@ -136,7 +136,7 @@ def per_work(r: dict, ev: str) -> float:
     return r["cg_per_step"] if ev == "hmpnm.flow.ksp" and r["cg_per_step"] > 0 else 1.0
 
 
-def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None:
+def report(results: list[dict], doc: str, asm: list[dict] | None = None, overrides=()) -> None:
     by = {(r["n"], r["ranks"]): r for r in results}
     ns = sorted({r["n"] for r in results})
     ps = sorted({r["ranks"] for r in results})
@@ -147,7 +147,9 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None) -> None
              "run (batched step) from a checkpoint in the middle of a real run and counts over "
              f"{results[0]['steps']} steps, per step, with PETSc's logging: flops of the busiest rank, messages and "
              "bytes sent by all ranks together, PETSc's global reductions; P ranks run oversubscribed on this 2-core "
-             "machine, so the counts are exact and no time below is measured at P > 2.", ""]
+             "machine, so the counts are exact and no time below is measured at P > 2."
+             + (f" Settings changed from the checkpoints' own: {', '.join(f'`{o}`' for o in overrides)}."
+                if overrides else ""), ""]
     checks = []
     for n in ns:
         base = by[(n, ps[0])]
@@ -336,9 +338,12 @@ def main():
         worker(args.worker, args.steps, args.json, args.overrides)
         return
     ckpts = {int(k): v for k, v in (item.split("=", 1) for item in args.ckpt)}
-    results = measure(ckpts, args.ranks, args.steps, args.work)
-    asm = measure(ckpts, args.ranks, args.steps, args.work, ["solver.mech_pc=asm"], "_asm") if args.compare_asm else None
-    report(results, args.doc, asm)
+    # --set applies to every measurement (e.g. the solver settings of today's defaults, which a
+    # checkpoint written with older ones would otherwise keep).
+    results = measure(ckpts, args.ranks, args.steps, args.work, args.overrides)
+    asm = (measure(ckpts, args.ranks, args.steps, args.work, args.overrides + ["solver.mech_pc=asm"], "_asm")
+           if args.compare_asm else None)
+    report(results, args.doc, asm, args.overrides)
 
 
 if __name__ == "__main__":
