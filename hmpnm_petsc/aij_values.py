@@ -54,30 +54,34 @@ class AIJValues:
     ``[cstart, cend)``.  Use :meth:`make`, which returns None where direct writes are not possible."""
 
     def __init__(self, mat, in_block, off):
-        # The owned-column block is written through a mask of the pattern's entries (1 byte per
-        # entry, not an 8-byte index: the 2 KB/pore budget at N = 1024), straight into PETSc's
-        # array; the off-process block, entries of the subdomain's boundary rows only, through
-        # their (few) positions.
-        self.mat, self._in_block, self._off = mat, in_block, off
+        # The owned-column block is written straight into PETSc's array, in one of two ways; the
+        # off-process block, entries of the subdomain's boundary rows only, through their (few)
+        # positions.
+        self.mat, self._off = mat, off
         self._n_in = int(in_block.sum())
-        # np.compress builds an 8-byte index of the mask's entries internally: in chunks, that
-        # temporary stays at 512 KB instead of 8 bytes per entry (+90 B/pore of peak memory at
-        # N = 1024, measured).  (a, b, o, p): entries a:b of the pattern fill o:p of the block.
+        # 1. Its entries come in runs between the few off-process ones (the boundary rows'): where
+        #    the runs are long, plain slice copies (memcpy, no mask to read) are ~10x faster than
+        #    the masked copy, and no mask is kept.  (a, o, k): pattern entries a:a+k fill o:o+k.
+        zero = np.zeros(1, dtype=np.int8)                   # int8 throughout: 1 byte per entry
+        edges = np.diff(np.concatenate([zero, in_block.view(np.int8), zero]))
+        run_a = np.flatnonzero(edges == 1)
+        run_k = np.flatnonzero(edges == -1) - run_a
+        del edges
+        self._runs, self._in_block, self._chunks = None, None, ()
+        if len(run_a) * _MIN_RUN <= self._n_in:
+            self._runs = list(zip(run_a.tolist(), (np.cumsum(run_k) - run_k).tolist(), run_k.tolist()))
+            return
+        # 2. Otherwise through a mask of the pattern's entries (1 byte per entry, not an 8-byte
+        #    index: the 2 KB/pore budget at N = 1024).  np.compress builds an 8-byte index of the
+        #    mask's entries internally: in chunks, that temporary stays at 512 KB instead of 8 bytes
+        #    per entry (+90 B/pore of peak memory at N = 1024, measured).  (a, b, o, p): entries a:b
+        #    of the pattern fill o:p of the block.
+        self._in_block = in_block
         starts = np.arange(0, len(in_block), _CHUNK)
         counts = np.add.reduceat(in_block, starts) if len(in_block) else np.zeros(0, dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(counts)])
         self._chunks = [(int(a), int(min(a + _CHUNK, len(in_block))), int(o), int(p))
                         for a, o, p in zip(starts, offsets[:-1], offsets[1:])]
-        # The owned-column entries come in runs between the few off-process ones (the boundary
-        # rows'): where the runs are long, plain slice copies (memcpy, no mask to read) are ~10x
-        # faster than the masked copy.  (a, o, k): pattern entries a:a+k fill o:o+k of the block.
-        zero = np.zeros(1, dtype=np.int8)                   # int8 throughout: 1 byte per entry
-        edges = np.diff(np.concatenate([zero, in_block.view(np.int8), zero]))
-        run_a = np.flatnonzero(edges == 1)
-        run_k = np.flatnonzero(edges == -1) - run_a
-        self._runs = None
-        if len(run_a) * _MIN_RUN <= self._n_in:
-            self._runs = list(zip(run_a.tolist(), (np.cumsum(run_k) - run_k).tolist(), run_k.tolist()))
 
     @staticmethod
     def _seqaij_blocks(mat):
