@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
+from . import heap
 from .config import Config
 from .flow import PressureSolver
 from .invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
@@ -136,6 +137,7 @@ class Simulation:
         if self.mechanics is not None:
             self._deform(k)
         self._record(res)
+        heap.after_step(k)
 
     def _deform(self, k: int) -> None:
         """Mechanics with this step's pressure, then the apertures the next step will see."""

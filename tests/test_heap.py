@@ -1,0 +1,45 @@
+"""Freed heap memory goes back to the operating system (hmpnm_petsc/heap.py)."""
+import subprocess
+import sys
+
+from hmpnm_petsc import heap, simulation
+from hmpnm_petsc.config import Config
+from hmpnm_petsc.lattice import Lattice
+
+# In a fresh interpreter, so that the allocator's state is known: freeing a 30 MiB array raises
+# glibc's mapping threshold above 1 MiB, 200 arrays of 1 MiB then come from the heap, and the
+# last one pins the heap's top, so freeing the others leaves ~199 MiB of holes that free() keeps.
+_HOLES = r"""
+import numpy as np
+from hmpnm_petsc import heap
+def rss():
+    return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmRSS")) / 1024
+big = np.ones(30 << 17); del big
+blocks = [np.ones(1 << 17) for _ in range(200)]
+pin = blocks[-1]; del blocks[:-1]
+before = rss()
+released = heap.release_freed_memory()
+print(released, before - rss())
+"""
+
+
+def test_release_returns_the_holes_below_the_heap_top():
+    out = subprocess.run([sys.executable, "-c", _HOLES], capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "True"
+    assert float(out[1]) > 150, f"only {out[1]} MiB released of ~199 MiB of holes"
+
+
+def test_a_run_trims_every_trim_every_steps(monkeypatch):
+    calls = []
+    monkeypatch.setattr(heap, "release_freed_memory", lambda: calls.append(1) or True)
+    """The step loop's hook (a 24 x 24 reference-physics run, 23 steps: two trims)."""
+    cfg = Config.load(None, ["lattice.n=24", "output.progress_seconds=0"])
+    lat = Lattice(cfg)
+    sim = simulation.Simulation(cfg, lat)
+    try:
+        for _ in range(2 * heap.TRIM_EVERY + 3):
+            sim.step()
+    finally:
+        sim.destroy()
+        lat.destroy()
+    assert len(calls) == 2
