@@ -215,7 +215,8 @@ def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
 def large_run(directory: str) -> dict | None:
     """Steps, saturation, own wall time (the whole, and that of the last <= 1000 steps) and parts
     of a large batched run of scripts/large_domain.py (not redone here: it takes hours), read from
-    its run.h5, which may be open for writing by the run itself; None if there is none."""
+    its run.h5, which may be open for writing by the run itself; None if there is none.  Also its
+    series of steps, saturation and own wall time (``curve``), for :func:`middle_window`."""
     import h5py
     path = os.path.join(directory, "run.h5")
     if not os.path.exists(path):
@@ -224,9 +225,10 @@ def large_run(directory: str) -> dict | None:
         with h5py.File(path, "r", locking=False) as h5:
             n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
             steps, wall = h5["series/step"][:], h5["series/wall_time"][:]
+            sat = h5["series/saturation"][:]
             out = dict(n=n, steps=int(steps[-1]), wall=float(wall[-1]),
                        percolated=bool(h5.attrs.get("percolated", False)),
-                       saturation=float(h5["series/saturation"][-1]))
+                       saturation=float(sat[-1]), curve=(steps, sat, wall))
     except (OSError, KeyError, IndexError):
         return None
     k = min(1000, len(steps) - 1)
@@ -234,6 +236,34 @@ def large_run(directory: str) -> dict | None:
     import large_domain                        # its log's parts, read as its document reads them
     log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
     out["parts"] = max(1, len(large_domain.parts_of(log)))
+    return out
+
+
+def middle_window(run: dict, whole: dict, width: int = 1000) -> dict:
+    """Where the middle of a run still in progress lies, and what its steps there cost.
+
+    A run's total steps are projected from a smaller run that reached percolation (``whole``): both
+    fill the lattice along the same saturation curve with the steps stretched by one factor, the
+    ratio of their steps to the current saturation (N = 1024 against 512: 2.78 at S = 0.05, 2.81 at
+    S = 0.10).  The middle is half the projected total, and the window is the ``width`` steps
+    centred on it; if the run has got that far, the window's own wall time per step times the
+    projected total is the estimate of the whole run (the steps' cost grows along a run, so the
+    first steps would give far too little).  Keys: total (projected steps), centre, window (first,
+    last step), reached (bool), per_step [s], whole_run [s] (with ``reached``)."""
+    import numpy as np
+    steps, sat, wall = run["curve"]
+    w_steps, w_sat = whole["curve"][:2]
+    s_now = float(sat[-1])
+    at = int(np.searchsorted(w_sat, s_now))          # first step of the smaller run at that saturation
+    stretch = float(steps[-1]) / float(w_steps[min(at, len(w_steps) - 1)])
+    total = stretch * float(w_steps[-1])
+    centre = int(round(total / 2))
+    first, last = centre - width // 2, centre + width // 2
+    out = dict(total=total, stretch=stretch, centre=centre, window=(first, last), reached=steps[-1] >= last)
+    if out["reached"]:
+        i, j = np.searchsorted(steps, [first, last])
+        out["per_step"] = float(wall[j] - wall[i]) / float(steps[j] - steps[i])
+        out["whole_run"] = out["per_step"] * total
     return out
 
 
@@ -287,6 +317,8 @@ def main() -> None:
                    help="run directory of the large batched run of scripts/large_domain.py (read, not rerun)")
     p.add_argument("--mid-run", default=os.path.join(ROOT, "output", "large", "n1024"),
                    help="run directory of the 1024 x 1024 batched run (read, not rerun): where it stands")
+    p.add_argument("--small-run", default=os.path.join(ROOT, "output", "large", "n256"),
+                   help="a smaller finished batched run: checks the middle-of-the-run estimate on --large-run")
     p.add_argument("--step-worker", type=int, nargs=3, help=argparse.SUPPRESS)
     p.add_argument("--rule", default="event", help=argparse.SUPPRESS)
     p.add_argument("--dim", type=int, default=2, help=argparse.SUPPRESS)
@@ -609,13 +641,30 @@ def main() -> None:
                 f"{os.path.relpath(args.mid_run, ROOT)})")
         if mid["percolated"]:
             target(name, f"{mid['wall'] / 3600:.2g} h ({mid['steps']} steps, whole run)", mid["wall"] < 7200)
-        else:
-            s_perc = large["saturation"] if large and large.get("saturation") else None
-            where = f" of ~{s_perc:.2f} at percolation (N = {large['n']})" if s_perc else ""
-            target(name, f"in progress at step {mid['steps']}, S = {mid['saturation']:.3f}{where}; its last "
-                         f"{mid['last_steps']} steps {mid['last_wall'] / max(mid['last_steps'], 1):.2f} s per step "
-                         f"(own wall time); "
-                         f"{'past' if s_perc and mid['saturation'] >= 0.5 * s_perc else 'not yet at'} its middle", None)
+        elif large and large["percolated"]:
+            m = middle_window(mid, large)
+            a, b = m["window"]
+            if m["reached"]:
+                target(name, f"~{m['whole_run'] / 3600:.2g} h: steps {a}-{b}, around the middle of the "
+                             f"~{m['total']:.3g} steps projected from the N = {large['n']} run, "
+                             f"{m['per_step']:.2f} s per step (own wall time); the run is at step {mid['steps']}",
+                       m["whole_run"] < 7200)
+            else:
+                target(name, f"in progress at step {mid['steps']}, S = {mid['saturation']:.3f} (own wall time "
+                             f"{mid['wall'] / 3600:.1f} h); its middle, steps {a}-{b} of ~{m['total']:.3g} "
+                             f"projected from the N = {large['n']} run, not reached yet", None)
+    small = large_run(args.small_run) if large and large["percolated"] else None
+    if small and small["percolated"]:
+        # The method's own check: the same estimate for the large run, which did finish.
+        m = middle_window(large, small)
+        if m["reached"]:
+            a, b = m["window"]
+            emit()
+            emit(f"The estimate from the middle, checked on the N = {large['n']} run, which finished: its total "
+                 f"projected from the N = {small['n']} run, {m['total']:.0f} steps (it took {large['steps']}), "
+                 f"its steps {a}-{b} at {m['per_step']:.2f} s per step, {m['whole_run'] / 3600:.2f} h against "
+                 f"the {large['wall'] / 3600:.2f} h it took (x {m['whole_run'] / large['wall']:.2f}): the steps "
+                 f"around the middle cost more than the run's average ({large['wall'] / large['steps']:.2f} s).")
     emit()
     load1 = os.getloadavg()
     emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
