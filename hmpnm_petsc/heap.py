@@ -9,7 +9,7 @@ resident memory creeps towards the heap's whole size: at N = 1024 on 2 ranks, la
 each rank's resident memory rose by ~0.6 MiB per step, with ~830 MiB in use in a 1.44 GiB heap.
 ``malloc_trim(0)`` hands the whole free pages inside the heap back; they are mapped again (zero
 pages) when reused, so it is done every :data:`TRIM_EVERY` steps, not after each: that bounds
-the creep to what a few steps add (docs/performance-notes.md, "Freed heap memory").
+the creep to what a few steps add (docs/performance-notes.md, "Growth along a run").
 
 Nothing computed depends on it: where it is unavailable (another C library) it does nothing.
 """
@@ -17,13 +17,13 @@ Nothing computed depends on it: where it is unavailable (another C library) it d
 import ctypes
 
 #: Steps between trims. At N = 50 on 1 rank a trim costs ~0.2 ms (3 % of a 6 ms step if done
-#: every step); at N = 512 on 2 ranks ~2 ms of a ~1 s step.
+#: every step); at N = 512 on 2 ranks 1.4-2.6 ms of a 1-2 s step.
 TRIM_EVERY = 10
 
 try:
     _malloc_trim = ctypes.CDLL(None).malloc_trim      # glibc; the symbol of the running process
     _malloc_trim.argtypes, _malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
-except (OSError, AttributeError):
+except (OSError, AttributeError, TypeError):      # no such symbol, or no C library to ask
     _malloc_trim = None
 
 

@@ -239,27 +239,47 @@ def large_run(directory: str) -> dict | None:
     return out
 
 
-def middle_window(run: dict, whole: dict, width: int = 1000) -> dict:
+def middle_window(run: dict, whole: dict, width: int = 1000) -> dict | None:
     """Where the middle of a run still in progress lies, and what its steps there cost.
 
     A run's total steps are projected from a smaller run that reached percolation (``whole``): both
-    fill the lattice along the same saturation curve with the steps stretched by one factor, the
-    ratio of their steps to the current saturation (N = 1024 against 512: 2.78 at S = 0.05, 2.81 at
-    S = 0.10).  The middle is half the projected total, and the window is the ``width`` steps
-    centred on it; if the run has got that far, the window's own wall time per step times the
-    projected total is the estimate of the whole run (the steps' cost grows along a run, so the
-    first steps would give far too little).  Keys: total (projected steps), centre, window (first,
-    last step), reached (bool), per_step [s], whole_run [s] (with ``reached``)."""
+    fill the lattice along nearly the same saturation curve, the steps stretched by a factor, the
+    ratio of the steps each took to reach a saturation (N = 1024 against 512: 2.78 at S = 0.05,
+    2.82 at S = 0.10).  The middle is half the projected total, and the window is the ``width``
+    steps centred on it.  The stretch drifts a little along a run (N = 512 against 256: 2.56 at
+    S = 0.05, 2.79 at S = 0.5), so it is taken at the saturation the run has at the window's
+    centre once it is past it (a fixed point, found in a few passes): from then on the window barely
+    moves as the run goes on (N = 512 from 256: steps 2564-3564 or 2566-3566, computed at any step
+    past 3700).  If the run has got past the window, the window's own wall time
+    per step times the projected total is the estimate of the whole run (the steps' cost grows
+    along a run, so the first steps would give far too little).  The smaller run's percolation
+    saturation is a little higher (0.572 at N = 256, 0.535 at 512), so the total tends high.
+
+    Keys: stretch, total (projected steps), centre, window (first, last step), reached (bool);
+    with ``reached``: per_step [s per step], whole_run [s].  None when the run has reached a
+    saturation the smaller run never had (nothing to project from)."""
     import numpy as np
     steps, sat, wall = run["curve"]
     w_steps, w_sat = whole["curve"][:2]
-    s_now = float(sat[-1])
-    at = int(np.searchsorted(w_sat, s_now))          # first step of the smaller run at that saturation
-    stretch = float(steps[-1]) / float(w_steps[min(at, len(w_steps) - 1)])
-    total = stretch * float(w_steps[-1])
-    centre = int(round(total / 2))
-    first, last = centre - width // 2, centre + width // 2
-    out = dict(total=total, stretch=stretch, centre=centre, window=(first, last), reached=steps[-1] >= last)
+    if len(steps) < 2 or sat[-1] > w_sat[-1]:
+        return None
+
+    def stretch_at(k):                  # k: index into the run's series
+        at = int(np.searchsorted(w_sat, sat[k]))     # the smaller run's first step at that saturation
+        return float(steps[k]) / float(w_steps[at])
+
+    k = len(steps) - 1
+    for _ in range(8):
+        stretch = stretch_at(k)
+        total = stretch * float(w_steps[-1])
+        centre = int(round(total / 2))
+        k_new = min(int(np.searchsorted(steps, centre)), len(steps) - 1)
+        if k_new == k:
+            break
+        k = k_new
+    first = max(centre - width // 2, int(steps[0]))
+    last = first + width
+    out = dict(stretch=stretch, total=total, centre=centre, window=(first, last), reached=bool(steps[-1] >= last))
     if out["reached"]:
         i, j = np.searchsorted(steps, [first, last])
         out["per_step"] = float(wall[j] - wall[i]) / float(steps[j] - steps[i])
@@ -641,30 +661,32 @@ def main() -> None:
                 f"{os.path.relpath(args.mid_run, ROOT)})")
         if mid["percolated"]:
             target(name, f"{mid['wall'] / 3600:.2g} h ({mid['steps']} steps, whole run)", mid["wall"] < 7200)
-        elif large and large["percolated"]:
-            m = middle_window(mid, large)
-            a, b = m["window"]
-            if m["reached"]:
+        else:
+            m = middle_window(mid, large) if large and large["percolated"] else None
+            if m and m["reached"]:
+                a, b = m["window"]
                 target(name, f"~{m['whole_run'] / 3600:.2g} h: steps {a}-{b}, around the middle of the "
                              f"~{m['total']:.3g} steps projected from the N = {large['n']} run, "
                              f"{m['per_step']:.2f} s per step (own wall time); the run is at step {mid['steps']}",
                        m["whole_run"] < 7200)
             else:
+                where = (f"; its middle, steps {m['window'][0]}-{m['window'][1]} of ~{m['total']:.3g} projected "
+                         f"from the N = {large['n']} run, not reached yet") if m else ""
                 target(name, f"in progress at step {mid['steps']}, S = {mid['saturation']:.3f} (own wall time "
-                             f"{mid['wall'] / 3600:.1f} h); its middle, steps {a}-{b} of ~{m['total']:.3g} "
-                             f"projected from the N = {large['n']} run, not reached yet", None)
+                             f"{mid['wall'] / 3600:.1f} h){where}", None)
     small = large_run(args.small_run) if large and large["percolated"] else None
     if small and small["percolated"]:
         # The method's own check: the same estimate for the large run, which did finish.
         m = middle_window(large, small)
-        if m["reached"]:
+        if m and m["reached"]:
             a, b = m["window"]
+            cost = m["per_step"] / (large["wall"] / large["steps"])
             emit()
             emit(f"The estimate from the middle, checked on the N = {large['n']} run, which finished: its total "
-                 f"projected from the N = {small['n']} run, {m['total']:.0f} steps (it took {large['steps']}), "
-                 f"its steps {a}-{b} at {m['per_step']:.2f} s per step, {m['whole_run'] / 3600:.2f} h against "
-                 f"the {large['wall'] / 3600:.2f} h it took (x {m['whole_run'] / large['wall']:.2f}): the steps "
-                 f"around the middle cost more than the run's average ({large['wall'] / large['steps']:.2f} s).")
+                 f"projected from the N = {small['n']} run, {m['total']:.0f} steps (it took {large['steps']}: "
+                 f"x {m['total'] / large['steps']:.2f}), its steps {a}-{b} at {m['per_step']:.2f} s per step "
+                 f"(its average {large['wall'] / large['steps']:.2f} s: x {cost:.2f}), {m['whole_run'] / 3600:.2f} h "
+                 f"against the {large['wall'] / 3600:.2f} h it took (x {m['whole_run'] / large['wall']:.2f}).")
     emit()
     load1 = os.getloadavg()
     emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
