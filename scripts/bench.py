@@ -213,10 +213,10 @@ def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
 
 
 def large_run(directory: str) -> dict | None:
-    """Steps, saturation, own wall time (the whole, and that of the last <= 1000 steps) and parts
-    of a large batched run of scripts/large_domain.py (not redone here: it takes hours), read from
-    its run.h5, which may be open for writing by the run itself; None if there is none.  Also its
-    series of steps, saturation and own wall time (``curve``), for :func:`middle_window`."""
+    """Steps, saturation, own wall time and parts of a large batched run of
+    scripts/large_domain.py (not redone here: it takes hours), read from its run.h5, which may be
+    open for writing by the run itself; None if there is none.  Also its series of steps,
+    saturation and own wall time (``curve``), for :func:`middle_window`."""
     import h5py
     path = os.path.join(directory, "run.h5")
     if not os.path.exists(path):
@@ -231,8 +231,6 @@ def large_run(directory: str) -> dict | None:
                        saturation=float(sat[-1]), curve=(steps, sat, wall))
     except (OSError, KeyError, IndexError):
         return None
-    k = min(1000, len(steps) - 1)
-    out.update(last_steps=k, last_wall=float(wall[-1] - wall[-1 - k]) if k > 0 else 0.0)
     import large_domain                        # its log's parts, read as its document reads them
     log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
     out["parts"] = max(1, len(large_domain.parts_of(log)))
