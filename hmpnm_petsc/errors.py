@@ -1,4 +1,14 @@
-"""Exceptions that end a run with a defined exit code (see cli.py)."""
+"""Exceptions that end a run with a defined exit code (see cli.py), and the translation of PETSc's
+own errors into them."""
+from __future__ import annotations
+
+import re
+import sys
+import time
+
+from .config import ConfigError
+
+EXIT_SOLVER = 3        # cli.EXIT_SOLVER
 
 
 class SolverError(RuntimeError):
@@ -11,9 +21,54 @@ class SolverError(RuntimeError):
         super().__init__(msg + (f" ({detail})" if detail else ""))
 
 
+class SolverSetupError(ConfigError):
+    """A solver could not be built from its PETSc options (a misspelt type, a package this PETSc
+    lacks): bad input, exit code 2, raised alike on every rank (the options are the same there)."""
+
+    def __init__(self, solver: str, prefix: str, exc):
+        super().__init__(f"the {solver} could not be set up from its PETSc options (-{prefix}...): "
+                         f"{petsc_error_text(exc)}; `hmpnm run CONFIG -help` lists its options")
+
+
 def petsc_reason_name(enum, value: int) -> str:
     """Name of a PETSc ConvergedReason value, e.g. ``DIVERGED_ITS``."""
     for name in dir(enum):
         if not name.startswith("_") and getattr(enum, name) == value:
             return name
     return str(value)
+
+
+def petsc_error_text(exc) -> str:
+    """PETSc's own words for a ``petsc4py.PETSc.Error``, innermost first.
+
+    ``str(exc)`` is "error code N" followed by PETSc's error stack: "[rank] Function() at file:line"
+    for each frame, then the messages ("Unable to find requested PC type nosuchpc", "Unknown type.
+    Check for miss-spelling or missing package: ...").  The frames say nothing to a user."""
+    lines = [re.sub(r"^\[\d+\]\s*", "", line).strip() for line in str(exc).splitlines()[1:]]
+    messages = [line for line in lines if line and not re.search(r"\(\) at \S+:\d+$", line)]
+    return "; ".join(reversed(messages)) or f"PETSc error code {getattr(exc, 'ierr', '?')}"
+
+
+def solve_failed(solver: str, step: int, exc, comm, wait: float = 30.0) -> SolverError:
+    """A PETSc error raised inside the collective solve of ``solver`` (mpi4py ``comm``).
+
+    When every rank raised it (an option's sub-solver type, a missing factorization package:
+    the usual case), they all return the SolverError to raise, and the run ends as for any solver
+    failure: the last good state is checkpointed.  A rank that raised it alone cannot do that: the
+    other ranks wait inside PETSc's collectives for it and would hang in the checkpoint.  So the
+    failing ranks first meet in a non-blocking barrier (on ``comm``, not PETSc's inner duplicate of
+    it, so no message of the solve can match it); if the rest have not arrived within ``wait``
+    seconds, the rank says what failed, on one line, and aborts the job (exit code 3; the newest
+    checkpoint on disk stays)."""
+    text = petsc_error_text(exc)
+    done = comm.Ibarrier()
+    deadline = time.monotonic() + wait
+    while not done.Test():
+        if time.monotonic() > deadline:
+            sys.stderr.write(f"hmpnm: error: {solver} failed at step {step} on rank {comm.Get_rank()}: "
+                             f"PETSc error {getattr(exc, 'ierr', '?')}: {text}; the other ranks did not "
+                             f"fail with it, so the job is aborted; the newest checkpoint is kept\n")
+            sys.stderr.flush()
+            comm.Abort(EXIT_SOLVER)
+        time.sleep(0.01)
+    return SolverError(solver, step, f"PETSc error {getattr(exc, 'ierr', '?')}", text)

@@ -265,8 +265,10 @@ def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | No
     sim = None
     try:
         if ckpt is None:
-            writer = Writer(outdir, cfg, lat)
-            sim = Simulation(cfg, lat, writer, say=say)
+            # The solvers first: a PETSc option they refuse (-flow_pc_type nosuchpc) then ends the job
+            # before run.h5 exists, so the corrected command can be run again as it is.
+            sim = Simulation(cfg, lat, None, say=say)
+            writer = sim.writer = Writer(outdir, cfg, lat)
             writer.initial(sim)
             jobs.checkpoint(sim)                  # step 0: a run killed at once can still be restarted
         else:

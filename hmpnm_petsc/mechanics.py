@@ -26,7 +26,7 @@ from petsc4py import PETSc
 
 from .chain_solver import ChainSolver
 from .config import Config
-from .errors import SolverError, petsc_reason_name
+from .errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
 from .lattice import EAST, NORTH, FixedPattern, Lattice
 from .solver_options import SolverOptions
 
@@ -224,8 +224,12 @@ class MechanicsSolver:
         # The sub-solvers are configured when the preconditioner is first set up, inside a solve:
         # the default stays in PETSc's database only while this solver configures or solves.
         self.options = SolverOptions("mech_", defaults)
-        with self.options.inserted():
-            self.snes.setFromOptions()
+        try:
+            with self.options.inserted():
+                self.snes.setFromOptions()
+        except PETSc.Error as exc:              # -mech_ksp_type nosuchksp: the same on every rank
+            self.destroy()
+            raise SolverSetupError("mechanics solver", "mech_", exc) from None
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
@@ -311,7 +315,10 @@ class MechanicsSolver:
         lat = self.lat
         self._p_pad = lat.padded(lat.da_pore, p)
         with self.options.inserted(), _EV_SNES:
-            self.snes.solve(None, self.u)
+            try:
+                self.snes.solve(None, self.u)
+            except PETSc.Error as exc:           # e.g. -mech_sub_pc_type typo, read at set-up
+                raise solve_failed("mechanics SNES", step, exc, lat.mpi) from None
         reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         self.iterations = its

@@ -13,7 +13,7 @@ from __future__ import annotations
 from petsc4py import PETSc
 
 from .config import Config, ConfigError
-from .errors import SolverError, petsc_reason_name
+from .errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
 from .lattice import FixedPattern
 from .solver_options import SolverOptions
 
@@ -89,17 +89,21 @@ class PressureKSP:
     def _make(self) -> PETSc.KSP:
         cfg = self.cfg
         ksp = PETSc.KSP().create(comm=self.comm)
-        ksp.setOptionsPrefix("flow_")
-        ksp.setType(PETSc.KSP.Type.CG)
-        ksp.getPC().setType(self.pc_type)
-        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
-        ksp.setTolerances(rtol=cfg.solver.flow_rtol, atol=cfg.solver.flow_atol * cfg.injection.rate,
-                          max_it=10000)
-        ksp.setInitialGuessNonzero(True)
-        ksp.setOperators(self.pattern.mat)
-        self.options = SolverOptions("flow_", self.default_options())
-        with self.options.inserted():
-            ksp.setFromOptions()
+        try:
+            ksp.setOptionsPrefix("flow_")
+            ksp.setType(PETSc.KSP.Type.CG)
+            ksp.getPC().setType(self.pc_type)
+            ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
+            ksp.setTolerances(rtol=cfg.solver.flow_rtol, atol=cfg.solver.flow_atol * cfg.injection.rate,
+                              max_it=10000)
+            ksp.setInitialGuessNonzero(True)
+            ksp.setOperators(self.pattern.mat)
+            self.options = SolverOptions("flow_", self.default_options())
+            with self.options.inserted():
+                ksp.setFromOptions()
+        except PETSc.Error as exc:              # -flow_pc_type nosuchpc: the same on every rank
+            ksp.destroy()
+            raise SolverSetupError("pressure solver", "flow_", exc) from None
         self.pc_type = ksp.getPC().getType()     # -flow_pc_type may have overridden it
         self.rtol = ksp.getTolerances()[0]      # solver.flow_rtol unless -flow_ksp_rtol overrides it
         self._rebuild = True                    # set up the preconditioner at the next solve
@@ -188,7 +192,10 @@ class PressureKSP:
             self._setup_from_memory()
         self.ksp.getPC().setReusePreconditioner(not self._rebuild)
         with self.options.inserted(), _EV_KSP:
-            self.ksp.solve(b, x)
+            try:
+                self.ksp.solve(b, x)
+            except PETSc.Error as exc:           # e.g. -flow_mg_levels_pc_type typo, read at set-up
+                raise solve_failed("flow KSP", self.step, exc, self.comm.tompi4py()) from None
         self._rebuild = self.cfg.solver.flow_pc_rebuild == 0
         return self.ksp.getIterationNumber()
 

@@ -74,7 +74,11 @@ class Simulation:
         self.mechanics = None
         if cfg.mechanics.enabled:
             from .mechanics import MechanicsSolver
-            self.mechanics = MechanicsSolver(lat, cfg)
+            try:
+                self.mechanics = MechanicsSolver(lat, cfg)
+            except BaseException:               # a bad -mech_ option: the caller gets no Simulation
+                self.flow.destroy()
+                raise
         self.n_open = 0
         self.steady = False
         self.series: dict[str, list] = {k: list((series or {}).get(k, [])) for k in SERIES}

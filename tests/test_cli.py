@@ -99,6 +99,60 @@ def test_solver_defaults_never_leak_and_the_users_options_win():
         assert case["coarse"] <= 10 < default["coarse"]
 
 
+# ------------------------------------------------------------------ PETSc's own errors
+@pytest.mark.parametrize("np_", [1, pytest.param(2, marks=pytest.mark.mpi)])
+@pytest.mark.parametrize("option, value, kind", [("-flow_pc_type", "nosuchpc", "PC"),
+                                                 ("-mech_ksp_type", "nosuchksp", "KSP")])
+def test_misspelt_petsc_type_is_an_input_error(tmp_path, np_, option, value, kind):
+    """A type PETSc does not know, read when the solvers are built: exit 2, PETSc's reason on one
+    line, no run.h5 made, so that the corrected command runs as it is."""
+    out = tmp_path / "run"
+    proc = run_cli(["run", REF, "--output", str(out), *SMALL, option, value], np_=np_, check=False, timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    line = _one_error_line(proc)
+    assert f"Unable to find requested {kind} type {value}" in line and f"-{option[1:5]}_" in line, line
+    assert not (out / "run.h5").exists()
+    run_cli(["run", REF, "--output", str(out), *SMALL], np_=np_, timeout=120)
+    assert read_run(out)[2]["percolated"]
+
+
+@pytest.mark.parametrize("np_", [1, pytest.param(2, marks=pytest.mark.mpi)])
+def test_petsc_error_inside_a_solve_says_which_and_where_and_keeps_the_run(tmp_path, np_):
+    """A sub-solver type is read only when PETSc sets the preconditioner up, inside the first
+    solve: the run ends as a solver failure (exit 3) naming the solver, the step and PETSc's
+    reason, and the restart a user then types without the bad option finishes the run."""
+    out = tmp_path / "run"
+    proc = run_cli(["run", REF, "--output", str(out), *SMALL, "--set", "solver.flow_pc=gamg",
+                    "-flow_mg_levels_pc_type", "nosuchpc"], np_=np_, check=False, timeout=120)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    line = _one_error_line(proc)
+    assert "flow KSP failed at step 1: PETSc error 86" in line and "PC type nosuchpc" in line, line
+    assert (out / "checkpoints" / "ckpt_000000000.h5").is_file()
+    run_cli(["run", "--restart", str(out)], np_=np_, timeout=120)
+    assert read_run(out)[2]["percolated"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("mode, code", [("all", 0), ("one", 3)])
+def test_petsc_error_on_some_ranks_never_hangs(mode, code):
+    """Raised on every rank, a PETSc error in a solve becomes the SolverError of a normal solver
+    failure on every rank; raised on one rank while the others wait in a collective, that rank
+    says what failed and aborts the job instead of waiting for ranks that will never come."""
+    cmd = MPIRUN + ["-n", "3", sys.executable, os.path.join(ROOT, "tests", "mpi", "petsc_error_case.py"), mode]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == code, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr
+    if mode == "all":
+        lines = sorted(proc.stdout.splitlines())
+        assert len(lines) == 3 and all("test solve failed at step 7: PETSc error 86 (Unable to find requested "
+                                       "PC type nosuchpc" in ln for ln in lines), proc.stdout
+    else:
+        assert "hmpnm: error: test solve failed at step 7 on rank 1: PETSc error 86" in proc.stderr, proc.stderr
+        assert "the barrier completed" not in proc.stdout
+        assert time.perf_counter() - t < 60
+
+
 # ------------------------------------------------------------------ a second run never destroys the first
 @pytest.mark.parametrize("np_", [1, pytest.param(2, marks=pytest.mark.mpi)])
 def test_existing_run_is_refused_unless_overwrite(tmp_path, np_):
