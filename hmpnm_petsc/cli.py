@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
+from .errors import EXIT_INPUT, EXIT_OK
 
 
 class _Parser(argparse.ArgumentParser):

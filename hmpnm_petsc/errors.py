@@ -8,7 +8,9 @@ import time
 
 from .config import ConfigError
 
-EXIT_SOLVER = 3        # cli.EXIT_SOLVER
+# The exit codes of a run (cli.py, job.py): finished, bad input, a solver failed, checkpointed and
+# stopped before the end (signal or wall-time limit).
+EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
 
 
 class SolverError(RuntimeError):
@@ -60,15 +62,15 @@ def solve_failed(solver: str, step: int, exc, comm, wait: float = 30.0) -> Solve
     it, so no message of the solve can match it); if the rest have not arrived within ``wait``
     seconds, the rank says what failed, on one line, and aborts the job (exit code 3; the newest
     checkpoint on disk stays)."""
-    text = petsc_error_text(exc)
+    text, code = petsc_error_text(exc), getattr(exc, "ierr", "?")
     done = comm.Ibarrier()
     deadline = time.monotonic() + wait
     while not done.Test():
         if time.monotonic() > deadline:
             sys.stderr.write(f"hmpnm: error: {solver} failed at step {step} on rank {comm.Get_rank()}: "
-                             f"PETSc error {getattr(exc, 'ierr', '?')}: {text}; the other ranks did not "
+                             f"PETSc error {code}: {text}; the other ranks did not "
                              f"fail with it, so the job is aborted; the newest checkpoint is kept\n")
             sys.stderr.flush()
             comm.Abort(EXIT_SOLVER)
         time.sleep(0.01)
-    return SolverError(solver, step, f"PETSc error {getattr(exc, 'ierr', '?')}", text)
+    return SolverError(solver, step, f"PETSc error {code}", text)

@@ -16,7 +16,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 
-EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
+from .errors import EXIT_INPUT, EXIT_OK, EXIT_SOLVER, EXIT_STOPPED
 
 
 class Console:
