@@ -18,6 +18,7 @@ pytestmark = pytest.mark.mpi          # every test here runs the code under mpir
 
 N = 16
 SCRIPT = os.path.join(ROOT, "tests", "paraview", "check_xdmf.py")
+XVFB_ARGS = "-screen 0 1280x1024x24 -noreset"      # xvfb-run's default screen, plus -noreset (below)
 
 
 @pytest.fixture(scope="module", params=["double", "single"])
@@ -47,10 +48,17 @@ def open_in_paraview(directory, every, vector, shot):
     for tool in ("xvfb-run", "pvpython"):
         assert shutil.which(tool), f"{tool} not found: `make test` installs paraview and xvfb"
     # An absolute path, as ParaView's file dialog gives (Xdmf3ReaderS mis-joins a bare file name).
-    proc = subprocess.run(["xvfb-run", "-a", "pvpython", SCRIPT, str(directory / "run.xdmf"), str(shot),
-                           repr(scale)], capture_output=True, text=True, timeout=300, cwd=str(directory.parent))
+    # -noreset: an X server resets when its last client disconnects, and pvpython's render-capability
+    # probe closes its display connection just before the render view opens the next one.  A
+    # connection made during the reset fails ("bad X server connection", SIGABRT in
+    # vtkXOpenGLRenderWindow): measured 16 of 40 calls with all cores busy, 0 of 25 with -noreset.
+    proc = subprocess.run(["xvfb-run", "-a", "-s", XVFB_ARGS, "pvpython", SCRIPT, str(directory / "run.xdmf"),
+                           str(shot), repr(scale)],
+                          capture_output=True, text=True, timeout=300, cwd=str(directory.parent))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # ParaView's own error lines first: the stack trace that follows an abort fills the tail.
+    errors = "\n".join(ln for ln in proc.stderr.splitlines() if " ERR| " in ln or "Error" in ln)
+    assert proc.returncode == 0 and lines, errors[-3000:] + "\n" + proc.stdout[-2000:] + proc.stderr[-2000:]
     return json.loads(lines[-1][7:]), groups, data, scale, a
 
 

@@ -1,4 +1,5 @@
-"""Run by tests/test_paraview.py as ``xvfb-run -a pvpython check_xdmf.py RUN.xdmf SHOT.png SCALE``.
+"""Run by tests/test_paraview.py as
+``xvfb-run -a -s "-screen 0 1280x1024x24 -noreset" pvpython check_xdmf.py RUN.xdmf SHOT.png SCALE``.
 
 Opens the run with both of ParaView's XDMF readers, as a user would, and prints one JSON object:
 per reader, per time step, what ParaView sees (array names and sizes, bounds, and how far Warp
