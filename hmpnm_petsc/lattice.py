@@ -31,6 +31,9 @@ from .config import Config
 EAST, NORTH, TOP = 0, 1, 2      #: dof of the x-, y- and z-throat (and of u_x, u_y, u_z)
 AXES = "xyz"
 
+# MAT_SPD_ETERNAL (PETSc >= 3.18), which petsc4py 3.18 does not name: its value in petscmat.h.
+_SPD_ETERNAL = getattr(PETSc.Mat.Option, "SPD_ETERNAL", 26)
+
 
 def philox_uniform(seed: int, start: int, count: int) -> np.ndarray:
     """Uniform [0,1) numbers ``start .. start+count-1`` of the Philox stream keyed by ``seed``.
@@ -448,8 +451,14 @@ class FixedPattern:
         mat.setType(PETSc.Mat.Type.MPIAIJ)
         mat.setPreallocationCSR((self.indptr, self.indices))
         mat.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+        # PETSc forgets SYMMETRIC and SPD at the next assembly of new values unless they are also
+        # declared eternal (measured: both unknown after the second fill).  The preconditioners and
+        # factorizations a user may select by option ask MatIsSymmetricKnown / MatIsSPDKnown at
+        # their set-up, which comes after many fills; every fill here keeps both properties.
         mat.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        mat.setOption(PETSc.Mat.Option.SYMMETRY_ETERNAL, True)
         mat.setOption(PETSc.Mat.Option.SPD, True)
+        mat.setOption(_SPD_ETERNAL, True)
         mat.setOption(PETSc.Mat.Option.NO_OFF_PROC_ENTRIES, True)     # every rank sets its own rows only
         self.mat = mat
         # Direct writes into PETSc's value arrays where possible (aij_values.py), then zeros again.

@@ -41,6 +41,26 @@ def test_fixed_pattern_fill_matches_dense():
         np.testing.assert_array_equal(got, want)
 
 
+def _spd_known(mat):
+    """MatIsSPDKnown (which petsc4py 3.18 does not wrap): (set, flag)."""
+    import ctypes
+    from hmpnm_petsc.aij_values import _libpetsc
+    lib = _libpetsc()
+    known, flag = ctypes.c_int(0), ctypes.c_int(0)       # PetscBool is an int-sized enum
+    assert lib.MatIsSPDKnown(ctypes.c_void_p(mat.handle), ctypes.byref(known), ctypes.byref(flag)) == 0
+    return bool(known.value), bool(flag.value)
+
+
+def test_symmetry_and_spd_survive_every_assembly():
+    """The flow matrix and the mechanics Jacobian stay known symmetric and SPD after many refills
+    along a coupled run: PETSc drops both flags at an assembly unless they are eternal."""
+    sim, _ = _run([], 30)
+    for mat in (sim.flow.mat, sim.mechanics.J):
+        assert mat.isAssembled()
+        assert mat.isSymmetricKnown() == (True, True)
+        assert _spd_known(mat) == (True, True)
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("np_", [1, 2, 3])
 def test_direct_fill_is_setvaluescsr(np_):
