@@ -2,6 +2,7 @@
 and a second run never destroys or corrupts the first (issue: real clients and hard faults)."""
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -144,9 +145,10 @@ def test_petsc_error_on_some_ranks_never_hangs(mode, code):
     assert proc.returncode == code, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stdout + proc.stderr
     if mode == "all":
-        lines = sorted(proc.stdout.splitlines())
-        assert len(lines) == 3 and all("test solve failed at step 7: PETSc error 86 (Unable to find requested "
-                                       "PC type nosuchpc" in ln for ln in lines), proc.stdout
+        # Each rank's message, wherever mpirun's forwarding of the three streams put it.
+        said = re.findall(r"rank (\d): test solve failed at step 7: PETSc error 86 \(Unable to find requested "
+                          r"PC type nosuchpc", proc.stdout)
+        assert sorted(said) == ["0", "1", "2"], proc.stdout
     else:
         assert "hmpnm: error: test solve failed at step 7 on rank 1: PETSc error 86" in proc.stderr, proc.stderr
         assert "the barrier completed" not in proc.stdout

@@ -33,9 +33,16 @@ def petsc_error():
     raise AssertionError("PETSc accepted an unknown PC type")
 
 
+# The ranks meet first, as they do inside a solve: start-up alone (imports, PETSc's initialisation)
+# can leave ranks seconds apart on a loaded machine, longer than the short wait of mode "one".
+comm.Barrier()
 if mode == "all" or comm.Get_rank() == 1:
-    err = solve_failed("test solve", 7, petsc_error(), comm, wait=2.0)
-    print(f"rank {comm.Get_rank()}: {err}", flush=True)
+    # "all": the default wait (every rank is there at once); "one": 2 s keeps the test short.
+    err = solve_failed("test solve", 7, petsc_error(), comm, **({"wait": 2.0} if mode == "one" else {}))
+    # One write per message: unbuffered (PYTHONUNBUFFERED), print writes the text and its newline
+    # apart, and mpirun's forwarding may put another rank's message between them.
+    sys.stdout.write(f"rank {comm.Get_rank()}: {err}\n")
+    sys.stdout.flush()
 else:
     inner.Barrier()                     # never completes in mode "one": rank 1 is not coming
     print("the barrier completed", flush=True)
