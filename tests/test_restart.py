@@ -133,11 +133,15 @@ def _start(out, case, extra=()):
     return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _wait_for_step(proc, step):
+def _wait_for_step(proc, step, context=""):
+    seen = []
     for line in proc.stdout:
+        seen.append(line)
         if line.startswith("step") and int(line.split()[1]) >= step:
             return int(line.split()[1])
-    raise AssertionError("the run ended before step %d" % step)
+    proc.wait()
+    raise AssertionError(f"the run ended (exit {proc.returncode}) before step {step}{context}:\n"
+                         + "".join(seen[-40:]))
 
 
 def test_sigterm_at_a_random_step_then_restart_is_exact(reference36, tmp_path):
@@ -235,7 +239,8 @@ def test_sigkill_at_random_moments_then_restart(reference36, tmp_path, truncate)
     delays = []
     proc = _start(out, SIGNAL_CASE, ["--set", "checkpoint.every_steps=10"])
     for attempt in range(2):
-        _wait_for_step(proc, 1)                  # under way: the step-0 checkpoint exists
+        # Under way: the step-0 checkpoint exists.  The random delays are in the message, to replay.
+        _wait_for_step(proc, 1, f" (attempt {attempt}, kill delays so far {delays})")
         delays.append(float(rng.uniform(0.0, 1.5)))
         try:
             proc.wait(timeout=delays[-1])        # ended already: nothing to kill
