@@ -77,7 +77,8 @@ def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):
     times, held 345 MB of data in 832 MB.  Such a file needs HDF5 >= 1.10 to read.  The records are
     written at close: a writer must not flush() such a file and keep it open (a process killed
     after a flush left a file that opened read-only but not for writing, with h5py 3.7 and HDF5
-    1.10.8); 45 kill -9 at random moments of a run that closes after each batch left none."""
+    1.10.8).  A kill inside the close itself can still cut the records short (1 in ~50 kill -9 at
+    random moments); a restart finds that (check_run_file) and rebuilds the file."""
     size, rank = comm.Get_size(), comm.Get_rank()
     parallel = size > 1 and h5py.get_config().mpi
     create = dict(fs_strategy="fsm", fs_persist=True) if reuse_freed_space and mode == "w" else {}
@@ -203,10 +204,26 @@ def xdmf_text(n: int, h5name: str, snapshots, dim: int = 2) -> str:
             + "\n".join(grids) + "\n  </Grid>\n </Domain>\n</Xdmf>\n")
 
 
+def _free_space_damage(h5) -> str | None:
+    """Why the free-space records of the open file ``h5`` cannot be read (None if they can).
+
+    They are read only when a writer allocates, so a file whose records a kill cut short (they are
+    written at close) opens and reads but fails at the restart's first write, with a traceback on
+    every rank: seen in 1 of 25 double kill -9 runs here and once in CI, each time with a header
+    that ``get_freespace`` cannot read.  (Damage to the sections alone is not found: reading them
+    through H5Fget_free_sections, which h5py does not wrap, crashed HDF5 1.10.8 on such a file.)"""
+    try:
+        h5.id.get_freespace()
+    except Exception as exc:
+        return f"its free-space records cannot be read ({exc})"
+    return None
+
+
 def check_run_file(path: str) -> str | None:
     """Why ``path`` cannot be continued by a restart (None if it can): unreadable or truncated
     (a job killed while writing it), of another format version, or lacking a part.  Every dataset's
-    last element is read, so damage in the middle of the file is found too."""
+    last element and every attribute is read, so damage in the middle of the file is found too,
+    and so are the free-space records that a write reads (:func:`_free_space_damage`)."""
     if not os.path.isfile(path):
         return "it does not exist"
     try:
@@ -220,9 +237,13 @@ def check_run_file(path: str) -> str | None:
                 return f"it lacks {', '.join(missing)}"
 
             def probe(name, obj):
+                list(obj.attrs.values())
                 if isinstance(obj, h5py.Dataset) and obj.size:
                     obj[tuple(s - 1 for s in obj.shape)]
             h5.visititems(probe)
+            damage = _free_space_damage(h5)
+        if damage is not None:
+            return damage
     except Exception as exc:            # h5py raises OSError, KeyError, RuntimeError, ... on damage
         return f"it cannot be read ({type(exc).__name__}: {exc})"
     return None

@@ -293,6 +293,32 @@ def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
     shutil.rmtree(out)
 
 
+def test_run_file_with_damaged_free_space_records_is_rebuilt(reference36, tmp_path):
+    """run.h5's free-space records (written at close, read only by a writer) cut short by a kill:
+    the file opens and every dataset reads, but the restart's first write would fail.  The restart
+    must find it, move it aside and rebuild it, not end with a traceback on every rank."""
+    from hmpnm_petsc.output import check_run_file
+    out = tmp_path / "fsm"
+    proc = _start(out, SIGNAL_CASE)
+    _wait_for_step(proc, 130)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=120)
+    run_h5 = out / "run.h5"
+    assert check_run_file(str(run_h5)) is None
+    data = bytearray(run_h5.read_bytes())
+    header = data.find(b"FSHD")                    # the free-space manager's header block
+    assert header > 0, "no free-space records in run.h5"
+    data[header + 12] ^= 0xFF                      # its checksum no longer matches
+    run_h5.write_bytes(data)
+    assert "free-space records cannot be read" in check_run_file(str(run_h5))
+    proc = run_cli(["run", "--restart", str(out)], np_=2)
+    notes = [ln for ln in proc.stdout.splitlines() if "moved aside" in ln]
+    assert len(notes) == 1 and "free-space records" in notes[0], proc.stdout
+    cont, f_cont, attrs = read_run(out)
+    _all_series_equal(reference36[0], cont)
+    assert attrs["percolated"]
+
+
 def test_walltime_stop_exit_4_and_continue(tmp_path):
     out = tmp_path / "wt"
     proc = run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=40",
