@@ -77,8 +77,8 @@ def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):
     times, held 345 MB of data in 832 MB.  Such a file needs HDF5 >= 1.10 to read.  The records are
     written at close: a writer must not flush() such a file and keep it open (a process killed
     after a flush left a file that opened read-only but not for writing, with h5py 3.7 and HDF5
-    1.10.8).  A kill inside the close itself can still cut the records short (1 in ~50 kill -9 at
-    random moments); a restart finds that (check_run_file) and rebuilds the file."""
+    1.10.8).  Records damaged all the same (by a kill inside the close, or a truncated file) are
+    found by a restart (check_run_file), which then rebuilds the file."""
     size, rank = comm.Get_size(), comm.Get_rank()
     parallel = size > 1 and h5py.get_config().mpi
     create = dict(fs_strategy="fsm", fs_persist=True) if reuse_freed_space and mode == "w" else {}
@@ -207,10 +207,11 @@ def xdmf_text(n: int, h5name: str, snapshots, dim: int = 2) -> str:
 def _free_space_damage(h5) -> str | None:
     """Why the free-space records of the open file ``h5`` cannot be read (None if they can).
 
-    They are read only when a writer allocates, so a file whose records a kill cut short (they are
-    written at close) opens and reads but fails at the restart's first write, with a traceback on
-    every rank: seen in 1 of 25 double kill -9 runs here and once in CI, each time with a header
-    that ``get_freespace`` cannot read.  (Damage to the sections alone is not found: reading them
+    They are read only when a writer allocates, so a file whose records are damaged (they are
+    written at close, at the end of the file) opens and reads but fails at the restart's first
+    write, with a traceback on every rank: seen after a kill -9 and a truncation of run.h5 in 1 of
+    25 runs of the random kill test's sequence, each time with a header that ``get_freespace``
+    cannot read.  (Damage to the sections alone is not found: reading them
     through H5Fget_free_sections, which h5py does not wrap, crashed HDF5 1.10.8 on such a file.)"""
     try:
         h5.id.get_freespace()
