@@ -204,27 +204,11 @@ def xdmf_text(n: int, h5name: str, snapshots, dim: int = 2) -> str:
             + "\n".join(grids) + "\n  </Grid>\n </Domain>\n</Xdmf>\n")
 
 
-def _free_space_damage(h5) -> str | None:
-    """Why the free-space records of the open file ``h5`` cannot be read (None if they can).
-
-    They are read only when a writer allocates, so a file whose records are damaged (they are
-    written at close, at the end of the file) opens and reads but fails at the restart's first
-    write, with a traceback on every rank: seen after a kill -9 and a truncation of run.h5 in 1 of
-    25 runs of the random kill test's sequence, each time with a header that ``get_freespace``
-    cannot read.  (Damage to the sections alone is not found: reading them
-    through H5Fget_free_sections, which h5py does not wrap, crashed HDF5 1.10.8 on such a file.)"""
-    try:
-        h5.id.get_freespace()
-    except Exception as exc:
-        return f"its free-space records cannot be read ({exc})"
-    return None
-
-
 def check_run_file(path: str) -> str | None:
     """Why ``path`` cannot be continued by a restart (None if it can): unreadable or truncated
     (a job killed while writing it), of another format version, or lacking a part.  Every dataset's
     last element and every attribute is read, so damage in the middle of the file is found too,
-    and so are the free-space records that a write reads (:func:`_free_space_damage`)."""
+    and so are the free-space records that a write reads."""
     if not os.path.isfile(path):
         return "it does not exist"
     try:
@@ -242,9 +226,16 @@ def check_run_file(path: str) -> str | None:
                 if isinstance(obj, h5py.Dataset) and obj.size:
                     obj[tuple(s - 1 for s in obj.shape)]
             h5.visititems(probe)
-            damage = _free_space_damage(h5)
-        if damage is not None:
-            return damage
+            # The free-space records (open_h5's reuse_freed_space) are written at close, at the end
+            # of the file, and read only when a writer allocates: damaged, the file opens and reads
+            # but the restart's first write fails, with a traceback on every rank (seen after a
+            # kill -9 and a truncation, 1 in 25 runs of the random kill test's sequence).  Their
+            # header is read here; damage to the sections alone is not found (H5Fget_free_sections,
+            # which h5py does not wrap, crashed HDF5 1.10.8 on such a file).
+            try:
+                h5.id.get_freespace()
+            except Exception as exc:
+                return f"its free-space records cannot be read ({exc})"
     except Exception as exc:            # h5py raises OSError, KeyError, RuntimeError, ... on damage
         return f"it cannot be read ({type(exc).__name__}: {exc})"
     return None

@@ -294,8 +294,9 @@ def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
 
 
 def test_run_file_with_damaged_free_space_records_is_rebuilt(reference36, tmp_path):
-    """run.h5's free-space records (written at close, read only by a writer) cut short by a kill:
-    the file opens and every dataset reads, but the restart's first write would fail.  The restart
+    """run.h5's free-space records (written at close, read only by a writer) damaged, as a kill and
+    a truncation once left them: the file opens and every dataset reads, but the restart's first
+    write would fail.  The restart
     must find it, move it aside and rebuild it, not end with a traceback on every rank."""
     from hmpnm_petsc.output import check_run_file
     out = tmp_path / "fsm"
