@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from .errors import EXIT_INPUT, EXIT_OK
+from .core.errors import EXIT_INPUT, EXIT_OK
 
 
 class _Parser(argparse.ArgumentParser):
@@ -188,7 +188,7 @@ def main(argv=None) -> int:
                 print("hmpnm sweep: -help: the solver options of a case are listed by "
                       "'hmpnm run CASE.toml -help'; nothing was run", flush=True)
             return EXIT_OK
-        from . import sweep
+        from .jobs import sweep
         return sweep.run(args.sweep_file, args.output, args.walltime, comm)
     return EXIT_INPUT  # pragma: no cover
 
@@ -208,14 +208,14 @@ def _abort_on_uncaught(comm) -> None:
 
 
 def _request(args):
-    from .job import Request
+    from .jobs.job import Request
     return Request(config=args.config, overrides=list(args.overrides), output=args.output,
                    restart=args.restart, walltime=args.walltime, overwrite=args.overwrite)
 
 
 def _run(args, comm) -> int:
     from petsc4py import PETSc
-    from . import job
+    from .jobs import job
     if PETSc.Options().hasName("help"):
         return _help(args, comm)
     return job.run(_request(args), comm)
@@ -225,11 +225,11 @@ def _help(args, comm) -> int:
     """``-help``: PETSc has printed its general options; build the solvers of the configuration so
     that they list theirs (prefixes flow_ and mech_), then stop without running or writing."""
     from petsc4py import PETSc
-    from . import job
-    from .config import Config, ConfigError
-    from .flow import PressureSolver
-    from .lattice import Lattice
-    from .mechanics import MechanicsSolver
+    from .jobs import job
+    from .core.config import Config, ConfigError
+    from .solvers.flow import PressureSolver
+    from .grid.lattice import Lattice
+    from .solvers.mechanics import MechanicsSolver
     console = job.Console(comm)
     try:
         if args.config is None and args.restart is None:
@@ -275,11 +275,11 @@ def _serial_fail(message: str) -> int:
 def _info(args) -> int:
     if _launcher_rank() != 0:
         return EXIT_OK
-    from .plotting import RunFileError, format_summary, summary
+    from .io.runfile import RunFileError, format_summary, summary
     try:
         if os.path.isfile(os.path.join(args.directory, "summary.csv")) and \
                 os.path.isfile(os.path.join(args.directory, "sweep.toml")):
-            from .sweep import format_sweep
+            from .jobs.sweep_store import format_sweep
             table = format_sweep(args.directory)
         else:
             table = format_summary(summary(args.directory))
@@ -297,7 +297,8 @@ def _plot(args) -> int:
         return EXIT_OK
     import matplotlib
     matplotlib.use("Agg")
-    from .plotting import RunFileError, plot_run
+    from .io.plots import plot_run
+    from .io.runfile import RunFileError
     try:
         paths, used = plot_run(args.directory, group=args.group, magnify=args.magnify, out=args.out)
     except RunFileError as exc:

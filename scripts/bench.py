@@ -8,7 +8,7 @@ Parts (each measured in this run):
 1. Per-step split for N in ``--sizes`` on 1 and 2 ranks: ``scripts/bench_flow.py``'s worker (PETSc
    events ``hmpnm.flow.assembly``, ``hmpnm.flow.ksp``, ``hmpnm.invasion``, ``hmpnm.trapping`` and
    the timed ``Simulation._deform``) is imported and run under ``mpirun`` by this script's own
-   worker, which adds the output cost (one snapshot of ``hmpnm_petsc.output.Writer``, measured after
+   worker, which adds the output cost (one snapshot of ``hmpnm_petsc.io.writer.Writer``, measured after
    the timed steps and divided by ``output.every``) and the peak resident memory (``ru_maxrss``
    summed over ranks).  The active-set iterations are inside assembly + ksp (their count is shown).
 2. Pressure solve of one step (1 rank): the last assembled matrix/rhs of ``PressureSolver`` after a
@@ -54,7 +54,7 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int =
     petsc4py.init(sys.argv[:1])
     import resource
     from mpi4py import MPI
-    import hmpnm_petsc.simulation as simmod
+    import hmpnm_petsc.solvers.simulation as simmod
 
     holder = {}
     orig_init = simmod.Simulation.__init__
@@ -69,7 +69,7 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int =
     rss = comm.allreduce(rss_kib * 1024, op=MPI.SUM)
     rss_max = comm.allreduce(rss_kib * 1024, op=MPI.MAX)
 
-    from hmpnm_petsc.output import Writer
+    from hmpnm_petsc.io.writer import Writer
     sim = holder["sim"]
     tmp = tempfile.mkdtemp(prefix="hmpnm_bench_") if comm.rank == 0 else None
     tmp = comm.bcast(tmp, root=0)
@@ -96,9 +96,9 @@ def solver_worker(n: int, steps: int, pyamg_path: str | None) -> None:
     import numpy as np
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
-    from hmpnm_petsc.config import Config
-    from hmpnm_petsc.lattice import Lattice
-    from hmpnm_petsc.simulation import Simulation
+    from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.grid.lattice import Lattice
+    from hmpnm_petsc.solvers.simulation import Simulation
 
     cfg = Config.load(None, [f"lattice.n={n}", "output.progress_seconds=0"])
     sim = Simulation(cfg, Lattice(cfg))

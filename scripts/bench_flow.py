@@ -2,7 +2,7 @@
 
 For every lattice size N (``--sizes``) and rank count K (``--ranks``) the driver runs itself in
 worker mode under ``mpirun -n K``.  The worker builds the reference case (defaults of
-``hmpnm_petsc.config``, only ``lattice.n`` changed, no output; mechanics on unless ``--rigid``
+``hmpnm_petsc.core.config``, only ``lattice.n`` changed, no output; mechanics on unless ``--rigid``
 sets ``mechanics.enabled=false``), runs ``--warmup`` untimed steps (the first step sets up GAMG)
 and then ``--steps`` timed steps, and prints one JSON line on rank 0.  The driver collects these
 lines and prints two tables, one row per (N, K).
@@ -87,9 +87,9 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     from mpi4py import MPI
     import numpy as np
     sys.path.insert(0, ROOT)
-    from hmpnm_petsc.config import Config
-    from hmpnm_petsc.lattice import Lattice
-    from hmpnm_petsc.simulation import Simulation
+    from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.grid.lattice import Lattice
+    from hmpnm_petsc.solvers.simulation import Simulation
 
     comm = MPI.COMM_WORLD
     stage = PETSc.Log.Stage(STAGE)

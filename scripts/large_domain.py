@@ -106,7 +106,7 @@ def figures(run: dict, n: int, out: str) -> list[str]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from hmpnm_petsc import plotting
+    from hmpnm_petsc.io import plots as plotting
     a = 1e-3
     l, mm = 2 * a, 1e3
     f, f0, s = run["final"], run["initial"], run["series"]

@@ -34,8 +34,9 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from hmpnm_petsc.patterns import box_counting_dimension, invaded, mass_radius_dimension  # noqa: E402
-from hmpnm_petsc.sweep import read_summary  # noqa: E402
+from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices  # noqa: E402
+from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension  # noqa: E402
+from hmpnm_petsc.jobs.sweep_store import read_summary  # noqa: E402
 
 PY = os.path.join(ROOT, ".venv", "bin", "python") if os.path.exists(os.path.join(ROOT, ".venv")) else sys.executable
 LOG_CA = (-10, -9, -8, -7, -6)      # at N = 128: capillary (-10) to viscous dominated (-6)
@@ -110,9 +111,6 @@ def invasion_percolation(n: int, seed: int, trapping: bool) -> np.ndarray:
     """Full-pore mask at breakthrough of invasion percolation from the inlet block of docs/model.md
     section 1, entry pressure 2 sigma / r of the run's own apertures (seed), with or without trapping
     (a defending cluster cut off from the outlet ring is never invaded)."""
-    # Imported here: it imports PETSc, which initialises MPI, after which this process could not
-    # start mpirun for the sweeps any more.
-    from hmpnm_petsc.lattice import global_apertures, inlet_indices
     rx, ry = global_apertures(n, A, LAMBDA, seed)
     full = np.zeros((n, n), dtype=bool)
     ci, cj = inlet_indices(n)

@@ -31,7 +31,8 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 from matplotlib.figure import Figure  # noqa: E402
 
-from hmpnm_petsc.plotting import deformed_nodes, default_magnification, summary  # noqa: E402
+from hmpnm_petsc.io.plots import deformed_nodes, default_magnification  # noqa: E402
+from hmpnm_petsc.io.runfile import summary  # noqa: E402
 
 CASES = {   # name: label
     "reference": "soft, E* = 50 kPa (reference)",
@@ -71,7 +72,7 @@ def run_sweep(out, np_, reuse):
     if proc.returncode != 0:
         sys.exit(f"the sweep failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     print(f"sweep of {len(CASES) * len(SEEDS)} cases: {time.perf_counter() - t0:.0f} s", flush=True)
-    from hmpnm_petsc.sweep import read_summary
+    from hmpnm_petsc.jobs.sweep_store import read_summary
     _, rows = read_summary(os.path.join(directory, "summary.csv"))
     return {(r["base"], int(r["lattice.seed"])): os.path.join(directory, r["directory"]) for r in rows}
 

@@ -60,10 +60,10 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     import petsc4py
     petsc4py.init(["-no_signal_handler"])
     from petsc4py import PETSc
-    from hmpnm_petsc.checkpoint import load_state, restore_flow_memory, validate
-    from hmpnm_petsc.config import Config
-    from hmpnm_petsc.lattice import Lattice
-    from hmpnm_petsc.simulation import Simulation, State
+    from hmpnm_petsc.io.checkpoint import load_state, restore_flow_memory, validate
+    from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.grid.lattice import Lattice
+    from hmpnm_petsc.solvers.simulation import Simulation, State
     cfg = Config.load_text(validate(ckpt)["config"], ["output.progress_seconds=0"] + overrides)
     lat = Lattice(cfg)
     state = State.initial(lat)

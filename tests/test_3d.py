@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice, global_apertures, inlet_indices
-from hmpnm_petsc.mechanics import hertz_force, initial_contraction
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.physics.contact import hertz_force, initial_contraction
 
 from conftest import ROOT, read_run, run_cli, small_case
 
@@ -185,19 +186,19 @@ def test_very_stiff_grains_reproduce_the_rigid_lattice(tmp_path):
 
 
 def test_3d_jacobian_matches_finite_differences():
-    from hmpnm_petsc.mechanics import MechanicsSolver
+    from hmpnm_petsc.solvers.mechanics import MechanicsSolver
     cfg = Config.load(None, ["lattice.n=5", *DIM3])
     lat = Lattice(cfg)
     mech = MechanicsSolver(lat, cfg)
     rng = np.random.default_rng(1)
     p = lat.pore_vec(rng.uniform(0, 500, lat.shape))
-    mech._p_pad = lat.padded(lat.da_pore, p)
+    mech.network.set_pressure(p)
     u = lat.da_node.createGlobalVec()
     arr = lat.nodes(u)
     arr[:] = rng.uniform(-0.2, 0.2, arr.shape) * mech.h0
     arr[lat.owned(lat.node_fixed)] = 0.0
     u.assemble()
-    mech._form_jacobian(None, u, mech.J, mech.J)
+    mech.network.formJacobian(None, u, mech.J, mech.J)
     v = u.duplicate()
     varr = lat.nodes(v)
     varr[:] = rng.standard_normal(varr.shape)
@@ -208,7 +209,7 @@ def test_3d_jacobian_matches_finite_differences():
 
     def residual(x):
         F = u.duplicate()
-        mech._form_function(None, x, F)
+        mech.network.formFunction(None, x, F)
         return F.getArray().copy()
     eps = 1e-6 * mech.h0
     up, um = u.duplicate(), u.duplicate()
@@ -226,7 +227,7 @@ def test_3d_jacobian_matches_finite_differences():
 def test_face_window_aperture_closed_form():
     """A face window whose four edge springs contract by h: r - r0 = (sqrt(2) (l - h) - sqrt(2) (l - h0)) / 2,
     i.e. the inscribed radius sqrt(L1^2 + L2^2)/2 - a of the square of side l - h."""
-    from hmpnm_petsc.mechanics import window_aperture
+    from hmpnm_petsc.physics.contact import window_aperture
     a, l, h0 = 1e-3, 2e-3, 1e-5
     for h1, h2 in ((h0, h0), (2e-5, 2e-5), (3e-5, 0.0), (-1e-6, 4e-5)):
         side = math.hypot(l - h1, l - h2) / 2 - a

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from hmpnm_petsc.config import Config, ConfigError
+from hmpnm_petsc.core.config import Config, ConfigError
 
 from conftest import ROOT, run_cli
 
@@ -99,7 +99,7 @@ def test_every_case_file_is_valid():
 def test_every_sweep_file_is_valid():
     """runs/sweeps/*.toml load with every case validated."""
     import glob
-    from hmpnm_petsc.sweep import load
+    from hmpnm_petsc.jobs.sweep_file import load
     files = sorted(glob.glob(os.path.join(ROOT, "runs", "sweeps", "*.toml")))
     assert files
     for path in files:

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from hmpnm_petsc.config import Config
+from hmpnm_petsc.core.config import Config
 
 from conftest import small_case
 

@@ -6,10 +6,11 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.flow import conductance, entry_pressure, effective_viscosity
-from hmpnm_petsc.lattice import Lattice, inlet_indices
-from hmpnm_petsc.simulation import Simulation
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.solvers.flow import conductance, entry_pressure, effective_viscosity
+from hmpnm_petsc.grid.disorder import inlet_indices
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.simulation import Simulation
 
 from conftest import small_case
 
@@ -129,9 +130,9 @@ def test_viscous_fingering_vs_stable_displacement(tmp_path):
 def test_trapping_shortcut_equals_global_labelling(case):
     """The local test that skips the global labelling after a single fill gives the same run as
     labelling after every fill (reference physics, N = 24 in 2D and 10 in 3D, to percolation)."""
-    from hmpnm_petsc import simulation
-    from hmpnm_petsc.config import Config
-    from hmpnm_petsc.lattice import Lattice
+    from hmpnm_petsc.solvers import simulation
+    from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.grid.lattice import Lattice
     cfg = Config.load(None, case + ["lattice.seed=3", "output.progress_seconds=0"])
     runs, skipped = [], []
     for shortcut in (True, False):
@@ -167,9 +168,9 @@ def test_trapping_shortcut_equals_global_labelling(case):
 def test_trapping_ring_rule(wet, expected):
     """The ring test on one filled pore of a 7 x 7 lattice (1 rank): edge neighbours joined only
     through j make the shortcut refuse."""
-    from hmpnm_petsc.config import Config
-    from hmpnm_petsc.invasion import trapping_unchanged
-    from hmpnm_petsc.lattice import Lattice
+    from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.physics.invasion import trapping_unchanged
+    from hmpnm_petsc.grid.lattice import Lattice
     ring = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))   # N, NE, E, ... NW
     lat = Lattice(Config.load(None, ["lattice.n=7"]))
     before = np.zeros(lat.inside.shape, dtype=bool)
@@ -190,9 +191,9 @@ def test_trapping_ring_rule(wet, expected):
 ])
 def test_trapping_shortcut_rule_3d(wet_faces, expected):
     """The 3^3 block test on one filled pore of a 7^3 lattice (1 rank)."""
-    from hmpnm_petsc.config import Config
-    from hmpnm_petsc.invasion import trapping_unchanged
-    from hmpnm_petsc.lattice import Lattice
+    from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.physics.invasion import trapping_unchanged
+    from hmpnm_petsc.grid.lattice import Lattice
     lat = Lattice(Config.load(None, ["lattice.n=7", "lattice.dim=3"]))
     before = np.ones(lat.inside.shape, dtype=bool)           # full unless made defending
     c = 3 + 1                                                # padded position of pore (3, 3, 3)

@@ -5,9 +5,9 @@ import sys
 
 import pytest
 
-from hmpnm_petsc import heap, simulation
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice
+from hmpnm_petsc.jobs import heap; from hmpnm_petsc.solvers import simulation
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
 
 # In a fresh interpreter, so that the allocator's state is known: with glibc's mapping threshold
 # fixed at 64 MiB (mallopt M_MMAP_THRESHOLD = -3), 200 arrays of 1 MiB come from the heap, and the
@@ -15,7 +15,7 @@ from hmpnm_petsc.lattice import Lattice
 _HOLES = r"""
 import ctypes
 import numpy as np
-from hmpnm_petsc import heap
+from hmpnm_petsc.jobs import heap
 ctypes.CDLL(None).mallopt(-3, 64 << 20)
 def rss():
     return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmRSS")) / 1024

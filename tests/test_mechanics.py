@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.mechanics import (MechanicsSolver, aperture, hertz_force, hertz_stiffness,
-                                   initial_contraction)
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.physics.contact import aperture, hertz_force, hertz_stiffness, initial_contraction
+from hmpnm_petsc.solvers.mechanics import MechanicsSolver
 
 
 def make(n=10, sets=()):
@@ -41,7 +41,7 @@ def test_aperture_integrates_eq3():
 
 def _eval(mech, lat, u):
     F = lat.da_node.createGlobalVec()
-    mech._form_function(None, u, F)
+    mech.network.formFunction(None, u, F)
     return F.getArray().copy()
 
 
@@ -49,13 +49,13 @@ def test_jacobian_matches_finite_differences():
     cfg, lat, mech = make(8)
     rng = np.random.default_rng(0)
     p = lat.pore_vec(rng.uniform(0, 500, (lat.ny, lat.nx)))
-    mech._p_pad = lat.padded(lat.da_pore, p)
+    mech.network.set_pressure(p)
     u = lat.da_node.createGlobalVec()
     arr = u.getArray().reshape(lat.nny, lat.nnx, 2)
     arr[:] = rng.uniform(-0.2, 0.2, arr.shape) * mech.h0
     arr[lat.owned(lat.node_fixed)] = 0.0
     u.assemble()
-    mech._form_jacobian(None, u, mech.J, mech.J)
+    mech.network.formJacobian(None, u, mech.J, mech.J)
     v = u.duplicate()
     varr = v.getArray().reshape(lat.nny, lat.nnx, 2)
     varr[:] = rng.standard_normal(varr.shape)
@@ -117,8 +117,8 @@ def test_uniform_pressure_moves_no_interior_node():
 
 def test_solver_failure_leaves_the_last_good_state():
     """A mechanics failure comes after S and p have moved: the step start is restored."""
-    from hmpnm_petsc.errors import SolverError
-    from hmpnm_petsc.simulation import Simulation
+    from hmpnm_petsc.core.errors import SolverError
+    from hmpnm_petsc.solvers.simulation import Simulation
     cfg = Config.load(None, ["lattice.n=12", "output.progress_seconds=0"])
     lat = Lattice(cfg)
     sim = Simulation(cfg, lat)
@@ -150,7 +150,7 @@ def test_long_chains_may_move_more_than_half_a_spacing():
 
 def test_floating_segment_is_a_solver_error():
     """Two open contacts around a loaded segment: it would move by load / k_floor."""
-    from hmpnm_petsc.errors import SolverError
+    from hmpnm_petsc.core.errors import SolverError
     n = 10
     _, lat, mech = make(n, ["mechanics.confining_stress=100"])
     p = np.zeros((n, n))

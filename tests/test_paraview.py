@@ -12,7 +12,7 @@ import pytest
 
 from conftest import ROOT, small_case
 
-from hmpnm_petsc.plotting import default_magnification
+from hmpnm_petsc.io.plots import default_magnification
 
 pytestmark = pytest.mark.mpi          # every test here runs the code under mpirun
 

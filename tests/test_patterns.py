@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from hmpnm_petsc.patterns import box_counting_dimension, invaded, mass_radius_dimension
+from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension
 
 
 @pytest.mark.parametrize("n", [64, 100, 256])

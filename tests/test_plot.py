@@ -1,4 +1,4 @@
-"""hmpnm plot / hmpnm info and hmpnm_petsc.plotting: figures and summary of one run (serial, no PETSc)."""
+"""hmpnm plot / hmpnm info and hmpnm_petsc.io.plots / runfile: figures and summary of one run (serial, no PETSc)."""
 import os
 import subprocess
 import sys
@@ -9,8 +9,8 @@ import pytest
 
 from conftest import ENV, ROOT, run_cli, small_case
 
-from hmpnm_petsc.plotting import (PNG_NAMES, RunFileError, default_magnification, deformed_nodes,
-                                  relative_aperture_change, summary)
+from hmpnm_petsc.io.plots import PNG_NAMES, default_magnification, deformed_nodes, relative_aperture_change
+from hmpnm_petsc.io.runfile import RunFileError, summary
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

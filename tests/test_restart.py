@@ -298,7 +298,7 @@ def test_run_file_with_damaged_free_space_records_is_rebuilt(reference36, tmp_pa
     a truncation once left them: the file opens and every dataset reads, but the restart's first
     write would fail.  The restart
     must find it, move it aside and rebuild it, not end with a traceback on every rank."""
-    from hmpnm_petsc.output import check_run_file
+    from hmpnm_petsc.io.run_check import check_run_file
     out = tmp_path / "fsm"
     proc = _start(out, SIGNAL_CASE)
     _wait_for_step(proc, 130)

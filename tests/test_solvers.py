@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from petsc4py import PETSc
 
-from hmpnm_petsc import flow
-from hmpnm_petsc.config import Config, ConfigError
-from hmpnm_petsc.lattice import FixedPattern, Lattice
-from hmpnm_petsc.simulation import Simulation
+from hmpnm_petsc.solvers import flow
+from hmpnm_petsc.core.config import Config, ConfigError
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.fixed_pattern import FixedPattern
+from hmpnm_petsc.solvers.simulation import Simulation
 
 from conftest import ENV, ROOT, run_mpi_script
 
@@ -44,7 +45,7 @@ def test_fixed_pattern_fill_matches_dense():
 def _spd_known(mat):
     """MatIsSPDKnown (which petsc4py 3.18 does not wrap): (set, flag)."""
     import ctypes
-    from hmpnm_petsc.aij_values import _libpetsc
+    from hmpnm_petsc.solvers.aij_values import _libpetsc
     lib = _libpetsc()
     known, flag = ctypes.c_int(0), ctypes.c_int(0)       # PetscBool is an int-sized enum
     assert lib.MatIsSPDKnown(ctypes.c_void_p(mat.handle), ctypes.byref(known), ctypes.byref(flag)) == 0
@@ -152,7 +153,7 @@ def test_reused_preconditioner_gives_the_same_run(pc):
 
 
 def test_flow_pc_choice(monkeypatch):
-    from hmpnm_petsc import pressure_ksp
+    from hmpnm_petsc.solvers import pressure_ksp
     assert flow.resolve_pc("gamg") == "gamg"
     with pytest.raises(ConfigError, match="solver.flow_pc"):
         Config.load(None, ["solver.flow_pc=amg"])
@@ -180,7 +181,7 @@ def test_stale_preconditioner_is_rebuilt_when_a_solve_fails():
 def test_missing_pc_package_is_an_input_error(tmp_path):
     """solver.flow_pc names a package this PETSc lacks: exit 2, one message, nothing written."""
     out = tmp_path / "o"
-    code = ("import hmpnm_petsc.pressure_ksp as f; f._petsc_has = lambda package: False\n"
+    code = ("import hmpnm_petsc.solvers.pressure_ksp as f; f._petsc_has = lambda package: False\n"
             "from hmpnm_petsc.cli import main\n"
             f"raise SystemExit(main(['run', 'runs/reference.toml', '--set', 'lattice.n=8', "
             f"'--set', 'solver.flow_pc=ml', '--output', {str(out)!r}]))")

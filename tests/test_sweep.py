@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from hmpnm_petsc import sweep
+from hmpnm_petsc.jobs import sweep_file, sweep_store
 
 from conftest import ENV, MPIRUN, ROOT, read_run, run_cli
 
@@ -123,8 +123,8 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=log, stderr=subprocess.STDOUT, text=True)
     # Signal once a case has finished: the sweep is well under way.  Its status file, not its
     # progress line, which comes every 10 s only: the whole sweep can end within that.
-    cases, deadline = sweep.load(str(path)).cases, time.monotonic() + 300
-    while not any(sweep.read_status(str(tmp_path / "cut"), c).get("status") == "finished" for c in cases):
+    cases, deadline = sweep_file.load(str(path)).cases, time.monotonic() + 300
+    while not any(sweep_store.read_status(str(tmp_path / "cut"), c).get("status") == "finished" for c in cases):
         assert proc.poll() is None and time.monotonic() < deadline, "the sweep ended before a case finished"
         time.sleep(0.05)
     proc.send_signal(signum)                      # what a batch system sends before the limit

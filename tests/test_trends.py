@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.simulation import Simulation
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.simulation import Simulation
 
 from conftest import ROOT
 

@@ -8,9 +8,9 @@ import sys
 
 import numpy as np
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.mechanics import MechanicsSolver, chain_subdomain
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.mechanics import MechanicsSolver, chain_subdomain
 
 n = int(sys.argv[1])
 cfg = Config.load(None, [f"lattice.n={n}", "solver.mech_pc=asm"])

@@ -9,10 +9,10 @@ import sys
 
 import numpy as np
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.errors import SolverError
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.mechanics import MechanicsSolver
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.core.errors import SolverError
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.mechanics import MechanicsSolver
 
 n = int(sys.argv[1])
 cfg = Config.load(None, [f"lattice.n={n}"])

@@ -17,10 +17,10 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from hmpnm_petsc import aij_values
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.pressure_system import PressureSystem
+from hmpnm_petsc.solvers import aij_values
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.pressure_system import PressureSystem
 
 n = int(sys.argv[1])
 cfg = Config.load(None, [f"lattice.n={n}"])

@@ -7,7 +7,7 @@ restored and checkpointed, exit code 3).
 import sys
 
 from hmpnm_petsc import cli
-from hmpnm_petsc.errors import SolverError
+from hmpnm_petsc.core.errors import SolverError
 
 fail_step = int(sys.argv[1])
 
@@ -20,7 +20,7 @@ def failing(solve):
     return wrapped
 
 
-import hmpnm_petsc.mechanics as mechanics  # noqa: E402
+import hmpnm_petsc.solvers.mechanics as mechanics  # noqa: E402
 
 mechanics.MechanicsSolver.solve = failing(mechanics.MechanicsSolver.solve)
 sys.exit(cli.main(sys.argv[2:]))

@@ -15,10 +15,10 @@ import sys
 import numpy as np
 from mpi4py import MPI
 
-from hmpnm_petsc import flow
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.pressure_system import PressureSystem
+from hmpnm_petsc.solvers import flow
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.pressure_system import PressureSystem
 
 n, dim = int(sys.argv[1]), int(sys.argv[2])
 cfg = Config.load(None, [f"lattice.n={n}", f"lattice.dim={dim}"])

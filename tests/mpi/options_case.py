@@ -14,9 +14,9 @@ import petsc4py
 petsc4py.init(sys.argv[1:] + ["-no_signal_handler"])
 from petsc4py import PETSc  # noqa: E402
 
-from hmpnm_petsc.config import Config  # noqa: E402
-from hmpnm_petsc.lattice import Lattice  # noqa: E402
-from hmpnm_petsc.simulation import Simulation  # noqa: E402
+from hmpnm_petsc.core.config import Config  # noqa: E402
+from hmpnm_petsc.grid.lattice import Lattice  # noqa: E402
+from hmpnm_petsc.solvers.simulation import Simulation  # noqa: E402
 
 
 def solver_keys():

@@ -15,7 +15,7 @@ petsc4py.init([])
 from mpi4py import MPI  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
-from hmpnm_petsc.errors import solve_failed  # noqa: E402
+from hmpnm_petsc.core.errors import solve_failed  # noqa: E402
 
 mode = sys.argv[1]
 comm = MPI.COMM_WORLD

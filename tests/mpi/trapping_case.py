@@ -10,10 +10,10 @@ import sys
 import numpy as np
 from petsc4py import PETSc
 
-from hmpnm_petsc.config import Config
-from hmpnm_petsc.invasion import find_trapped
-from hmpnm_petsc.lattice import Lattice
-from hmpnm_petsc.simulation import Simulation
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.physics.invasion import find_trapped
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.solvers.simulation import Simulation
 
 n = 12
 cfg = Config.load(None, [f"lattice.n={n}", "lattice.seed=3"])

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
-from .config import Config
-from .errors import SolverError
-from .lattice import Lattice
+from ..core.config import Config
+from ..core.errors import SolverError
+from ..grid.lattice import Lattice
 from .pressure_ksp import PressureKSP, resolve_pc  # noqa: F401  (resolve_pc: part of this module's API)
 from .pressure_system import PressureSystem
 

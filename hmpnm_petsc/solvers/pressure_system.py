@@ -20,8 +20,10 @@ import math
 import numpy as np
 from petsc4py import PETSc
 
-from .config import Config
-from .lattice import FixedPattern, Lattice, inlet_indices
+from ..core.config import Config
+from ..grid.disorder import inlet_indices
+from ..grid.lattice import Lattice
+from .fixed_pattern import FixedPattern
 
 
 def reference_conductance(cfg: Config) -> float:
@@ -85,7 +87,7 @@ class PressureSystem:
         lat = self.lat
         c = [int(v) for v in inlet_indices(lat.n)[0]]
         first = (min(c),) * lat.dim
-        self.rep_petsc = int(lat._petsc_index(*[np.array([v]) for v in first])[0])
+        self.rep_petsc = int(lat.pore_index(*[np.array([v]) for v in first])[0])
         self.rep_local = None
         if all(s <= v < e for v, s, e in zip(first, lat.starts, lat.ends)):
             self.rep_local = tuple(v - s for v, s in zip(reversed(first), reversed(lat.starts)))
@@ -101,7 +103,7 @@ class PressureSystem:
                     ext.append((ijk, slot))
         self.ext = ext
         self.ext_nb_petsc = np.array(
-            [lat._petsc_index(*[np.array([v + (side if d == e else 0)]) for e, v in enumerate(ijk)])[0]
+            [lat.pore_index(*[np.array([v + (side if d == e else 0)]) for e, v in enumerate(ijk)])[0]
              for ijk, slot in ext for d, side in [lat.stencil[slot]]], dtype=np.int64)
         # Where each external throat sits in this rank's padded arrays (owned inlet cells only).
         own = np.array([all(s <= v < e for v, s, e in zip(ijk, lat.starts, lat.ends)) for ijk, _ in ext], dtype=bool)

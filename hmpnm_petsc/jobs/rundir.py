@@ -21,7 +21,7 @@ import os
 import socket
 import time
 
-from .config import ConfigError
+from ..core.config import ConfigError
 
 LOCK_NAME = "hmpnm.lock"
 RUN_FILES = ("run.h5", "run.xdmf")

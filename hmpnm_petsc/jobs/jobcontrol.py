@@ -11,8 +11,8 @@ import os
 import signal
 import time
 
-from .checkpoint import write_checkpoint
-from .config import parse_walltime
+from ..io.checkpoint import write_checkpoint
+from ..core.config import parse_walltime
 
 
 class Signals:

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from petsc4py import PETSc
 
-from .config import Config, ConfigError
-from .errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
-from .lattice import FixedPattern
+from ..core.config import Config, ConfigError
+from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
+from .fixed_pattern import FixedPattern
 from .solver_options import SolverOptions
 
 _EV_KSP = PETSc.Log.Event("hmpnm.flow.ksp")

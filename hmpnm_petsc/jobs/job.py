@@ -16,7 +16,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 
-from .errors import EXIT_INPUT, EXIT_OK, EXIT_SOLVER, EXIT_STOPPED
+from ..core.errors import EXIT_INPUT, EXIT_OK, EXIT_SOLVER, EXIT_STOPPED
 
 
 class Console:
@@ -86,9 +86,9 @@ def _snapshot_list(steps: list[int]) -> str:
 def resolve(req: Request):
     """Rank 0: the configuration, the checkpoint's own configuration, the checkpoint, the output
     directory and notes; raises ConfigError.  No file is touched here."""
-    from .checkpoint import check_compatible, find_checkpoint, validate
-    from .config import Config, ConfigError, parse_walltime
-    from .pressure_ksp import resolve_pc
+    from ..io.checkpoint import check_compatible, find_checkpoint, validate
+    from ..core.config import Config, ConfigError, parse_walltime
+    from ..solvers.pressure_ksp import resolve_pc
     if req.walltime:
         parse_walltime(req.walltime)
     if req.restart is None:
@@ -110,7 +110,7 @@ def resolve(req: Request):
 
 def take_lock(out: str, notes: list):
     """Rank 0: the output directory's lock (rundir.py), held until the job ends."""
-    from .output import OutputError
+    from ..io.h5 import OutputError
     from .rundir import RunLock
     try:
         lock = RunLock(out).acquire()
@@ -126,7 +126,7 @@ def claim(req: Request, ckpt_cfg, ckpt, out: str, notes: list, lock=None):
     """Rank 0: lock the output directory (unless ``lock`` is held already), refuse to replace a
     run unless ``overwrite``, and on a restart check run.h5 (moved aside and rebuilt from the
     checkpoint if a kill damaged it).  Returns the lock, held until the job ends."""
-    from .output import check_run_file
+    from ..io.run_check import check_run_file
     from .rundir import RunDirectoryError, clear_run, move_aside, run_contents
     lock = lock or take_lock(out, notes)
     try:
@@ -166,7 +166,7 @@ def claim(req: Request, ckpt_cfg, ckpt, out: str, notes: list, lock=None):
 def prepare(req: Request, comm, claim_directory: bool = True):
     """Collective: rank 0 resolves (and claims the directory), the others receive the outcome.
     Returns (plan, error message, lock); the lock is rank 0's, None elsewhere."""
-    from .config import Config, ConfigError
+    from ..core.config import Config, ConfigError
     lock = None
     if comm.Get_rank() == 0:
         try:
@@ -207,9 +207,9 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
     directory.  ``start`` is the time (``time.perf_counter``) the wall-time limit counts from;
     ``tick()`` is called after every step (a sweep's progress line)."""
     from petsc4py import PETSc
-    from .config import ConfigError
-    from .lattice import Lattice
-    from .output import OutputError
+    from ..core.config import ConfigError
+    from ..grid.lattice import Lattice
+    from ..io.h5 import OutputError
     console = console or Console(comm)
     plan, err, lock = prepare(req, comm)
     if err is not None:
@@ -253,11 +253,11 @@ def _peak_memory(comm) -> int:
 
 def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None, tick=None) -> int:
     """Run (or continue) the simulation of ``plan`` on ``lat``; returns the exit code."""
-    from .checkpoint import load_state, restore_flow_memory, set_aside_after
-    from .errors import SolverError
+    from ..io.checkpoint import load_state, restore_flow_memory, set_aside_after
+    from ..core.errors import SolverError
     from .jobcontrol import JobControl
-    from .output import Writer
-    from .simulation import Simulation, State
+    from ..io.writer import Writer
+    from ..solvers.simulation import Simulation, State
     cfg, ckpt, outdir = plan.cfg, plan.ckpt, plan.outdir
     comm = lat.mpi
     say = console.say

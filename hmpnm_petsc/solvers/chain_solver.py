@@ -36,8 +36,8 @@ from mpi4py import MPI
 from petsc4py import PETSc
 from scipy.linalg import lapack
 
-from .errors import SolverError
-from .lattice import Lattice
+from ..core.errors import SolverError
+from ..grid.lattice import Lattice
 
 # SF units: per chain, the two end values of a segment (or the four of the set-up)
 _UNITS = {k: MPI.DOUBLE.Create_contiguous(k).Commit() for k in (2, 4)}

@@ -30,9 +30,9 @@ import h5py
 import numpy as np
 from petsc4py import PETSc
 
-from .config import Config, ConfigError
-from .output import make_directory, open_h5, read_blocks, write_blocks
-from .simulation import INT_SERIES, SERIES
+from ..core.config import Config, ConfigError
+from .h5 import make_directory, open_h5, read_blocks, write_blocks
+from .series import INT_SERIES, SERIES
 
 CHECKPOINT_VERSION = 2          #: 2 added /solver (the pressure solver's memory)
 READABLE_VERSIONS = (1, 2)

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 from petsc4py import PETSc
 
-from . import heap
-from .config import Config
+from ..jobs import heap
+from ..core.config import Config
 from .flow import PressureSolver
-from .invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
+from ..physics.invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
                        percolated, trapping_unchanged)
-from .lattice import Lattice
+from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
 

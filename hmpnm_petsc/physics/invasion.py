@@ -11,7 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
-from .lattice import Lattice
+from ..grid.lattice import Lattice
 
 _EV_TRAP = PETSc.Log.Event("hmpnm.trapping")
 

@@ -1,0 +1,232 @@
+"""The grains as a network of Hertz contacts: the mechanics problem apart from its solver
+(docs/model.md section 10; the cubic lattice in section 13), in the shape of petsc4py's demos: a
+problem class whose :meth:`~HertzNetwork.formFunction` and :meth:`~HertzNetwork.formJacobian` a
+SNES calls (mechanics.py builds that SNES and its preconditioner).
+
+Grains sit on the (N+1)^dim node DMDA (dof dim: u_x, u_y[, u_z] [m]); the outer ring (shell) of nodes
+is fixed.  Springs are the grain contacts: the spring along axis d at node G joins G and G + e_d
+(2D: horizontal ``hx(i,j)`` joins ``G(i,j)-G(i+1,j)``, vertical ``hy(i,j)`` joins ``G(i,j)-G(i,j+1)``);
+a contraction ``h`` [m] is the total overlap (h0 included, > 0 in compression).  With axial springs
+the displacements along each axis decouple into independent chains, but they are solved together
+as one SNES on the node DMDA so that any rank layout works unchanged.
+
+Residual: ``G(u) = -R(u)`` with ``R`` the net force [N] on each interior node (springs plus pore
+pressure), so that the Jacobian is the SPD tangent stiffness [N/m].  Fixed nodes have rows
+``K(h0) u = 0`` with their columns eliminated.
+
+Contact loss: a contact with ``h <= 0`` is open.  It carries the force ``k_floor h`` (a tension
+spring of stiffness ``k_floor = mechanics.k_min * K(h0)``), so the problem stays well posed; closed
+contacts follow pure Hertz (the floor acts on open contacts only).
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from ..core.config import Config
+from ..core.errors import SolverError
+from ..grid.lattice import EAST, NORTH, Lattice
+from ..physics.contact import (aperture, contact_force, contact_stiffness, hertz_force, hertz_stiffness,
+                               initial_contraction, pore_force_coefficient, pore_forces, window_aperture)
+from .fixed_pattern import FixedPattern
+
+_EV_RES = PETSc.Log.Event("hmpnm.mech.residual")
+_EV_JAC = PETSc.Log.Event("hmpnm.mech.jacobian")
+
+
+class HertzNetwork:
+    """Residual, tangent stiffness, contractions and throat apertures of the grain lattice of ``lat``.
+
+    Constants: ``E`` [Pa], ``a``, ``l``, ``t`` [m], ``h0`` [m] the initial contraction, ``k0`` =
+    K(h0) [N/m], ``f0`` = F(h0) [N], ``k_floor`` [N/m].  ``J`` is the Jacobian matrix (fixed
+    pattern, :attr:`pattern`); after every :meth:`formJacobian` :attr:`slots` holds its lower,
+    centre and upper entries per (node, dof) row, for a preconditioner that wants them.
+    """
+
+    def __init__(self, lat: Lattice, cfg: Config):
+        self.lat, self.cfg = lat, cfg
+        m = cfg.mechanics
+        self.dim = lat.dim
+        # t: the out-of-plane thickness in 2D; in 3D a contact's tributary area is l^2, so the
+        # confining force sigma0 l t takes t = l (docs/model.md 13).
+        self.E, self.a, self.l = m.modulus, cfg.a, lat.l
+        self.t = cfg.t if lat.dim == 2 else lat.l
+        self.force_coefficient = pore_force_coefficient(lat.dim, cfg.a, self.t)
+        self.h0 = m.h0 if m.h0 > 0 else initial_contraction(m.confining_stress, m.modulus, cfg.a, lat.l, self.t)
+        if not self.h0 > 0:
+            raise SolverError("mechanics setup", 0, "h0 = 0", "set mechanics.confining_stress > 0 or mechanics.h0")
+        self.k0 = float(hertz_stiffness(self.h0, self.E, self.a))
+        self.k_floor = m.k_min * self.k0
+        self.r_lo, self.r_hi = m.r_min * cfg.a, m.r_max * cfg.a
+        self.f0 = float(hertz_force(self.h0, self.E, self.a))
+
+        dim = lat.dim
+        idx = lat.node_petsc_index
+        fixed = lat.owned(lat.node_fixed)
+        # CSR pattern: u_d couples along axis d (lower neighbour, centre, upper neighbour); fixed rows:
+        # diagonal only.  Rows are (node, dof) interleaved, as in the node DMDA.
+        per_dof = []
+        for d in range(dim):
+            lo, hi = idx[lat.nb_lo(d, nodes=True)], idx[lat.nb_hi(d, nodes=True)]
+            c = np.stack([lo, lat.owned(idx), hi], axis=-1) * dim + d
+            c[lo < 0, 0] = -1
+            c[hi < 0, 2] = -1
+            c[fixed, 0] = -1
+            c[fixed, 2] = -1
+            per_dof.append(c)
+        cols = np.stack(per_dof, axis=dim).reshape(-1, 3).astype(PETSc.IntType)
+        self.n_unknowns = dim * (lat.n + 1) ** dim
+        self.pattern = FixedPattern(lat.comm, cols, self.n_unknowns)
+        self.J = self.pattern.mat
+        self.slots = None
+        self._p_pad = None
+        self._forces_of = self._forces = None
+
+    def destroy(self) -> None:
+        self.J.destroy()
+
+    # ------------------------------------------------------------ the load
+    def set_pressure(self, p: PETSc.Vec) -> None:
+        """The pore pressure [Pa] (pore Vec) of the coming solve."""
+        self._p_pad = self.lat.padded(self.lat.da_pore, p)
+
+    def _pore_forces(self):
+        """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
+        if self._forces_of is not self._p_pad:
+            self._forces = pore_forces(self._p_pad, self.lat.node_shape, self.force_coefficient)
+            self._forces_of = self._p_pad
+        return self._forces
+
+    # ------------------------------------------------------------ contractions from displacements
+    def padded(self, X: PETSc.Vec) -> np.ndarray:
+        """The displacement [m] of the owned nodes with a one-node halo."""
+        return self.lat.padded(self.lat.da_node, X)
+
+    def springs(self, U):
+        """Contractions [m] of the springs touching the owned nodes, each spring once, from the padded
+        displacement: per axis d, an array with one entry more than the owned nodes along d (entry m
+        joins padded nodes m and m + 1 along d) and the owned nodes across (2D: x springs
+        (nny, nnx + 1), y springs (nny + 1, nnx))."""
+        lat = self.lat
+        out = []
+        for d in range(self.dim):
+            ud = U[..., d]
+            hi = lat.cached(("spring_hi", d), lambda: lat.along(d, slice(1, None), slice(1, -1)))
+            lo = lat.cached(("spring_lo", d), lambda: lat.along(d, slice(0, -1), slice(1, -1)))
+            out.append(self.h0 - (ud[hi] - ud[lo]))
+        return tuple(out)
+
+    # ------------------------------------------------------------ what SNES calls
+    def formFunction(self, snes, X, F):
+        """F = -(net force) [N] on every owned node at displacement X; K(h0) u on fixed nodes."""
+        _EV_RES.begin()
+        lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
+        U = self.padded(X)
+        h = self.springs(U)
+        f = self._pore_forces()
+        fixed = lat.owned(lat.node_fixed)
+        own_u = lat.owned(U)
+        out = lat.nodes(F)
+        for d in range(self.dim):
+            Fd = contact_force(h[d], E, a, kf)                         # each spring once
+            r = Fd[lat.lower(d)] - Fd[lat.upper(d)] + f[d]
+            out[..., d] = np.where(fixed, self.k0 * own_u[..., d], -r)
+        F.assemble()
+        _EV_RES.end()
+
+    def formJacobian(self, snes, X, J, P):
+        """The tangent stiffness [N/m] at X into P (and J)."""
+        _EV_JAC.begin()
+        lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
+        U = self.padded(X)
+        h = self.springs(U)
+        fixed = lat.owned(lat.node_fixed)
+        nfix = lat.node_fixed
+        # Slots lower, centre, upper of the pattern (see __init__), rows (node, dof) interleaved.
+        slots = [np.empty(lat.node_shape + (self.dim,)) for _ in range(3)]
+        for d in range(self.dim):
+            K = contact_stiffness(h[d], E, a, kf)                      # each spring once
+            k_lo, k_hi = K[lat.lower(d)], K[lat.upper(d)]
+            slots[0][..., d] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -k_lo)
+            slots[1][..., d] = np.where(fixed, self.k0, k_lo + k_hi)
+            slots[2][..., d] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -k_hi)
+        self.pattern.fill(slots, P)
+        self.slots = slots
+        if J != P:
+            J.assemble()
+        _EV_JAC.end()
+        return True
+
+    # ------------------------------------------------------------ derived fields
+    def contact_state(self, u: PETSc.Vec) -> tuple[int, float, float]:
+        """(open contacts, widest gap [m], largest contraction [m]) over the whole lattice at ``u``,
+        in one pair of reductions.  The gap is inf where a contraction is not finite."""
+        fields = self.spring_fields(u)
+        mins = [h.min() for h in fields if h.size]
+        maxs = [h.max() for h in fields if h.size]
+        local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
+        packed = np.array([sum(int((h <= 0).sum()) for h in fields), local if np.isfinite(local) else np.inf,
+                           max(maxs) if maxs else 0.0])
+        total = np.empty(3)
+        self.lat.mpi.Allreduce(packed[:1].copy(), total[:1])
+        self.lat.mpi.Allreduce(packed[1:].copy(), total[1:], op=MPI.MAX)
+        return int(total[0]), total[1], float(total[2])
+
+    def spring_fields(self, u: PETSc.Vec):
+        """Owned blocks of the contractions per axis: the spring along d from each owned node, where
+        one exists (node index < N along d); 2D: contraction_x (springs G(i,j)-G(i+1,j), i < N) and
+        contraction_y (j < N)."""
+        lat = self.lat
+        h = self.springs(self.padded(u))
+        out = []
+        for d in range(self.dim):
+            up = h[d][lat.upper(d)]                      # the spring above each owned node along d
+            keep = min(lat.node_ends[d], lat.n) - lat.node_starts[d]
+            out.append(up[lat.along(d, slice(0, keep), slice(None))])
+        return tuple(out)
+
+    def throat_apertures(self, u: PETSc.Vec, r0: np.ndarray):
+        """New radii [m] of the owned throats (one array per axis) at displacement ``u``, clipped to
+        [r_min, r_max]; 0 where no throat exists.
+
+        2D: the x-throat P(i,j)-P(i+1,j) crosses the vertical spring hy(i+1, j), the y-throat
+        P(i,j)-P(i,j+1) the horizontal spring hx(i, j+1) (docs/model.md 10).  3D: the throat along d
+        crosses the face of the cell at its upper side along d, a window bounded by two springs along
+        each of the two other axes; their mean contractions give the window's sides (docs/model.md 13).
+        """
+        lat = self.lat
+        U = self.padded(u)
+        if self.dim == 2:
+            ny, nx = lat.ny, lat.nx
+            ux, uy = U[..., 0], U[..., 1]
+            # padded node index of node (i, j) is (j - ys + 1, i - xs + 1)
+            hy_e = self.h0 - (uy[2:ny + 2, 2:nx + 2] - uy[1:ny + 1, 2:nx + 2])      # spring (i+1, j)-(i+1, j+1)
+            hx_n = self.h0 - (ux[2:ny + 2, 2:nx + 2] - ux[2:ny + 2, 1:nx + 1])      # spring (i, j+1)-(i+1, j+1)
+            targets = (aperture(hy_e, r0[..., EAST], self.h0, self.l),
+                       aperture(hx_n, r0[..., NORTH], self.h0, self.l))
+        else:
+            targets = []
+            for d in range(3):
+                inplane = [e for e in range(3) if e != d]
+                hbar = []
+                for e in inplane:
+                    f = inplane[1] if e == inplane[0] else inplane[0]
+                    pair = []
+                    for of in (0, 1):
+                        base = [0, 0, 0]                  # node offset from the pore's lower corner
+                        base[d], base[f] = 1, of
+                        top = list(base)
+                        top[e] += 1
+                        pair.append(self.h0 - (U[self._node_block(top) + (e,)] - U[self._node_block(base) + (e,)]))
+                    hbar.append(0.5 * (pair[0] + pair[1]))
+                targets.append(window_aperture(hbar[0], hbar[1], r0[..., d], self.h0, self.l))
+        out = []
+        for d, target in enumerate(targets):
+            r = np.clip(target, self.r_lo, self.r_hi)
+            out.append(np.where(r0[..., d] > 0, r, 0.0))
+        return tuple(out)
+
+    def _node_block(self, offset) -> tuple:
+        """Padded node array -> the node at ``offset`` (x, y, z) from each owned pore's lower corner."""
+        return tuple(slice(1 + o, 1 + o + k) for o, k in zip(reversed(offset), self.lat.shape))

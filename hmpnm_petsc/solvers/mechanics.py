@@ -1,0 +1,175 @@
+"""The mechanics solver: one SNES (options prefix ``mech_``) and its preconditioner for the
+equilibrium of the Hertz network (hertz_network.py) under each step's pore pressure
+(docs/model.md section 10; the cubic lattice in section 13).
+
+A chain segment cut loose by two open contacts, with a net load on it, moves by ``load / k_floor``:
+that is reported as an error.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from petsc4py import PETSc
+
+from ..core.config import Config
+from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
+from ..grid.lattice import Lattice
+from .chain_solver import ChainSolver
+from .hertz_network import HertzNetwork
+from .solver_options import SolverOptions
+
+_EV_SNES = PETSc.Log.Event("hmpnm.mech.snes")
+
+
+def chain_subdomain(lat: Lattice) -> PETSc.IS:
+    """This rank's share of whole spring chains, as global indices of the node Vec (sorted).
+
+    The u_d of the nodes of a line along axis d form one chain.  Every rank of the process grid
+    that shares this rank's position across d owns part of the line; the chain goes to the one whose
+    process coordinate along d is the sum of the line's coordinates across d, modulo the process
+    count along d (2D: row j of u_x to process column ``j mod px``, column i of u_y to process row
+    ``i mod py``): every unknown lies in exactly one subdomain, and the chains are shared out
+    evenly.  Sorted global indices keep each chain in its own order, so its matrix stays
+    tridiagonal (no fill in ILU(0)).
+    """
+    n, dim = lat.n, lat.dim
+    pcoord = lat.proc_coords
+    parts = []
+    for d in range(dim):
+        across = [np.arange(s, e) if e2 != d else np.arange(n + 1)
+                  for e2, (s, e) in enumerate(zip(lat.node_starts, lat.node_ends))]
+        mesh = np.meshgrid(*reversed(across), indexing="ij")
+        coords = [m.ravel() for m in reversed(mesh)]
+        key = sum(c for e2, c in enumerate(coords) if e2 != d)
+        keep = key % lat.procs[d] == pcoord[d]
+        parts.append(dim * lat.node_index(*[c[keep] for c in coords]) + d)
+    idx = np.sort(np.concatenate(parts)).astype(PETSc.IntType)
+    return PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
+
+
+class MechanicsSolver:
+    """One SNES (options prefix ``mech_``) for the node displacements, warm-started every step."""
+
+    def __init__(self, lat: Lattice, cfg: Config):
+        self.lat, self.cfg = lat, cfg
+        self.network = HertzNetwork(lat, cfg)
+        net = self.network
+        self.h0, self.k0, self.f0, self.k_floor, self.l = net.h0, net.k0, net.f0, net.k_floor, net.l
+        self.n_unknowns = net.n_unknowns
+        self.J = net.J
+        self.u = None                     # the state's displacement Vec, set by solve()
+        self.F = lat.da_node.createGlobalVec()
+        self._n_open = 0
+        self.max_contraction = self.h0      #: largest contraction h [m] of the last solve
+        self.snes = PETSc.SNES().create(comm=lat.comm)
+        self.snes.setOptionsPrefix("mech_")
+        self.snes.setType(PETSc.SNES.Type.NEWTONLS)
+        self.snes.setFunction(self.network.formFunction, self.F)
+        self.snes.setJacobian(self._jacobian, self.J)
+        # Residuals are forces [N].  Converged when their rms over the unknowns is below
+        # solver.mech_atol (1e-8) of the confining contact force F(h0): the rms displacement error is
+        # then ~1e-8 F(h0) / K(h0) = 7e-9 h0, a relative aperture error below 1e-7.  Newton needs 2
+        # iterations per step at N >= 256 instead of the 3 that a fixed 1e-10 F(h0) on the 2-norm
+        # took (it tightens with the lattice size).
+        self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(self.n_unknowns),
+                                stol=1e-14, max_it=100)
+        ksp = self.snes.getKSP()
+        ksp.setType(PETSc.KSP.Type.CG)
+        ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)
+        # The tangent stiffness of axial springs is a set of independent tridiagonal chains: u_x along
+        # each row of nodes, u_y along each column.  On one rank, block Jacobi with ILU(0) is their
+        # exact LU (a chain kept in its own order has no fill), with no copy of the matrix.  On more
+        # ranks the default (solver.mech_pc = "chains") is the partitioned elimination of
+        # chain_solver.ChainSolver: exact, one CG iteration per Newton step, and traffic of two
+        # values per chain a rank boundary cuts.  "asm", the former default, is additive Schwarz
+        # with one subdomain per rank made of whole chains (chain_subdomain): also exact, but every
+        # Jacobian copies whole chains across the process line, traffic that grows like the area
+        # (docs/scaling.md).  (Block Jacobi + LU cuts the chains at rank boundaries: ~10 CG
+        # iterations per Newton step on 2 ranks; GAMG needed ~12 and cost 6x more at N = 400.)
+        # Command-line options still take precedence.
+        pc = ksp.getPC()
+        self._chains = self.chain_solver = None
+        defaults = {}
+        if lat.comm.getSize() == 1:
+            pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
+            defaults = {"sub_pc_type": "ilu"}
+        elif cfg.solver.mech_pc == "chains":
+            self.chain_solver = ChainSolver(lat)
+            self.chain_solver.attach(pc)
+        else:
+            pc.setType(PETSc.PC.Type.ASM)
+            pc.setASMType(PETSc.PC.ASMType.BASIC)   # symmetric, as CG needs; no overlap anyway
+            self._chains = chain_subdomain(lat)
+            pc.setASMLocalSubdomains(1, [self._chains])
+            defaults = {"sub_pc_type": "ilu"}
+        # The sub-solvers are configured when the preconditioner is first set up, inside a solve:
+        # the default stays in PETSc's database only while this solver configures or solves.
+        self.options = SolverOptions("mech_", defaults)
+        try:
+            with self.options.inserted():
+                self.snes.setFromOptions()
+        except PETSc.Error as exc:              # -mech_ksp_type nosuchksp: the same on every rank
+            self.destroy()
+            raise SolverSetupError("mechanics solver", "mech_", exc) from None
+        self.step = 0
+        self.iterations = 0
+        self.ksp_iterations = 0
+
+    def destroy(self) -> None:
+        if self.chain_solver is not None:
+            self.chain_solver.free()
+        self.network.destroy()
+        for obj in (self.snes, self.F) + ((self._chains,) if self._chains is not None else ()):
+            obj.destroy()
+
+    def _jacobian(self, snes, X, J, P):
+        self.network.formJacobian(snes, X, J, P)
+        if self.chain_solver is not None:
+            lower, centre, upper = self.network.slots
+            self.chain_solver.set_rows(centre, lower, upper)
+        return True
+
+    # ------------------------------------------------------------ one step
+    def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec) -> None:
+        """Equilibrium under the pore pressure ``p`` (pore Vec) [Pa]; ``u`` (node Vec) [m] is the
+        warm start and receives the solution."""
+        self.step = step
+        if self.chain_solver is not None:
+            self.chain_solver.step = step
+        self.u = u
+        lat = self.lat
+        self.network.set_pressure(p)
+        with self.options.inserted(), _EV_SNES:
+            try:
+                self.snes.solve(None, self.u)
+            except PETSc.Error as exc:           # e.g. -mech_sub_pc_type typo, read at set-up
+                raise solve_failed("mechanics SNES", step, exc, lat.mpi) from None
+        reason = self.snes.getConvergedReason()
+        its = self.snes.getIterationNumber()
+        self.iterations = its
+        self.ksp_iterations = self.snes.getLinearSolveIterations()
+        if reason < 0:
+            raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
+                              f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
+        # Judged on the gap of the contacts, not on |u|: on a long chain the displacements of closed
+        # contacts add up, so |u| > l/2 is legitimate at large N (docs/model.md 10).
+        self._n_open, gap, self.max_contraction = self.network.contact_state(self.u)
+        if not np.isfinite(gap) or gap > 0.5 * self.l:
+            raise SolverError("mechanics SNES", step, "floating chain segment",
+                              f"an open contact gapes by {gap:.3e} m > l/2: a segment between two open "
+                              f"contacts carries a net load (k_floor = {self.k_floor:.3e} N/m)")
+
+    # ------------------------------------------------------------ derived fields
+    def spring_fields(self, u: PETSc.Vec | None = None):
+        """Owned contractions [m] per axis at ``u`` (default: the last solution); see
+        :meth:`HertzNetwork.spring_fields`."""
+        return self.network.spring_fields(self.u if u is None else u)
+
+    def n_open(self) -> int:
+        """Open contacts (h <= 0) of the last solve, counted there from the springs it checked."""
+        return self._n_open
+
+    def throat_apertures(self, r0: np.ndarray):
+        """New radii [m] of the owned throats at the last solution (:meth:`HertzNetwork.throat_apertures`)."""
+        return self.network.throat_apertures(self.u, r0)
