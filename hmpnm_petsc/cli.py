@@ -174,7 +174,7 @@ def main(argv=None) -> int:
             parser.error(f"unrecognized arguments: {' '.join(petsc_args)}")
         return _info(args) if args.command == "info" else _plot(args)
     import petsc4py
-    # PETSc's signal handler would abort on SIGTERM before the job can checkpoint (jobcontrol.py).
+    # PETSc's signal handler would abort on SIGTERM before the job can checkpoint (jobs/signals.py).
     petsc4py.init([sys.argv[0]] + petsc_args + ["-no_signal_handler"])
     from mpi4py import MPI
     comm = MPI.COMM_WORLD

@@ -54,23 +54,13 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int =
     petsc4py.init(sys.argv[:1])
     import resource
     from mpi4py import MPI
-    import hmpnm_petsc.solvers.simulation as simmod
-
-    holder = {}
-    orig_init = simmod.Simulation.__init__
-
-    def init(self, *a, **kw):
-        orig_init(self, *a, **kw)
-        holder["sim"] = self
-    simmod.Simulation.__init__ = init
-    bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}", f"lattice.dim={dim}"])
+    sim = bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}", f"lattice.dim={dim}"])
     comm = MPI.COMM_WORLD
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss = comm.allreduce(rss_kib * 1024, op=MPI.SUM)
     rss_max = comm.allreduce(rss_kib * 1024, op=MPI.MAX)
 
     from hmpnm_petsc.io.writer import Writer
-    sim = holder["sim"]
     tmp = tempfile.mkdtemp(prefix="hmpnm_bench_") if comm.rank == 0 else None
     tmp = comm.bcast(tmp, root=0)
     writer = Writer(tmp, sim.cfg, sim.lat)

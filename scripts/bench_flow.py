@@ -89,6 +89,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     sys.path.insert(0, ROOT)
     from hmpnm_petsc.core.config import Config
     from hmpnm_petsc.grid.lattice import Lattice
+    from hmpnm_petsc.jobs.controller import Controller
     from hmpnm_petsc.solvers.simulation import Simulation
 
     comm = MPI.COMM_WORLD
@@ -99,6 +100,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
         overrides.append("mechanics.enabled=false")
     cfg = Config.load(None, overrides + list(extra))
     sim = Simulation(cfg, Lattice(cfg))
+    controller = Controller(sim)
 
     # Time the mechanics part of the step (SNES + aperture update) and log it in its own stage.
     deform_time = [0.0]
@@ -114,8 +116,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
             stage.pop()
     sim._deform = timed_deform
 
-    for _ in range(warmup):
-        sim.step()
+    controller.run(steps=warmup)
     t_setup = time.perf_counter() - t_setup
 
     names = {**PHASES, **MECH}
@@ -131,8 +132,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     before = sample()
     comm.Barrier()
     t0 = time.perf_counter()
-    for _ in range(steps):
-        sim.step()
+    controller.run(steps=steps)
     comm.Barrier()
     wall = time.perf_counter() - t0
     delta = sample() - before
@@ -141,7 +141,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     wall = comm.allreduce(wall, op=MPI.MAX)
 
     if comm.rank == 0:
-        ser = sim.series
+        ser = controller.series
         row = {k: float(v) / steps for k, v in zip(names, phase)}
         row["mech"] = float(phase[len(names)]) / steps
         row.update({f"n_{k}": float(v) / steps for k, v in zip(COUNTS, phase[len(names) + 1:])})
@@ -154,6 +154,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
                    pc_setups=sim.flow.pc_setups,
                    percolated=bool(sim.state.percolated))
         print(TAG + json.dumps(row), flush=True)
+    return sim
 
 
 def run_case(n: int, k: int, args, petsc_args: list[str]) -> dict | None:

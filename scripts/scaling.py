@@ -63,24 +63,25 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     from hmpnm_petsc.io.checkpoint import load_state, restore_flow_memory, validate
     from hmpnm_petsc.core.config import Config
     from hmpnm_petsc.grid.lattice import Lattice
+    from hmpnm_petsc.jobs.controller import Controller
     from hmpnm_petsc.solvers.simulation import Simulation, State
     cfg = Config.load_text(validate(ckpt)["config"], ["output.progress_seconds=0"] + overrides)
     lat = Lattice(cfg)
     state = State.initial(lat)
     restored = load_state(ckpt, lat, state)
-    sim = Simulation(cfg, lat, None, state=state, series=restored["series"])
+    sim = Simulation(cfg, lat, state=state)
+    controller = Controller(sim, series=restored["series"])
     sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()
     sim.flow.x.assemble()
     restore_flow_memory(sim.flow, lat, restored["flow_memory"])
-    sim.step()                                   # the restored preconditioner is set up in this one
+    controller.run(steps=1)                      # the restored preconditioner is set up in this one
     PETSc.Log.begin()
     events = {name: PETSc.Log.Event(name) for name in EVENTS}
     before = {name: dict(ev.getPerfInfo()) for name, ev in events.items()}
     counting = CountingComm(lat.mpi)
     lat.mpi = counting
     t = time.perf_counter()
-    for _ in range(steps):
-        sim.step()
+    controller.run(steps=steps)
     wall = time.perf_counter() - t
     after = {name: dict(ev.getPerfInfo()) for name, ev in events.items()}
     mine = {name: {k: after[name][k] - before[name][k] for k in after[name]} for name in EVENTS}
@@ -90,9 +91,9 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
         result = {"n": cfg.lattice.n, "ranks": comm.Get_size(), "steps": steps, "wall": wall,
                   "step": state.step, "proc_grid": [lat.proc_x, lat.proc_y],
                   "py_collectives_per_step": {k: v / steps for k, v in counting.counts.items()},
-                  "filled_per_step": (sim.series["n_full"][-1] - sim.series["n_full"][-steps - 1]) / steps,
-                  "solves_per_step": sum(sim.series["active_set_iterations"][-steps:]) / steps,
-                  "cg_per_step": sum(sim.series["flow_iterations"][-steps:]) / steps,
+                  "filled_per_step": (controller.series["n_full"][-1] - controller.series["n_full"][-steps - 1]) / steps,
+                  "solves_per_step": sum(controller.series["active_set_iterations"][-steps:]) / steps,
+                  "cg_per_step": sum(controller.series["flow_iterations"][-steps:]) / steps,
                   "events": {}}
         for name in EVENTS:
             per_rank = [e[name] for e in every]

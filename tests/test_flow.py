@@ -132,6 +132,7 @@ def test_trapping_shortcut_equals_global_labelling(case):
     labelling after every fill (reference physics, N = 24 in 2D and 10 in 3D, to percolation)."""
     from hmpnm_petsc.solvers import simulation
     from hmpnm_petsc.core.config import Config
+    from hmpnm_petsc.jobs.controller import Controller
     from hmpnm_petsc.grid.lattice import Lattice
     cfg = Config.load(None, case + ["lattice.seed=3", "output.progress_seconds=0"])
     runs, skipped = [], []
@@ -146,11 +147,12 @@ def test_trapping_shortcut_equals_global_labelling(case):
                 skipped.append(out)
                 return out
             simulation.trapping_unchanged = counting
+        controller = Controller(sim)
         try:
-            sim.run()
+            controller.run()
         finally:
             simulation.trapping_unchanged = original
-        runs.append({k: np.asarray(v) for k, v in sim.series.items()})
+        runs.append({k: np.asarray(v) for k, v in controller.series.items()})
     for key in ("n_trapped", "n_full", "p_in", "time", "saturation"):
         np.testing.assert_array_equal(runs[0][key], runs[1][key], err_msg=key)
     assert runs[0]["n_trapped"][-1] > 0 and sum(skipped) > 0.8 * len(skipped)   # trapping happens, most fills skip

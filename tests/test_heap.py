@@ -5,7 +5,9 @@ import sys
 
 import pytest
 
-from hmpnm_petsc.jobs import heap; from hmpnm_petsc.solvers import simulation
+from hmpnm_petsc.jobs import heap
+from hmpnm_petsc.jobs.controller import Controller
+from hmpnm_petsc.solvers import simulation
 from hmpnm_petsc.core.config import Config
 from hmpnm_petsc.grid.lattice import Lattice
 
@@ -37,15 +39,14 @@ def test_release_returns_the_holes_below_the_heap_top():
 
 
 def test_a_run_trims_every_trim_every_steps(monkeypatch):
-    """The step loop's hook (a 24 x 24 reference-physics run, 23 steps: trims after steps 10, 20)."""
+    """The controller's hook (a 24 x 24 reference-physics run, 23 steps: trims after steps 10, 20)."""
     calls = []
     cfg = Config.load(None, ["lattice.n=24", "output.progress_seconds=0"])
     lat = Lattice(cfg)
     sim = simulation.Simulation(cfg, lat)
     monkeypatch.setattr(heap, "release_freed_memory", lambda: calls.append(sim.state.step) or True)
     try:
-        for _ in range(2 * heap.TRIM_EVERY + 3):
-            sim.step()
+        Controller(sim).run(steps=2 * heap.TRIM_EVERY + 3)
     finally:
         sim.destroy()
         lat.destroy()

@@ -11,6 +11,7 @@ from hmpnm_petsc.solvers import flow
 from hmpnm_petsc.core.config import Config, ConfigError
 from hmpnm_petsc.grid.lattice import Lattice
 from hmpnm_petsc.solvers.fixed_pattern import FixedPattern
+from hmpnm_petsc.jobs.controller import Controller
 from hmpnm_petsc.solvers.simulation import Simulation
 
 from conftest import ENV, ROOT, run_mpi_script
@@ -129,12 +130,12 @@ def test_assembly_of_changed_rows_is_the_whole_assembly(np_, dim, n):
 
 def _run(overrides, steps):
     cfg = Config.load(None, ["lattice.n=24", "lattice.seed=5", "output.progress_seconds=0"] + overrides)
-    sim = Simulation(cfg, Lattice(cfg))
+    controller = Controller(Simulation(cfg, Lattice(cfg)))
     solves = 0
     for _ in range(steps):
-        sim.step()
-        solves += sim.last_flow.active_set_iterations
-    return sim, solves
+        controller.run(steps=1)
+        solves += controller.sim.last_flow.active_set_iterations
+    return controller, solves
 
 
 @pytest.mark.parametrize("pc", ["gamg", "ml"])
@@ -144,8 +145,8 @@ def test_reused_preconditioner_gives_the_same_run(pc):
         pytest.skip(f"PETSc without {pc}")
     fresh, solves = _run([f"solver.flow_pc={pc}", "solver.flow_pc_rebuild=0"], 150)
     kept, _ = _run([f"solver.flow_pc={pc}"], 150)
-    assert fresh.flow.pc_setups == solves                     # rebuild=0: a set-up at every solve
-    assert kept.flow.pc_setups <= 0.05 * solves
+    assert fresh.sim.flow.pc_setups == solves                 # rebuild=0: a set-up at every solve
+    assert kept.sim.flow.pc_setups <= 0.05 * solves
     for key in ("n_full", "n_trapped"):
         np.testing.assert_array_equal(kept.series[key], fresh.series[key])
     for key in ("p_in", "time", "max_displacement"):
@@ -167,7 +168,7 @@ def test_flow_pc_choice(monkeypatch):
 
 def test_stale_preconditioner_is_rebuilt_when_a_solve_fails():
     """A solve with the kept preconditioner that fails is retried once with a fresh one."""
-    sim, _ = _run(["mechanics.enabled=false"], 20)
+    sim = _run(["mechanics.enabled=false"], 20)[0].sim
     r = sim.lat.throats(sim.state.r)
     r[:, : sim.lat.nx // 2] *= 3.0            # conductances x 81 on half the lattice: the old PC fits badly
     sim.state.r.assemble()
@@ -175,7 +176,7 @@ def test_stale_preconditioner_is_rebuilt_when_a_solve_fails():
     before = sim.flow.pc_setups
     sim.step()                                 # raised SolverError (DIVERGED_ITS) without the retry
     assert sim.flow.pc_setups > before
-    assert abs(sim.series["flux_rescale"][-1] - 1) < 1e-9
+    assert abs(sim.last_flow.flux_rescale - 1) < 1e-9
 
 
 def test_missing_pc_package_is_an_input_error(tmp_path):

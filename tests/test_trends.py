@@ -9,6 +9,7 @@ import pytest
 
 from hmpnm_petsc.core.config import Config
 from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.jobs.controller import Controller
 from hmpnm_petsc.solvers.simulation import Simulation
 
 from conftest import ROOT
@@ -23,9 +24,10 @@ def _run(case, seed):
                       [f"lattice.n={N}", f"lattice.seed={seed}", "output.progress_seconds=0"])
     lat = Lattice(cfg)
     sim = Simulation(cfg, lat)
-    sim.run()
+    controller = Controller(sim)
+    controller.run()
     assert sim.state.percolated
-    series = {k: np.asarray(v) for k, v in sim.series.items()}
+    series = {k: np.asarray(v) for k, v in controller.series.items()}
     u = sim.state.u.getArray().reshape(lat.nny, lat.nnx, 2).copy()
     return series, u
 

@@ -101,9 +101,10 @@ def _solver_blocks(sim) -> tuple[dict, dict, np.ndarray | None]:
     return blocks, attrs, long_values
 
 
-def write_checkpoint(sim, directory: str, keep: int) -> str:
-    """Write a checkpoint of ``sim`` into ``directory`` (collective); keep the newest ``keep``.
-    It only reads the simulation: the run goes on exactly as it would have without it."""
+def write_checkpoint(sim, series: dict, wall_time: float, directory: str, keep: int) -> str:
+    """Write a checkpoint of ``sim`` with its ``series`` and ``wall_time`` [s] into ``directory``
+    (collective); keep the newest ``keep``.  It only reads the simulation: the run goes on exactly
+    as it would have without it."""
     with _EV_CKPT:
         comm = sim.lat.mpi
         rank = comm.Get_rank()
@@ -111,7 +112,6 @@ def write_checkpoint(sim, directory: str, keep: int) -> str:
         final = os.path.join(directory, f"ckpt_{st.step:09d}.h5")
         tmp = final + ".tmp"
         make_directory(directory, comm)
-        wall = sim.wall_time()                    # collective: before any rank-0-only branch
         solver_blocks, solver_attrs, long_values = _solver_blocks(sim)
         h5, gather = open_h5(tmp, "w", comm)
         write_blocks(h5, comm, gather, "state", _state_blocks(sim))
@@ -119,14 +119,14 @@ def write_checkpoint(sim, directory: str, keep: int) -> str:
         if h5 is not None:
             h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
                                  step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
-                                 produced_volume=st.produced_volume, wall_time=wall,
+                                 produced_volume=st.produced_volume, wall_time=wall_time,
                                  n_ranks=np.int64(comm.Get_size()), steady=sim.flags()["steady"],
                                  warned=",".join(sim.flags()["warned"]), **solver_attrs))
             if long_values is not None:
                 ds = h5.create_dataset("solver/flow_pc_long", shape=long_values.shape, dtype=np.float64)
                 if rank == 0:
                     ds[:] = long_values
-            for name, values in sim.series.items():
+            for name, values in series.items():
                 ds = h5.create_dataset(f"series/{name}", shape=(len(values),),
                                        dtype=np.int64 if name in INT_SERIES else np.float64)
                 if rank == 0 and values:

@@ -253,102 +253,148 @@ def _peak_memory(comm) -> int:
 
 def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None, tick=None) -> int:
     """Run (or continue) the simulation of ``plan`` on ``lat``; returns the exit code."""
-    from ..io.checkpoint import load_state, restore_flow_memory, set_aside_after
-    from ..core.errors import SolverError
-    from .jobcontrol import JobControl
-    from ..io.writer import Writer
-    from ..solvers.simulation import Simulation, State
-    cfg, ckpt, outdir = plan.cfg, plan.ckpt, plan.outdir
-    comm = lat.mpi
-    say = console.say
-    jobs = JobControl(cfg, outdir, walltime, start=start, tick=tick)
-    sim = None
+    from .signals import Signals
+    Signals.install()                 # before the set-up: a SIGTERM during it stops at step 1
+    controller = None
     try:
-        if ckpt is None:
-            # The solvers first: a PETSc option they refuse (-flow_pc_type nosuchpc) then ends the job
-            # before run.h5 exists, so the corrected command can be run again as it is.
-            sim = Simulation(cfg, lat, None, say=say)
-            writer = sim.writer = Writer(outdir, cfg, lat)
-            writer.initial(sim)
-            jobs.checkpoint(sim)                  # step 0: a run killed at once can still be restarted
+        if plan.ckpt is None:
+            controller = _fresh(plan, lat, walltime, console, start, tick)
         else:
-            state = State.initial(lat)
-            restored = load_state(ckpt, lat, state)
-            # One Simulation, built before its writer: a second one (a probe for finished()) cost
-            # ~120 MiB per rank at N = 1024 that its destroy() did not give back to the system.
-            sim = Simulation(cfg, lat, None, state=state, series=restored["series"],
-                             wall_offset=restored["wall_time"], say=say)
-            sim.restore_flags(restored["flags"])
-            if sim.finished():
-                say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
-                    f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
-                run_h5 = os.path.join(outdir, "run.h5")
-                state_of_file = comm.bcast(_completeness(run_h5, state.step) if comm.Get_rank() == 0 else None, root=0)
-                if state_of_file != "complete":
-                    # Moved aside as damaged, deleted, or cut short between the last checkpoint and its
-                    # end: the checkpoint holds the series and the final state.
-                    writer = Writer(outdir, cfg, lat, resume_step=None if state_of_file == "missing" else state.step)
-                    writer.restore_series(restored["series"])
-                    sim.writer = writer
-                    if writer.created:
-                        writer.initial(sim)
-                    writer.close(sim)
-                    say(f"hmpnm: {'rebuilt' if writer.created else 'completed'} {run_h5} (series and final fields) "
-                        f"from {ckpt}")
-                sim.destroy()
-                return EXIT_OK
-            writer = Writer(outdir, cfg, lat, resume_step=state.step)
-            writer.restore_series(restored["series"])
-            sim.writer = writer
-            if writer.created:
-                writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
-            # Checkpoints after this one belong to the abandoned continuation: never restart from them.
-            moved = set_aside_after(os.path.join(outdir, "checkpoints"), state.step, comm)
-            if moved:
-                say(f"hmpnm: moved {len(moved)} later checkpoint(s) of the abandoned continuation "
-                    f"to {os.path.join(outdir, 'checkpoints', 'abandoned')}")
-            sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
-            sim.flow.x.assemble()
-            restore_flow_memory(sim.flow, lat, restored["flow_memory"])
-            del restored                              # the checkpoint's arrays, no longer needed
-            say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
+            controller = _restarted(plan, lat, walltime, console, start, tick)
     except BaseException:
         # Set-up failed (an output error, a signal): free the solvers before the caller frees the
-        # lattice they live on; the step loop's own errors are handled below.
-        if sim is not None:
-            sim.destroy()
+        # lattice they live on; the step loop's own errors are handled in _run_to_end.
+        if controller is not None:
+            controller.sim.destroy()
         raise
+    if isinstance(controller, int):               # the checkpoint was the end of a finished run
+        return controller
+    try:
+        return _run_to_end(plan, controller, console)
+    finally:
+        controller.sim.destroy()
+
+
+def _controller(plan: Plan, sim, writer, walltime, console, start, tick, restored=None):
+    from .controller import Controller
+    return Controller(sim, writer, plan.outdir, walltime, start=start, tick=tick, say=console.say,
+                      series=restored["series"] if restored else None,
+                      wall_offset=restored["wall_time"] if restored else 0.0)
+
+
+def _fresh(plan: Plan, lat, walltime, console, start, tick):
+    """A new run: solvers, run.h5 with the initial fields, and a checkpoint of step 0."""
+    from ..io.writer import Writer
+    from ..solvers.simulation import Simulation
+    # The solvers first: a PETSc option they refuse (-flow_pc_type nosuchpc) then ends the job
+    # before run.h5 exists, so the corrected command can be run again as it is.
+    sim = Simulation(plan.cfg, lat)
+    try:
+        writer = Writer(plan.outdir, plan.cfg, lat)
+        writer.initial(sim)
+        controller = _controller(plan, sim, writer, walltime, console, start, tick)
+        controller.checkpoint()                  # step 0: a run killed at once can still be restarted
+    except BaseException:
+        sim.destroy()
+        raise
+    return controller
+
+
+def _restarted(plan: Plan, lat, walltime, console, start, tick):
+    """A run continued from its checkpoint: the state, the series and the solver's memory restored,
+    run.h5 cut back to the checkpoint's step (or rebuilt), later checkpoints set aside.  Returns
+    the exit code instead when the checkpoint is the end of a finished run."""
+    from ..io.checkpoint import load_state, restore_flow_memory, set_aside_after
+    from ..io.writer import Writer
+    from ..solvers.simulation import Simulation, State
+    cfg, ckpt, outdir, say = plan.cfg, plan.ckpt, plan.outdir, console.say
+    state = State.initial(lat)
+    restored = load_state(ckpt, lat, state)
+    # One Simulation, built before its writer: a second one (a probe for finished()) cost
+    # ~120 MiB per rank at N = 1024 that its destroy() did not give back to the system.
+    sim = Simulation(cfg, lat, state=state)
+    try:
+        sim.restore_flags(restored["flags"])
+        if sim.finished():
+            _complete_finished(plan, sim, restored, console)
+            sim.destroy()
+            return EXIT_OK
+        writer = Writer(outdir, cfg, lat, resume_step=state.step)
+        writer.restore_series(restored["series"])
+        if writer.created:
+            writer.initial(sim)               # a new or rebuilt run.h5: the drawn apertures too
+        # Checkpoints after this one belong to the abandoned continuation: never restart from them.
+        moved = set_aside_after(os.path.join(outdir, "checkpoints"), state.step, lat.mpi)
+        if moved:
+            say(f"hmpnm: moved {len(moved)} later checkpoint(s) of the abandoned continuation "
+                f"to {os.path.join(outdir, 'checkpoints', 'abandoned')}")
+        sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
+        sim.flow.x.assemble()
+        restore_flow_memory(sim.flow, lat, restored["flow_memory"])
+        controller = _controller(plan, sim, writer, walltime, console, start, tick, restored)
+    except BaseException:
+        sim.destroy()
+        raise
+    say(f"hmpnm: restarted from {ckpt} at step {state.step}, t = {state.time:.6g} s")
+    return controller
+
+
+def _complete_finished(plan: Plan, sim, restored: dict, console: Console) -> None:
+    """A restart from the last checkpoint of a finished run: nothing to compute; run.h5 is
+    completed (or rebuilt) from the checkpoint if it lacks its end."""
+    from ..io.writer import Writer
+    state, ckpt, outdir, comm = sim.state, plan.ckpt, plan.outdir, sim.lat.mpi
+    console.say(f"hmpnm: {ckpt} is the end of a finished run (step {state.step}, "
+                f"{'percolated' if state.percolated else 'stopped'}); nothing to do")
+    run_h5 = os.path.join(outdir, "run.h5")
+    state_of_file = comm.bcast(_completeness(run_h5, state.step) if comm.Get_rank() == 0 else None, root=0)
+    if state_of_file == "complete":
+        return
+    # Moved aside as damaged, deleted, or cut short between the last checkpoint and its end: the
+    # checkpoint holds the series and the final state.
+    writer = Writer(outdir, plan.cfg, sim.lat, resume_step=None if state_of_file == "missing" else state.step)
+    writer.restore_series(restored["series"])
+    if writer.created:
+        writer.initial(sim)
+    writer.close(sim)
+    console.say(f"hmpnm: {'rebuilt' if writer.created else 'completed'} {run_h5} (series and final fields) "
+                f"from {ckpt}")
+
+
+def _run_to_end(plan: Plan, controller, console: Console) -> int:
+    """The step loop and its three endings: finished (0), stopped by a signal or the wall time
+    after a checkpoint (4), a solver failure with the last good state checkpointed (3)."""
+    from ..core.errors import SolverError
+    sim, writer, cfg, say = controller.sim, controller.writer, plan.cfg, console.say
+    lat, comm = sim.lat, sim.lat.mpi
     grid = f" (process grid {' x '.join(map(str, lat.procs))})" if comm.Get_size() > 1 else ""
     say(f"hmpnm: {' x '.join([str(cfg.lattice.n)] * cfg.lattice.dim)} pores on {comm.Get_size()} rank(s){grid}, "
         f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "
         f"mechanics {'on' if cfg.mechanics.enabled else 'off'}, pressure PC {sim.flow.pc_type}; "
         f"output {writer.path}")
     try:
-        try:
-            finished = sim.run(after_step=jobs)
-        except SolverError as exc:
-            sim.restore_step_start()              # the last good state: the end of the previous step
-            saved = jobs.checkpoint(sim) if sim.state.step > 0 else None
-            writer.close()          # series and snapshots so far; no half-finished step as "final"
-            console.error(str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""))
-            return EXIT_SOLVER
-        if not finished:
-            writer.close(sim, peak_memory=_peak_memory(comm))
-            say(f"hmpnm: stopped by {jobs.stop_reason} at step {sim.state.step}; checkpoint "
-                f"{jobs.last_path}; continue with: hmpnm run --restart {outdir}")
-            return EXIT_STOPPED
-        if cfg.checkpoint.at_end:
-            jobs.checkpoint(sim)
+        finished = controller.run()
+    except SolverError as exc:
+        sim.restore_step_start()              # the last good state: the end of the previous step
+        saved = controller.checkpoint() if sim.state.step > 0 else None
+        writer.close()          # series and snapshots so far; no half-finished step as "final"
+        console.error(str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""))
+        return EXIT_SOLVER
+    if not finished:
         writer.close(sim, peak_memory=_peak_memory(comm))
-        st, ser = sim.state, sim.series
-        say(f"hmpnm: {st.step} steps, {'percolated' if st.percolated else 'stopped'} at t = {st.time:.6g} s, "
-            f"final P_in = {st.p_in:.6g} Pa, saturation = {ser['saturation'][-1]:.4f}, "
-            f"wall time {ser['wall_time'][-1]:.2f} s")
-        say(f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
-            f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups); "
-            f"mechanics SNES {sum(ser['mech_iterations'])} Newton / "
-            f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts "
-            f"{max(ser['n_open_contacts'], default=0)}; peak memory {writer.peak_memory / 2**20:.0f} MiB (all ranks)")
-        return EXIT_OK
-    finally:
-        sim.destroy()
+        say(f"hmpnm: stopped by {controller.stop_reason} at step {sim.state.step}; checkpoint "
+            f"{controller.last_path}; continue with: hmpnm run --restart {plan.outdir}")
+        return EXIT_STOPPED
+    if cfg.checkpoint.at_end:
+        controller.checkpoint()
+    writer.close(sim, peak_memory=_peak_memory(comm))
+    st, ser = sim.state, controller.series
+    say(f"hmpnm: {st.step} steps, {'percolated' if st.percolated else 'stopped'} at t = {st.time:.6g} s, "
+        f"final P_in = {st.p_in:.6g} Pa, saturation = {ser['saturation'][-1]:.4f}, "
+        f"wall time {ser['wall_time'][-1]:.2f} s")
+    say(f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
+        f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups); "
+        f"mechanics SNES {sum(ser['mech_iterations'])} Newton / "
+        f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts "
+        f"{max(ser['n_open_contacts'], default=0)}; peak memory {writer.peak_memory / 2**20:.0f} MiB (all ranks)")
+    return EXIT_OK

@@ -55,7 +55,7 @@ def _prepare(path: str, out: str, walltime: str, world_size: int) -> Sweep:
 def run(path: str, out: str, walltime: str, comm) -> int:
     """The whole sweep on ``comm`` (mpi4py COMM_WORLD); returns the exit code."""
     from . import job
-    from .jobcontrol import Signals
+    from .signals import Signals
     start = time.perf_counter()
     console = job.Console(comm)
     msg = None

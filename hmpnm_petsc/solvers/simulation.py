@@ -1,19 +1,17 @@
-"""The coupled step loop: owns the state, calls flow, invasion (and mechanics) in order.
+"""The coupled solver step: owns the state, calls flow, invasion (and mechanics) in order.
 
 One step (docs/model.md section 8): classify throats and solve the pressure with the rate constraint,
 take the event time step and update saturations, detect trapping, check percolation, then let the
-mechanics (when enabled) move the grains and update the apertures for the next step.
+mechanics (when enabled) move the grains and update the apertures for the next step.  The loop
+around it, with output, checkpoints, signals and progress, is the controller's (jobs/controller.py).
 """
 from __future__ import annotations
 
-import math
-import time as _time
 from dataclasses import dataclass
 
 import numpy as np
 from petsc4py import PETSc
 
-from ..jobs import heap
 from ..core.config import Config
 from .flow import PressureSolver
 from ..physics.invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
@@ -21,14 +19,6 @@ from ..physics.invasion import (advance_saturation, batched_threshold, event_tim
 from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
-
-INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations", "flow_pc_setups",
-              "n_open_contacts", "mech_iterations", "mech_ksp_iterations")
-FLOAT_SERIES = ("time", "p_in", "invaded_volume", "produced_volume", "saturation", "front_radius",
-                "flux_rescale",
-                "max_displacement", "max_contraction", "mean_aperture_change", "max_aperture_change", "wall_time")
-SERIES = INT_SERIES + FLOAT_SERIES
-
 
 @dataclass
 class State:
@@ -61,14 +51,10 @@ class State:
 
 
 class Simulation:
-    """Runs the step loop of one configuration on one lattice, writing through ``writer``."""
+    """The coupled step of one configuration on one lattice (the solver; the controller runs it)."""
 
-    def __init__(self, cfg: Config, lat: Lattice, writer=None, state: State | None = None,
-                 series: dict | None = None, wall_offset: float = 0.0, say=None):
-        """``say(text)`` prints a progress line or warning (default: rank 0 of the lattice's
-        communicator, on the terminal)."""
-        self.cfg, self.lat, self.writer = cfg, lat, writer
-        self.say = say or (lambda text: PETSc.Sys.Print(text, comm=lat.comm))
+    def __init__(self, cfg: Config, lat: Lattice, state: State | None = None):
+        self.cfg, self.lat = cfg, lat
         self.state = state or State.initial(lat)
         self.flow = PressureSolver(lat, cfg)
         self.mechanics = None
@@ -81,11 +67,8 @@ class Simulation:
                 raise
         self.n_open = 0
         self.steady = False
-        self.series: dict[str, list] = {k: list((series or {}).get(k, [])) for k in SERIES}
-        self._t0 = _time.perf_counter() - wall_offset
-        radius = self.series["front_radius"][-1] if self.series["front_radius"] else 0.0
-        self._last_print = (_time.perf_counter(), self.state.step, radius)
-        self.last_flow = None
+        self.last_flow = None                   #: the FlowResult of the last step
+        self._warned: set[str] = set()
 
     def destroy(self, state_too: bool = True) -> None:
         """Free the PETSc objects of the solvers (and of the state, unless ``state_too`` is False)."""
@@ -115,7 +98,7 @@ class Simulation:
 
     # ------------------------------------------------------------ one step
     def step(self) -> None:
-        lat, st, cfg = self.lat, self.state, self.cfg
+        lat, st = self.lat, self.state
         k = st.step + 1
         self._keep_step_start()
         s_pad = lat.padded(lat.da_pore, st.s)
@@ -140,8 +123,6 @@ class Simulation:
         st.percolated = percolated(lat, full)
         if self.mechanics is not None:
             self._deform(k)
-        self._record(res)
-        heap.after_step(k)
 
     def _deform(self, k: int) -> None:
         """Mechanics with this step's pressure, then the apertures the next step will see."""
@@ -233,47 +214,42 @@ class Simulation:
                 dt, filled = max(lim, 0.0), -1
         return dt, filled
 
-    def _record(self, res) -> None:
-        st, lat = self.state, self.lat
+    def measures(self) -> dict:
+        """The series row of the last step (io/series.py), all but ``wall_time``; collective."""
+        st, lat, res = self.state, self.lat, self.last_flow
         invaded = self.invaded_volume()
-        row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
-                   produced_volume=st.produced_volume,
-                   saturation=invaded / (lat.n_pores * lat.pore_volume),
-                   n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
-                   flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
-                   flow_pc_setups=res.pc_setups,
-                   front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
-                   n_open_contacts=self.n_open,
-                   mech_iterations=self.mechanics.iterations if self.mechanics else 0,
-                   mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
-                   **self.deformation_measures(),
-                   max_contraction=self.mechanics.max_contraction if self.mechanics else 0.0,
-                   wall_time=self.wall_time())
-        self._warn_large_deformation(row)
-        for key in SERIES:
-            self.series[key].append(row[key])
-        if self.writer is not None:
-            self.writer.append_series(row)
+        return dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
+                    produced_volume=st.produced_volume,
+                    saturation=invaded / (lat.n_pores * lat.pore_volume),
+                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
+                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
+                    flow_pc_setups=res.pc_setups,
+                    front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
+                    n_open_contacts=self.n_open,
+                    mech_iterations=self.mechanics.iterations if self.mechanics else 0,
+                    mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
+                    **self.deformation_measures(),
+                    max_contraction=self.mechanics.max_contraction if self.mechanics else 0.0)
 
     def flags(self) -> dict:
         """What, besides the state and the series, decides how the run goes on (a checkpoint keeps it):
         whether it reached a steady state, and which warnings it has given."""
-        return {"steady": bool(self.steady), "warned": sorted(getattr(self, "_warned", set()))}
+        return {"steady": bool(self.steady), "warned": sorted(self._warned)}
 
     def restore_flags(self, flags: dict | None) -> None:
         if flags:
             self.steady = bool(flags.get("steady", False))
             self._warned = set(flags.get("warned", ()))
 
-    def _warn_large_deformation(self, row: dict) -> None:
-        """Say once, in the run's output, where the small-displacement lattice strains: the lattice
+    def deformation_warnings(self, row: dict) -> list[str]:
+        """The warnings to print, each once in a run, where the small-displacement lattice strains: the lattice
         stays topologically fixed and contacts follow Hertz whatever the displacement, so grain
         displacements of a sizeable part of a spacing (long chains at large N) or overlaps of a
         sizeable part of a grain radius are outside what the model describes (docs/model.md 10)."""
         m = self.cfg.mechanics
         if self.mechanics is None:
-            return
-        warned = self.__dict__.setdefault("_warned", set())
+            return []
+        warned, out = self._warned, []
         checks = (("displacement", row["max_displacement"], m.warn_displacement * self.lat.l,
                    f"{m.warn_displacement:g} grain spacings", self.lat.l, "l"),
                   ("contraction", row["max_contraction"], m.warn_contraction * self.lat.a,
@@ -282,16 +258,13 @@ class Simulation:
             if name not in warned and value > limit:
                 warned.add(name)
                 what = "a grain has moved by" if name == "displacement" else "a contact overlaps by"
-                self.say(f"hmpnm: warning: at step {row['step']} {what} {value:.3g} m = "
+                out.append(f"hmpnm: warning: at step {row['step']} {what} {value:.3g} m = "
                                 f"{value / unit:.2f} {label}, more than {text} (mechanics.warn_{name}): the "
                                 f"lattice stays topologically fixed and contacts stay Hertzian, so the model's "
                                 f"small-displacement assumptions strain here")
+        return out
 
-    def wall_time(self) -> float:
-        """Seconds since the run started (restarts included), agreed by all ranks."""
-        return self.lat.max(_time.perf_counter() - self._t0)
-
-    # ------------------------------------------------------------ the loop
+    # ------------------------------------------------------------ the end
     def finished(self) -> bool:
         run, st = self.cfg.run, self.state
         if self.steady or (run.stop_at_percolation and st.percolated):
@@ -304,37 +277,3 @@ class Simulation:
         if run.end_volume and st.time * self.cfg.injection.rate >= run.end_volume * (1 - eps):
             return True
         return False
-
-    def run(self, after_step=None) -> bool:
-        """Step until finished; ``after_step(sim)`` may return True to stop early (checkpoint,
-        signal, wall time).  Returns True when the run finished, False when it was stopped."""
-        every = self.cfg.output.every
-        while not self.finished():
-            self.step()
-            if self.writer is not None and every and self.state.step % every == 0:
-                self.writer.snapshot(f"step_{self.state.step}", self)
-            self._progress()
-            if after_step is not None and after_step(self):
-                self._progress(force=True)
-                return False
-        self._progress(force=True)
-        return True
-
-    def _progress(self, force: bool = False) -> None:
-        period = self.cfg.output.progress_seconds
-        if period <= 0 or not self.series["step"]:
-            return
-        now = _time.perf_counter()
-        t_last, step_last, r_last = self._last_print
-        if not force and now - t_last < period:
-            return
-        st = self.state
-        radius = self.series["front_radius"][-1]
-        rate = (st.step - step_last) / max(now - t_last, 1e-12)
-        r_perc = (self.lat.n - 1) * self.lat.a
-        speed = (radius - r_last) / max(now - t_last, 1e-12)
-        eta = (r_perc - radius) / speed if speed > 0 else math.inf
-        self.say(f"step {st.step:7d}  t {st.time:10.4e} s  P_in {st.p_in:10.4e} Pa  "
-                        f"S {self.series['saturation'][-1]:6.4f}  front {radius / self.lat.a:6.1f} a  "
-                        f"{rate:7.1f} steps/s  ETA {eta:7.0f} s" + ("  percolated" if st.percolated else ""))
-        self._last_print = (now, st.step, radius)

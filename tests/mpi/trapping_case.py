@@ -48,5 +48,5 @@ if PETSc.COMM_WORLD.getRank() == 0:
     print(json.dumps(dict(n_trapped=n_trapped, wrong=wrong, frozen_ok=bool(frozen_ok), finite=bool(finite),
                           p_in=sim.state.p_in, inflow_total=inflow_total, q=cfg.injection.rate,
                           flux_rescale=sim.last_flow.flux_rescale,
-                          trapped_series=int(sim.series["n_trapped"][-1]))))
+                          trapped_series=int(sim.measures()["n_trapped"]))))
 sys.stdout.flush()

@@ -1,0 +1,153 @@
+"""The controller of a run (PyClaw's Controller): steps a :class:`~hmpnm_petsc.solvers.simulation.Simulation`
+to its end and owns everything around the solver step.
+
+Per step, in this order: the solver step; the series row (kept here, appended to run.h5 through
+the writer); the deformation warnings; giving freed heap back (heap.py); a snapshot every
+``output.every`` steps; the progress line; then the batch-job decisions, taken by all ranks
+together: stop on a signal (signals.py) or before the wall-time limit, after a checkpoint, and
+the periodic checkpoints.  None of this changes what the solver computes: a run's numbers depend
+only on its configuration, its ranks and its PETSc options.
+
+The same object runs a job (``hmpnm run``, a sweep's case), a script or a benchmark: without a
+writer and a checkpoint directory it only steps, records and prints.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+from petsc4py import PETSc
+
+from ..core.config import parse_walltime
+from ..io.checkpoint import write_checkpoint
+from ..io.series import SERIES, empty_series
+from . import heap
+from .signals import Signals
+
+
+class Controller:
+    """Runs ``sim`` until it is finished or stopped.
+
+    ``writer``: the run.h5 writer (io/writer.py) or None.  ``directory``: the run directory, whose
+    ``checkpoints/`` receives the checkpoints (None: no checkpoints, signals not handled).
+    ``walltime`` ("HH:MM:SS", default ``run.walltime``) counts from ``start`` (``time.perf_counter``;
+    default now; a sweep passes its own start).  ``tick()`` is called after every step (a sweep's
+    progress line).  ``say(text)`` prints (default: rank 0 of the lattice's communicator).
+    ``series`` and ``wall_offset`` [s] continue a restarted run's history and clock.
+    """
+
+    def __init__(self, sim, writer=None, directory: str | None = None, walltime: str = "",
+                 start: float | None = None, tick=None, say=None, series: dict | None = None,
+                 wall_offset: float = 0.0):
+        self.sim, self.writer, self.cfg = sim, writer, sim.cfg
+        self.say = say or (lambda text: PETSc.Sys.Print(text, comm=sim.lat.comm))
+        self.series = empty_series(series)
+        now = time.perf_counter()
+        self._t0 = now - wall_offset
+        radius = self.series["front_radius"][-1] if self.series["front_radius"] else 0.0
+        self._last_print = (now, sim.state.step, radius)
+        self.checkpoint_dir = os.path.join(directory, "checkpoints") if directory is not None else None
+        self.limit = parse_walltime(walltime or self.cfg.run.walltime)
+        self.start = now if start is None else start
+        self._case_start = self._last_ckpt = now
+        self._steps = 0
+        self.tick = tick
+        self.stop_reason = ""           #: "signal" or "wall-time limit" once stopped early
+        self.last_path = None           #: the newest checkpoint written
+        if self.checkpoint_dir is not None:
+            Signals.install()
+
+    # ------------------------------------------------------------ the loop
+    def run(self, steps: int | None = None) -> bool:
+        """Step until finished (or, with ``steps``, for at most that many steps); True when the run
+        finished, False when it was stopped (signal, wall time, after a checkpoint) or took its
+        ``steps``."""
+        every = self.cfg.output.every
+        sim = self.sim
+        taken = 0
+        while not sim.finished():
+            if steps is not None and taken >= steps:
+                return False
+            taken += 1
+            sim.step()
+            self.record()
+            heap.after_step(sim.state.step)
+            if self.writer is not None and every and sim.state.step % every == 0:
+                self.writer.snapshot(f"step_{sim.state.step}", sim)
+            self.progress()
+            if self._stop_or_checkpoint():
+                self.progress(force=True)
+                return False
+        self.progress(force=True)
+        return True
+
+    def record(self) -> dict:
+        """The series row of the step just taken: kept, written, and its warnings said."""
+        row = self.sim.measures()
+        row["wall_time"] = self.wall_time()
+        for text in self.sim.deformation_warnings(row):
+            self.say(text)
+        for key in SERIES:
+            self.series[key].append(row[key])
+        if self.writer is not None:
+            self.writer.append_series(row)
+        return row
+
+    def wall_time(self) -> float:
+        """Seconds since the run started (restarts included), agreed by all ranks."""
+        return self.sim.lat.max(time.perf_counter() - self._t0)
+
+    # ------------------------------------------------------------ checkpoints, signals, wall time
+    def checkpoint(self) -> str:
+        """Write a checkpoint of the run as it stands (collective); returns its path."""
+        self.last_path = write_checkpoint(self.sim, self.series, self.wall_time(), self.checkpoint_dir,
+                                          self.cfg.checkpoint.keep)
+        self._last_ckpt = time.perf_counter()
+        return self.last_path
+
+    def _stop_or_checkpoint(self) -> bool:
+        """After a step: True to stop the run (a checkpoint written); periodic checkpoints."""
+        if self.tick is not None:
+            self.tick()
+        if self.checkpoint_dir is None:
+            return False
+        self._steps += 1
+        lat = self.sim.lat
+        now = time.perf_counter()
+        elapsed = now - self.start
+        signalled = lat.any(Signals.name is not None)
+        # elapsed + 2 x mean step time would cross the limit: stop while there is time to write.
+        mean_step = (now - self._case_start) / self._steps
+        late = self.limit > 0 and lat.any(elapsed + 2.0 * mean_step > self.limit)
+        if signalled or late:
+            self.stop_reason = "signal" if signalled else "wall-time limit"
+            self.checkpoint()
+            return True
+        c = self.cfg.checkpoint
+        due = (c.every_steps and self.sim.state.step % c.every_steps == 0) or \
+            lat.any(c.every_seconds > 0 and now - self._last_ckpt >= c.every_seconds)
+        if due and not self.sim.finished():
+            self.checkpoint()
+        return False
+
+    # ------------------------------------------------------------ progress
+    def progress(self, force: bool = False) -> None:
+        """Rank 0's progress line, every ``output.progress_seconds``."""
+        period = self.cfg.output.progress_seconds
+        if period <= 0 or not self.series["step"]:
+            return
+        now = time.perf_counter()
+        t_last, step_last, r_last = self._last_print
+        if not force and now - t_last < period:
+            return
+        st, lat = self.sim.state, self.sim.lat
+        radius = self.series["front_radius"][-1]
+        rate = (st.step - step_last) / max(now - t_last, 1e-12)
+        r_perc = (lat.n - 1) * lat.a
+        speed = (radius - r_last) / max(now - t_last, 1e-12)
+        eta = (r_perc - radius) / speed if speed > 0 else math.inf
+        self.say(f"step {st.step:7d}  t {st.time:10.4e} s  P_in {st.p_in:10.4e} Pa  "
+                 f"S {self.series['saturation'][-1]:6.4f}  front {radius / lat.a:6.1f} a  "
+                 f"{rate:7.1f} steps/s  ETA {eta:7.0f} s" + ("  percolated" if st.percolated else ""))
+        self._last_print = (now, st.step, radius)
