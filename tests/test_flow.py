@@ -7,7 +7,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from hmpnm_petsc.core.config import Config
-from hmpnm_petsc.solvers.flow import conductance, entry_pressure, effective_viscosity
+from hmpnm_petsc.physics.pore_scale import conductance, entry_pressure, effective_viscosity
 from hmpnm_petsc.grid.disorder import inlet_indices
 from hmpnm_petsc.grid.lattice import Lattice
 from hmpnm_petsc.solvers.simulation import Simulation

@@ -1,4 +1,4 @@
-"""Flow: conductances, interface throats, and the active-set iteration of the pressure solve.
+"""Flow: throat classes and conductances, and the pressure solve of a step with its interface inflows.
 
 docs/model.md sections 2-3.  All per-throat arrays here live on the *padded* owned block (see
 lattice.py): for each lattice axis d, an array with one entry less than the padded block along d,
@@ -9,8 +9,9 @@ scatter is needed.
 
 The pressure problem for a fixed set of open interface throats (the active set) is assembled by
 pressure_system.PressureSystem (fixed pattern, inlet super-node) and solved by
-pressure_ksp.PressureKSP (CG with a kept preconditioner).  :class:`PressureSolver` here updates the
-active set from the sign of the interface driving force until it is stable.
+pressure_ksp.PressureKSP (CG with a kept preconditioner); active_set.ActiveSetSearch updates the
+active set from the sign of the interface driving force until it is stable.  The pore-scale laws
+are in physics/pore_scale.py.
 
 Tolerances: the KSP residual is the unpreconditioned mass-balance residual in m^3/s, converged to
 ``flow_rtol`` relative and ``flow_atol * q`` absolute.  The interface inflows are then rescaled to
@@ -19,7 +20,6 @@ and the factor is reported as the series ``flux_rescale`` (it stays within ~1e-1
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,29 +28,10 @@ from petsc4py import PETSc
 from ..core.config import Config
 from ..core.errors import SolverError
 from ..grid.lattice import Lattice
+from ..physics.pore_scale import conductance, effective_viscosity, entry_pressure
+from .active_set import ActiveSetSearch
 from .pressure_ksp import PressureKSP, resolve_pc  # noqa: F401  (resolve_pc: part of this module's API)
-from .pressure_system import PressureSystem
-
-_EV_ASSEMBLY = PETSc.Log.Event("hmpnm.flow.assembly")
-
-
-# ---------------------------------------------------------------- pore-scale models (pure functions)
-def effective_viscosity(s_i, s_j, mu_in: float, mu_def: float):
-    """mu_eff = S_bar mu_in + (1 - S_bar) mu_def [Pa s], S_bar the mean saturation of the two pores."""
-    s_bar = 0.5 * (s_i + s_j)
-    return s_bar * mu_in + (1.0 - s_bar) * mu_def
-
-
-def conductance(r, mu_eff, a: float):
-    """Hydraulic conductance g = pi r^4 / (16 a mu_eff) [m^3/(s Pa)] of a tube of radius r, length 2a."""
-    return math.pi * np.asarray(r) ** 4 / (16.0 * a * mu_eff)
-
-
-def entry_pressure(r, sigma: float):
-    """Capillary entry pressure Pc = 2 sigma / r [Pa] (Young-Laplace, wettability ignored); inf at r = 0."""
-    r = np.asarray(r, dtype=float)
-    with np.errstate(divide="ignore"):
-        return np.where(r > 0, 2.0 * sigma / np.where(r > 0, r, 1.0), np.inf)
+from .pressure_system import EV_ASSEMBLY, PressureSystem
 
 
 # ---------------------------------------------------------------- throat classification
@@ -168,7 +149,7 @@ class PressureSolver:
         dim = lat.dim
         q = cfg.injection.rate
         setups = self.solver.pc_setups
-        with _EV_ASSEMBLY:
+        with EV_ASSEMBLY:
             th = classify_throats(cfg, lat, s, trapped, radii)
         dirichlet = lat.outlet | trapped
         value0 = np.where(trapped, frozen_p, 0.0)
@@ -179,83 +160,14 @@ class PressureSolver:
                          for d in range(dim))
 
         full = s >= 1.0
-        drive = driving(self._predict(p_guess, full))
-        open_ = tuple(f > 0 for f in drive)
+        open_ = tuple(f > 0 for f in driving(self._predict(p_guess, full)))
         self._last_full = full
-        first_tight, rebuilt = None, False
-        history, loose_history = [], []
-        ksp_its, cycled = 0, False
-        # Inexact active set: while the set is being found only the signs of the driving forces
-        # matter, so those solves stop at a loose tolerance; once a set reproduces itself it is
-        # re-solved (same matrix, warm start) at the full tolerance and checked again.  A set that
-        # the full-tolerance solve changes goes back to loose solves (the changes are then a few
-        # throats, cheap to settle), and a loose set that recurs is a cycle: its union is solved
-        # at the full tolerance at once (a throat at the kink of max(0, .) toggles for ever).
-        loose = cfg.solver.flow_inexact_rtol
-        tight, assemble, n_loose = not loose > 0, True, 0
-        breakthrough = lat.any((lat.outlet & full).any())
-        for it in range(1, cfg.solver.max_active_set_iterations + 1):
-            if not breakthrough and not lat.any(self._owned_bits(open_).any()):
-                # Before breakthrough the inlet reaches the outlet only through interface throats.
-                open_ = self._open_weakest(th)
-                assemble = True
-            if assemble:
-                with _EV_ASSEMBLY:
-                    self.system.assemble(th, open_, dirichlet, value0, p_guess)
-            its = self.solver.solve(self.system.b, self.system.x, tight, loose)
-            ksp_its += its
-            if tight and first_tight is None:
-                # The policy compares like with like: a retried solve counts its last attempt only.
-                first_tight, rebuilt = self.solver.last_its, self.solver.pc_setups > setups
-            p_in = self.system.p_in(dirichlet, value0)
-            p = lat.padded(lat.da_pore, self.system.x)
-            drive = driving(p)
-            new = tuple(f > 0 for f in drive)
-            if cycled:
-                break
-            cur = self._owned_bits(new)
-            same = self._owned_bits(open_)
-            if self.monitor:
-                opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
-                PETSc.Sys.Print(f"  flow active set step {step} solve {it} ({'full' if tight else 'loose'} "
-                                f"tolerance): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
-                                f"{opened} to open, {closed} to close", comm=lat.comm)
-            if not tight:
-                n_loose += 1
-                eq = lat.all_of(np.array([np.array_equal(cur, same)]
-                                         + [np.array_equal(cur, h) for h in loose_history]))
-                tight = bool(eq[0]) or n_loose >= 10
-                if eq[0]:
-                    assemble = False          # the same matrix, now solved to the full tolerance
-                elif eq[1:].any():
-                    # A loose cycle: solve the union of its sets at the full tolerance.
-                    first = int(np.argmax(eq[1:]))
-                    open_ = self._union(new, loose_history[first:], th)
-                    tight, assemble = True, True
-                else:
-                    loose_history.append(same)
-                    open_, assemble = new, True
-                continue
-            eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]))
-            if eq[0]:
-                break
-            history.append(same)
-            assemble = True
-            if eq[1:].any():
-                # Cycle: solve once more with the union of the sets in the cycle (docs/model.md section 3).
-                first = int(np.argmax(eq[1:]))
-                cycled = True
-                open_ = self._union(new, history[first:], th)
-                continue
-            open_ = new
-            if loose > 0 and n_loose < 10:
-                tight, loose_history = False, []     # settle the few remaining changes loosely
-        else:
-            raise SolverError("flow active set", step, "DIVERGED_ITS",
-                              f"no stable set of open interface throats after {it} iterations")
+        search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving)
+        found = search.run(open_, breakthrough=lat.any((lat.outlet & full).any()))
+        open_, p, p_in, drive = found.open_, found.p, found.p_in, found.drive
 
         self.system.forget()
-        self.solver.schedule_rebuild(rebuilt, first_tight if first_tight is not None else its)
+        self.solver.schedule_rebuild(found.rebuilt, found.policy_its)
         # Interface inflows into non-full pores at the converged set (one-sided: max(0, .)), summed
         # per axis over the lower then the upper face.
         inflow = None
@@ -273,8 +185,8 @@ class PressureSolver:
         else:
             raise SolverError("flow active set", step, "no invading inflow", f"total {total:.3e}")
         return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_=open_,
-                          ksp_iterations=ksp_its, active_set_iterations=it, flux_rescale=rescale,
-                          cycled=cycled, production=produced, pc_setups=self.solver.pc_setups - setups)
+                          ksp_iterations=found.ksp_iterations, active_set_iterations=found.iterations,
+                          flux_rescale=rescale, cycled=found.cycled, production=produced, pc_setups=self.solver.pc_setups - setups)
 
     def _production(self, th, p, full):
         """Invading fluid leaving through full outlet pores [m^3/s] (only after breakthrough, when a
@@ -320,38 +232,3 @@ class PressureSolver:
         pred = lat.padded(lat.da_pore, vec)
         vec.destroy()
         return pred
-
-    def _owned_bits(self, open_):
-        """The owned throats' flags (the throat on each owned pore's upper faces), axis after axis."""
-        lat = self.lat
-        return np.concatenate([open_[d][lat.face_hi(d)].ravel() for d in range(lat.dim)])
-
-    def _union(self, new, sets, th):
-        lat = self.lat
-        bits = self._owned_bits(new)
-        for h in sets:
-            bits = bits | h
-        # The halo copies must agree with their owners: rebuild them by a ghost exchange of the bits.
-        size = int(np.prod(lat.shape))
-        return self._exchange_open([bits[d * size:(d + 1) * size].reshape(lat.shape) for d in range(lat.dim)], th)
-
-    def _exchange_open(self, owned, th):
-        lat = self.lat
-        vec = lat.throat_vec(*[o.astype(float) for o in owned])
-        pad = lat.padded(lat.da_throat, vec) > 0.5
-        vec.destroy()
-        return tuple(pad[lat.lower(d) + (d,)] & (th.orient[d] != 0) for d in range(lat.dim))
-
-    def _open_weakest(self, th):
-        """Open the untrapped interface throat of lowest entry pressure (no open throat: every full
-        pore sits at P_in, every non-full one at 0, so the first to open is the one of lowest Pc)."""
-        lat = self.lat
-        pc = np.concatenate([np.where(th.orient[d] != 0, th.pc[d], np.inf)[lat.face_hi(d)].ravel()
-                             for d in range(lat.dim)])
-        ids = np.concatenate([lat.owned(lat.throat_id[d]).ravel() for d in range(lat.dim)])
-        k = int(np.argmin(pc)) if pc.size else 0
-        best, tid = lat.minloc(pc[k] if pc.size else np.inf, ids[k] if pc.size else -1)
-        if not np.isfinite(best):
-            raise SolverError("flow active set", self.step, "no untrapped interface throat",
-                              "the invading cluster is sealed off from the outlet")
-        return tuple((lat.throat_id[d][lat.lower(d)] == tid) & (th.orient[d] != 0) for d in range(lat.dim))

@@ -26,6 +26,9 @@ from ..grid.lattice import Lattice
 from .fixed_pattern import FixedPattern
 
 
+#: The log event of the flow's assembly (throat classes and the system), -log_view's "hmpnm.flow.assembly".
+EV_ASSEMBLY = PETSc.Log.Event("hmpnm.flow.assembly")
+
 def reference_conductance(cfg: Config) -> float:
     """g [m^3/(s Pa)] of a throat of radius a/2 filled with defending fluid: the scale of the
     Dirichlet rows (docs/model.md 2.1, g = pi r^4 / (16 a mu))."""

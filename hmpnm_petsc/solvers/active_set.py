@@ -1,0 +1,182 @@
+"""The active-set search of one step's pressure solve: which interface throats are open
+(docs/model.md section 3).
+
+Each iteration solves the pressure system (pressure_system.py, pressure_ksp.py) with the current
+set and opens exactly the interface throats whose driving force ``orient (p_lo - p_hi) - Pc`` is
+positive, until the set reproduces itself.  Inexact active set: while the set is being found only
+the signs of the driving forces matter, so those solves stop at a loose tolerance
+(``solver.flow_inexact_rtol``); once a set reproduces itself it is re-solved (same matrix, warm
+start) at the full tolerance and checked again.  A set that the full-tolerance solve changes goes
+back to loose solves (the changes are then a few throats, cheap to settle), and a loose set that
+recurs is a cycle: its union is solved at the full tolerance at once (a throat at the kink of
+max(0, .) toggles for ever).  A cycle among full-tolerance sets is ended the same way.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from petsc4py import PETSc
+
+from ..core.errors import SolverError
+from .pressure_system import EV_ASSEMBLY
+
+#: Loose solves of one step before the search goes on at the full tolerance only.
+MAX_LOOSE_SOLVES = 10
+
+
+@dataclass
+class ConvergedSet:
+    """The outcome of a search: the open set ``open_`` (one padded mask per axis), the padded
+    pressure ``p`` [Pa] and ``p_in`` of its last, full-tolerance solve, the driving forces
+    ``drive`` [Pa] there, and what it cost."""
+    open_: tuple
+    p: np.ndarray
+    p_in: float
+    drive: tuple
+    iterations: int                 #: pressure solves
+    ksp_iterations: int
+    cycled: bool                    #: ended by the union of a cycle of sets
+    rebuilt: bool                   #: the first full-tolerance solve rebuilt the preconditioner
+    policy_its: int                 #: its CG iterations (the rebuild policy compares these)
+
+
+class ActiveSetSearch:
+    """One search on the pressure problem of ``flow`` (a PressureSolver) for this step's throat
+    classes ``th``, boundary (``dirichlet``, ``value0``) and warm start ``p_guess``;
+    ``driving(p)`` gives the driving force of every interface throat at the padded pressure p."""
+
+    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving):
+        self.flow, self.lat, self.step = flow, flow.lat, step
+        self.th, self.dirichlet, self.value0, self.p_guess, self.driving = th, dirichlet, value0, p_guess, driving
+        self.loose = flow.cfg.solver.flow_inexact_rtol
+        self.tight = not self.loose > 0             # solve to the full tolerance
+        self.assemble = True                        # the set changed since the last assembly
+        self.n_loose = 0
+        self.history, self.loose_history = [], []   # owned bits of the sets seen, per tolerance
+        self.cycled = False
+        self.ksp_its = 0
+        self.setups = flow.solver.pc_setups
+        self.first_tight, self.rebuilt = None, False
+
+    def run(self, open_: tuple, breakthrough: bool) -> ConvergedSet:
+        """Search from the guess ``open_``; ``breakthrough``: a full pore touches the outlet."""
+        lat = self.lat
+        for it in range(1, self.flow.cfg.solver.max_active_set_iterations + 1):
+            if not breakthrough and not lat.any(owned_bits(lat, open_).any()):
+                # Before breakthrough the inlet reaches the outlet only through interface throats.
+                open_ = open_weakest(lat, self.th, self.step)
+                self.assemble = True
+            p, p_in, its = self._solve(open_)
+            drive = self.driving(p)
+            new = tuple(f > 0 for f in drive)
+            done = self.cycled
+            if not done:
+                cur, same = owned_bits(lat, new), owned_bits(lat, open_)
+                self._monitor(it, its, p_in, cur, same)
+                nxt = self._after_loose(cur, same, new, open_) if not self.tight else self._after_tight(cur, same, new)
+                done = nxt is None
+            if done:
+                policy = self.first_tight if self.first_tight is not None else its
+                return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy)
+            open_ = nxt
+        raise SolverError("flow active set", self.step, "DIVERGED_ITS",
+                          f"no stable set of open interface throats after {it} iterations")
+
+    def _solve(self, open_):
+        """One pressure solve with the set ``open_``: (padded p [Pa], P_in [Pa], CG iterations)."""
+        flow, lat = self.flow, self.lat
+        if self.assemble:
+            with EV_ASSEMBLY:
+                flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess)
+        its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self.loose)
+        self.ksp_its += its
+        if self.tight and self.first_tight is None:
+            # The policy compares like with like: a retried solve counts its last attempt only.
+            self.first_tight, self.rebuilt = flow.solver.last_its, flow.solver.pc_setups > self.setups
+        p_in = flow.system.p_in(self.dirichlet, self.value0)
+        return lat.padded(lat.da_pore, flow.system.x), p_in, its
+
+    def _after_loose(self, cur, same, new, open_):
+        """The next set after a loose solve that gave the set ``new`` (owned bits ``cur``) from
+        ``open_`` (``same``)."""
+        lat = self.lat
+        self.n_loose += 1
+        eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in self.loose_history]))
+        self.tight = bool(eq[0]) or self.n_loose >= MAX_LOOSE_SOLVES
+        if eq[0]:
+            self.assemble = False          # the same matrix, now solved to the full tolerance
+            return open_
+        if eq[1:].any():
+            # A loose cycle: solve the union of its sets at the full tolerance.
+            first = int(np.argmax(eq[1:]))
+            self.tight, self.assemble = True, True
+            return union(lat, new, self.loose_history[first:], self.th)
+        self.loose_history.append(same)
+        self.assemble = True
+        return new
+
+    def _after_tight(self, cur, same, new):
+        """The next set after a full-tolerance solve, or None: the set reproduced itself."""
+        lat = self.lat
+        eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in self.history]))
+        if eq[0]:
+            return None
+        self.history.append(same)
+        self.assemble = True
+        if eq[1:].any():
+            # Cycle: solve once more with the union of the sets in the cycle (docs/model.md section 3).
+            first = int(np.argmax(eq[1:]))
+            self.cycled = True
+            return union(lat, new, self.history[first:], self.th)
+        if self.loose > 0 and self.n_loose < MAX_LOOSE_SOLVES:
+            self.tight, self.loose_history = False, []     # settle the few remaining changes loosely
+        return new
+
+    def _monitor(self, it, its, p_in, cur, same) -> None:
+        """-flow_active_set_monitor: one line per solve whose set changes, PETSc-style."""
+        if not self.flow.monitor:
+            return
+        lat = self.lat
+        opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
+        PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({'full' if self.tight else 'loose'} "
+                        f"tolerance): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
+                        f"{opened} to open, {closed} to close", comm=lat.comm)
+
+
+# ---------------------------------------------------------------- sets of open throats
+def owned_bits(lat, open_) -> np.ndarray:
+    """The owned throats' flags (the throat on each owned pore's upper faces), axis after axis."""
+    return np.concatenate([open_[d][lat.face_hi(d)].ravel() for d in range(lat.dim)])
+
+
+def union(lat, new, sets, th) -> tuple:
+    """The set ``new`` joined with the owned bits of ``sets``, as padded masks."""
+    bits = owned_bits(lat, new)
+    for h in sets:
+        bits = bits | h
+    # The halo copies must agree with their owners: rebuild them by a ghost exchange of the bits.
+    size = int(np.prod(lat.shape))
+    return exchange_open(lat, [bits[d * size:(d + 1) * size].reshape(lat.shape) for d in range(lat.dim)], th)
+
+
+def exchange_open(lat, owned, th) -> tuple:
+    """Padded open masks from the owned ones (halo from the owners), interface throats only."""
+    vec = lat.throat_vec(*[o.astype(float) for o in owned])
+    pad = lat.padded(lat.da_throat, vec) > 0.5
+    vec.destroy()
+    return tuple(pad[lat.lower(d) + (d,)] & (th.orient[d] != 0) for d in range(lat.dim))
+
+
+def open_weakest(lat, th, step: int) -> tuple:
+    """Open the untrapped interface throat of lowest entry pressure (no open throat: every full
+    pore sits at P_in, every non-full one at 0, so the first to open is the one of lowest Pc)."""
+    pc = np.concatenate([np.where(th.orient[d] != 0, th.pc[d], np.inf)[lat.face_hi(d)].ravel()
+                         for d in range(lat.dim)])
+    ids = np.concatenate([lat.owned(lat.throat_id[d]).ravel() for d in range(lat.dim)])
+    k = int(np.argmin(pc)) if pc.size else 0
+    best, tid = lat.minloc(pc[k] if pc.size else np.inf, ids[k] if pc.size else -1)
+    if not np.isfinite(best):
+        raise SolverError("flow active set", step, "no untrapped interface throat",
+                          "the invading cluster is sealed off from the outlet")
+    return tuple((lat.throat_id[d][lat.lower(d)] == tid) & (th.orient[d] != 0) for d in range(lat.dim))
