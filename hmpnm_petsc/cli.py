@@ -226,7 +226,8 @@ def _help(args, comm) -> int:
     that they list theirs (prefixes flow_ and mech_), then stop without running or writing."""
     from petsc4py import PETSc
     from .jobs import job
-    from .core.config import Config, ConfigError
+    from .core.config import Config
+    from .core.errors import ConfigError, InputError
     from .solvers.flow import PressureSolver
     from .grid.lattice import Lattice
     from .solvers.mechanics import MechanicsSolver
@@ -248,7 +249,7 @@ def _help(args, comm) -> int:
         lat = Lattice(cfg, PETSc.COMM_WORLD)
         PressureSolver(lat, cfg)
         MechanicsSolver(lat, cfg)
-    except ConfigError as exc:
+    except InputError as exc:
         console.error(str(exc))
         return EXIT_INPUT
     console.say("hmpnm: -help: the options of the pressure solver (prefix flow_, a KSP) and of the "

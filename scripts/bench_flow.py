@@ -61,11 +61,11 @@ import argparse
 import json
 import os
 import shlex
-import subprocess
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from _common import PYTHON, mpirun_cmd, run
+
 PHASES = {"assembly": "hmpnm.flow.assembly", "ksp": "hmpnm.flow.ksp",
           "invasion": "hmpnm.invasion", "trapping": "hmpnm.trapping"}
 MECH = {"residual": "hmpnm.mech.residual", "jacobian": "hmpnm.mech.jacobian",
@@ -74,7 +74,6 @@ COUNTS = ("residual", "jacobian")          # events whose call counts are report
 STAGE = "bench.mechanics"
 STAGE_ONLY = ("pcsetup", "kspsolve")       # PETSc's own events: also used by the flow solver
 TAG = "BENCH_JSON "
-MPIRUN = ["mpirun", "--allow-run-as-root", "--oversubscribe"]
 
 
 def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], extra=()) -> None:
@@ -86,7 +85,6 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     PETSc.Log.begin()
     from mpi4py import MPI
     import numpy as np
-    sys.path.insert(0, ROOT)
     from hmpnm_petsc.core.config import Config
     from hmpnm_petsc.grid.lattice import Lattice
     from hmpnm_petsc.jobs.controller import Controller
@@ -159,10 +157,9 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
 
 def run_case(n: int, k: int, args, petsc_args: list[str]) -> dict | None:
     """Launch one worker under mpirun and return its JSON row (None on failure)."""
-    cmd = MPIRUN + ["-n", str(k), sys.executable, os.path.abspath(__file__), "--worker", str(n),
-                    str(args.steps), "--warmup", str(args.warmup)] + (["--rigid"] if args.rigid else []) \
-        + ["--"] + petsc_args
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    cmd = mpirun_cmd(k, os.path.abspath(__file__), "--worker", n, args.steps, "--warmup", args.warmup,
+                     *(["--rigid"] if args.rigid else []), "--", *petsc_args)
+    proc = run(cmd, capture_output=True, text=True)
     rows = [json.loads(line[len(TAG):]) for line in proc.stdout.splitlines() if line.startswith(TAG)]
     if proc.returncode != 0 or not rows:
         print(f"N={n} ranks={k} failed (exit {proc.returncode}): {shlex.join(cmd)}\n"
@@ -213,7 +210,7 @@ def main() -> None:
             f"{'trapping':>8} {'mech':>8} {'other':>8} {'total':>8} | {'steps/s':>8} {'AS it':>6} "
             f"{'KSP it':>6} {'speedup':>7}")
     print(f"phase times in ms per step (max over ranks), {args.warmup} warm-up steps excluded; "
-          f"mechanics {'off (--rigid)' if args.rigid else 'on'}; python {sys.executable}"
+          f"mechanics {'off (--rigid)' if args.rigid else 'on'}; python {PYTHON}"
           + (f"; PETSc options {' '.join(petsc_args)}" if petsc_args else ""))
     print(head + "\n" + "-" * len(head), flush=True)
     base_k = min(args.ranks)

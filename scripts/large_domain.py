@@ -20,23 +20,14 @@ import subprocess
 import sys
 import time
 
-import h5py
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-PY = os.path.join(ROOT, ".venv", "bin", "python") if os.path.exists(os.path.join(ROOT, ".venv")) else sys.executable
-MPIRUN = ["mpirun", "--allow-run-as-root", "--oversubscribe"]
-
-
-def log(msg):
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+from _common import MPIRUN, ROOT, cli_cmd, log, markdown_table, read_run, run as run_cmd, write_doc
 
 
 def percolated(directory) -> bool:
     try:
-        with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
-            return bool(h5.attrs["percolated"])
+        return bool(read_run(directory, series=False)["attrs"]["percolated"])
     except (OSError, KeyError):
         return False
 
@@ -53,11 +44,11 @@ def run(n: int, np_: int, work: str, first_part: str | None) -> dict:
                                                           "--output", directory, *case]
         if first_part and not parts and not started:
             args += ["--walltime", first_part]
-        cmd = MPIRUN + ["-n", str(np_), PY, "-m", "hmpnm_petsc.cli", "run", *args]
-        log(f"N = {n}: {' '.join(cmd[3:])}")
+        cmd = cli_cmd(np_, "run", *args)
+        log(f"N = {n}: {' '.join(cmd[len(MPIRUN):])}")
         t = time.perf_counter()
         with open(os.path.join(work, f"n{n}.log"), "a") as fh:
-            code = subprocess.call(cmd, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT)
+            code = run_cmd(cmd, stdout=fh, stderr=subprocess.STDOUT).returncode
         parts.append({"exit": code, "seconds": time.perf_counter() - t})
         log(f"N = {n}: exit {code} after {parts[-1]['seconds']:.0f} s")
         if code not in (0, 4):
@@ -67,14 +58,11 @@ def run(n: int, np_: int, work: str, first_part: str | None) -> dict:
 
 # ------------------------------------------------------------------------------------ reading
 def load(directory: str) -> dict:
-    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
-        s = {k: h5["series"][k][:] for k in h5["series"]}
-        f = {k: h5["fields/final"][k][:] for k in h5["fields/final"]}
-        f0 = {k: h5["fields/initial"][k][:] for k in h5["fields/initial"]}
-        attrs = dict(h5.attrs)
+    """The run's series, first and last fields, attributes and configuration (read_run), and the
+    sizes [bytes] of its run.h5 and of its whole directory (checkpoints included)."""
+    out = read_run(directory, fields=("final", "initial"))
     size = sum(os.path.getsize(os.path.join(dp, name)) for dp, _, names in os.walk(directory) for name in names)
-    return {"series": s, "final": f, "initial": f0, "attrs": attrs, "bytes": size,
-            "run_h5": os.path.getsize(os.path.join(directory, "run.h5"))}
+    return {**out, "bytes": size, "run_h5": os.path.getsize(os.path.join(directory, "run.h5"))}
 
 
 def parts_of(log_path: str) -> list[tuple[str, str]]:
@@ -102,23 +90,33 @@ def parts_of(log_path: str) -> list[tuple[str, str]]:
 
 
 # ------------------------------------------------------------------------------------ figures
-def figures(run: dict, n: int, out: str) -> list[str]:
+A = 1e-3                # grain radius a of runs/reference.toml [m]; the grain spacing l is 2 a
+
+
+def _pyplot():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
+
+
+def figures(run: dict, n: int, out: str) -> list[str]:
+    """The largest run at percolation: saturation on the deformed lattice, displacement and aperture
+    change, and its series; the paths of the three PNGs written into ``out``."""
     from hmpnm_petsc.io import plots as plotting
-    a = 1e-3
-    l, mm = 2 * a, 1e3
-    f, f0, s = run["final"], run["initial"], run["series"]
-    disp = f["displacement"].astype(float)
-    paths = []
-    mag = plotting.default_magnification(disp, a)
+    disp = run["final"]["displacement"].astype(float)
+    mag = plotting.default_magnification(disp, A)
     p = os.path.join(out, f"large_n{n}_saturation.png")
-    plotting.plot_saturation(f["saturation"], disp, a, mag, p,
+    plotting.plot_saturation(run["final"]["saturation"], disp, A, mag, p,
                              title=f"{n} x {n} at percolation: saturation; grain lattice (every "
                                    f"{max(1, n // 64)}th line), displacement x {mag:g}")
-    paths.append(p)
+    return [p, _deformation_figure(run, n, disp, out), _series_figure(run, n, out)]
 
+
+def _deformation_figure(run: dict, n: int, disp, out: str) -> str:
+    plt = _pyplot()
+    f, f0 = run["final"], run["initial"]
+    l, mm = 2 * A, 1e3
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
     L = n * l * mm
     umag = np.hypot(disp[..., 0], disp[..., 1]) * mm
@@ -142,15 +140,19 @@ def figures(run: dict, n: int, out: str) -> list[str]:
     p = os.path.join(out, f"large_n{n}_deformation.png")
     fig.savefig(p, dpi=110)
     plt.close(fig)
-    paths.append(p)
+    return p
 
+
+def _series_figure(run: dict, n: int, out: str) -> str:
+    plt = _pyplot()
+    s = run["series"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
-    q = float(run["attrs"]["config"].split("rate = ")[1].split()[0])
+    q = run["config"]["injection"]["rate"]            # [m^3/s]
     axes[0].plot(s["time"] * q * 1e6, s["p_in"], lw=0.6)
     axes[0].set_xlabel("injected volume [cm^3]")
     axes[0].set_ylabel("P_in [Pa]")
     axes[0].set_title("inlet pressure", fontsize=9)
-    axes[1].plot(s["time"], s["front_radius"] / a, lw=0.8)
+    axes[1].plot(s["time"], s["front_radius"] / A, lw=0.8)
     axes[1].set_xlabel("time [s]")
     axes[1].set_ylabel("front radius [a]")
     axes[1].set_title("front radius (largest distance of a full pore from the centre)", fontsize=9)
@@ -159,14 +161,12 @@ def figures(run: dict, n: int, out: str) -> list[str]:
     p = os.path.join(out, f"large_n{n}_series.png")
     fig.savefig(p, dpi=110)
     plt.close(fig)
-    paths.append(p)
-    return paths
+    return p
 
 
 def size_figure(runs: dict, out: str) -> str:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Saturation and P_in at percolation, largest displacement and contraction against N."""
+    plt = _pyplot()
     ns = sorted(runs)
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), layout="constrained")
     sat = [runs[n]["series"]["saturation"][-1] for n in ns]
@@ -212,11 +212,11 @@ def part_table(series: dict, parts: list[tuple[str, str]]) -> list[str]:
         k0 = int(a.split()[-1])
         k1 = _end_step(b, step)
         w = at(k1) - at(k0)
-        rows.append(f"| {k0} | {k1} | {k1 - k0} | {w / 60:.1f} | {w / max(k1 - k0, 1):.2f} | {b} |")
+        rows.append([k0, k1, k1 - k0, f"{w / 60:.1f}", f"{w / max(k1 - k0, 1):.2f}", b])
     if not rows:
         return []
-    return ["| part from step | to step | steps | wall time [min] | s per step | ended |",
-            "|---|---|---|---|---|---|", *rows, "",
+    return [*markdown_table(["part from step", "to step", "steps", "wall time [min]", "s per step", "ended"], rows),
+            "",
             "The cost of a step grows with the front: more pores fill per batched step, and more pressure "
             "solves per step find the open set (`series/active_set_iterations`). A part killed without a "
             "checkpoint lost the steps after its last one; they were redone by the next part and are counted "
@@ -224,63 +224,39 @@ def part_table(series: dict, parts: list[tuple[str, str]]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------ document
-def document(work: str, sizes: list[int], np_: int, doc: str, shared: bool = False) -> None:
-    runs = {n: load(os.path.join(work, f"n{n}")) for n in sizes if percolated(os.path.join(work, f"n{n}"))}
-    if not runs:
-        sys.exit("no finished run to document")
-    figdir = os.path.join(os.path.dirname(doc), "figures")
-    os.makedirs(figdir, exist_ok=True)
-    big = max(runs)
-    rel = lambda p: os.path.relpath(p, os.path.dirname(doc))
-    figs = figures(runs[big], big, figdir)
-    vs_n = size_figure(runs, figdir)
-    import tomllib
-    seed = tomllib.loads(runs[big]["attrs"]["config"])["lattice"]["seed"]
-    lines = [
-        "# Large domains",
-        "",
-        f"Generated by `scripts/large_domain.py` ({time.strftime('%Y-%m-%d')}, {np_} ranks, this project's "
-        "2-core machine). Every run is the reference physics (runs/reference.toml: E* = 50 kPa, sigma0 = 1 kPa, "
-        f"mu_in = 10 mPa s, sigma = 45 mN/m, lambda = 0.3, seed {seed}) with the batched step "
-        "(`run.step_rule = \"batched\"`, theta = 0.1, docs/model.md section 4), to percolation.",
-        "",
-        "## Runs",
-        "",
-        "| N | pores | steps | wall time | s per step | peak memory (all ranks) | B per pore | run.h5 | run dir (with checkpoints) | parts |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+def runs_table(runs: dict, work: str) -> list[str]:
+    """One row per run: size, steps, its own wall time, peak memory, file sizes and parts."""
+    rows = []
     for n, r in sorted(runs.items()):
         s, at = r["series"], r["attrs"]
         wall = float(s["wall_time"][-1])
         mem = int(at.get("peak_memory", 0))
         parts = parts_of(os.path.join(work, f"n{n}.log"))
         took = f"{wall / 60:.1f} min" if wall >= 120 else f"{wall:.1f} s"
-        lines.append(f"| {n} | {n * n} | {len(s['step'])} | {took} | {wall / len(s['step']):.3f} | "
-                     f"{mem / 2**20:.0f} MiB | {mem / n / n:.0f} | {r['run_h5'] / 2**20:.1f} MiB | "
-                     f"{r['bytes'] / 2**20:.1f} MiB | {len(parts)} |")
-    parts = parts_of(os.path.join(work, f"n{big}.log"))
-    lines += ["", f"The {big} x {big} run in parts, as a batch job runs it (`--walltime` on the first part, "
-              "then `hmpnm run --restart DIR`): " + "; ".join(f"from {a} to {b}" for a, b in parts) + ".",
-              "The wall time is the run's own (`series/wall_time`, summed over the parts; start-up of each part "
-              "not included). Peak memory is the largest part's sum of the ranks' peak resident set sizes "
-              "(the `peak_memory` attribute).", ""]
-    lines += part_table(runs[big]["series"], parts)
-    if shared:
-        lines += ["The machine was not reserved for these runs: during parts of the largest one its two cores "
-                  "also ran other work (test suites, benchmarks, other runs), so the seconds per step of a part are "
-                  "an upper bound of the run's own cost, and its wall time an upper bound of the run's.", ""]
-    lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
-              f"![series]({rel(figs[2])})", ""]
-    lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "",
-              "| N | saturation at percolation | P_in at percolation [Pa] | max P_in [Pa] | largest displacement | "
-              "largest contraction | max aperture change | trapped pores |",
-              "|---|---|---|---|---|---|---|---|"]
+        rows.append([n, n * n, len(s["step"]), took, f"{wall / len(s['step']):.3f}", f"{mem / 2**20:.0f} MiB",
+                     f"{mem / n / n:.0f}", f"{r['run_h5'] / 2**20:.1f} MiB", f"{r['bytes'] / 2**20:.1f} MiB",
+                     len(parts)])
+    return markdown_table(["N", "pores", "steps", "wall time", "s per step", "peak memory (all ranks)", "B per pore",
+                           "run.h5", "run dir (with checkpoints)", "parts"], rows)
+
+
+def size_table(runs: dict) -> list[str]:
+    """What changes with N: saturation and P_in at percolation, the largest deformation."""
+    rows = []
     for n, r in sorted(runs.items()):
         s = r["series"]
-        lines.append(f"| {n} | {s['saturation'][-1]:.4f} | {s['p_in'][-1]:.1f} | {s['p_in'].max():.1f} | "
-                     f"{s['max_displacement'].max() * 1e3:.3f} mm = {s['max_displacement'].max() / 2e-3:.2f} l | "
-                     f"{s['max_contraction'].max() * 1e3:.3f} mm = {s['max_contraction'].max() / 1e-3:.2f} a | "
-                     f"{s['max_aperture_change'].max() * 1e6:.1f} um | {s['n_trapped'][-1]} |")
+        rows.append([n, f"{s['saturation'][-1]:.4f}", f"{s['p_in'][-1]:.1f}", f"{s['p_in'].max():.1f}",
+                     f"{s['max_displacement'].max() * 1e3:.3f} mm = {s['max_displacement'].max() / 2e-3:.2f} l",
+                     f"{s['max_contraction'].max() * 1e3:.3f} mm = {s['max_contraction'].max() / 1e-3:.2f} a",
+                     f"{s['max_aperture_change'].max() * 1e6:.1f} um", s["n_trapped"][-1]])
+    return markdown_table(["N", "saturation at percolation", "P_in at percolation [Pa]", "max P_in [Pa]",
+                           "largest displacement", "largest contraction", "max aperture change", "trapped pores"],
+                          rows)
+
+
+def size_discussion(runs: dict) -> list[str]:
+    """The smallest against the largest run, and where the small-displacement model strains."""
+    lines = []
     ns = sorted(runs)
     lo, hi = runs[ns[0]]["series"], runs[ns[-1]]["series"]
     h = {n: r["series"]["max_contraction"].max() / 1e-3 for n, r in runs.items()}
@@ -306,9 +282,49 @@ def document(work: str, sizes: list[int], np_: int, doc: str, shared: bool = Fal
                   "(`mechanics.warn_displacement`), and results there are outside the small-displacement model."
                   if strained else "No run here moved a grain by half a spacing."),
               ""]
-    with open(doc, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-    log(f"wrote {doc}")
+    return lines
+
+
+def document(work: str, sizes: list[int], np_: int, doc: str, shared: bool = False) -> None:
+    """docs/large-domain.md (and its figures beside it) from the finished runs in ``work``."""
+    runs = {n: load(os.path.join(work, f"n{n}")) for n in sizes if percolated(os.path.join(work, f"n{n}"))}
+    if not runs:
+        sys.exit("no finished run to document")
+    figdir = os.path.join(os.path.dirname(doc), "figures")
+    os.makedirs(figdir, exist_ok=True)
+    big = max(runs)
+    rel = lambda p: os.path.relpath(p, os.path.dirname(doc))
+    figs = figures(runs[big], big, figdir)
+    vs_n = size_figure(runs, figdir)
+    seed = runs[big]["config"]["lattice"]["seed"]
+    lines = [
+        "# Large domains",
+        "",
+        f"Generated by `scripts/large_domain.py` ({time.strftime('%Y-%m-%d')}, {np_} ranks, this project's "
+        "2-core machine). Every run is the reference physics (runs/reference.toml: E* = 50 kPa, sigma0 = 1 kPa, "
+        f"mu_in = 10 mPa s, sigma = 45 mN/m, lambda = 0.3, seed {seed}) with the batched step "
+        "(`run.step_rule = \"batched\"`, theta = 0.1, docs/model.md section 4), to percolation.",
+        "",
+        "## Runs",
+        "",
+        *runs_table(runs, work),
+    ]
+    parts = parts_of(os.path.join(work, f"n{big}.log"))
+    lines += ["", f"The {big} x {big} run in parts, as a batch job runs it (`--walltime` on the first part, "
+              "then `hmpnm run --restart DIR`): " + "; ".join(f"from {a} to {b}" for a, b in parts) + ".",
+              "The wall time is the run's own (`series/wall_time`, summed over the parts; start-up of each part "
+              "not included). Peak memory is the largest part's sum of the ranks' peak resident set sizes "
+              "(the `peak_memory` attribute).", ""]
+    lines += part_table(runs[big]["series"], parts)
+    if shared:
+        lines += ["The machine was not reserved for these runs: during parts of the largest one its two cores "
+                  "also ran other work (test suites, benchmarks, other runs), so the seconds per step of a part are "
+                  "an upper bound of the run's own cost, and its wall time an upper bound of the run's.", ""]
+    lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
+              f"![series]({rel(figs[2])})", ""]
+    lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "", *size_table(runs)]
+    lines += size_discussion(runs)
+    write_doc(doc, lines)
 
 
 def main():

@@ -58,6 +58,25 @@ def test_restart_same_ranks_is_exact(runs, tmp_path):
     assert grown < final / 2, (grown, final)
 
 
+def test_version_2_checkpoint_restarts_exactly(runs, tmp_path):
+    """A checkpoint in the layout of version 2 (radii named by face: radius_east, radius0_north)
+    is still read, and its restart continues bit for bit."""
+    import hashlib
+    import shutil
+    part = tmp_path / "part"
+    shutil.copytree(runs / "part", part)
+    ck = part / "checkpoints" / "ckpt_000000050.h5"
+    with h5py.File(ck, "a") as h5:
+        assert h5.attrs["checkpoint_version"] == 3
+        for axis, face in zip("xy", ("east", "north")):
+            h5.move(f"state/aperture_{axis}", f"state/radius_{face}")
+            h5.move(f"state/aperture0_{axis}", f"state/radius0_{face}")
+        h5.attrs["checkpoint_version"] = 2
+    (part / "checkpoints" / "ckpt_000000050.h5.sha256").write_text(hashlib.sha256(ck.read_bytes()).hexdigest() + "\n")
+    run_cli(["run", "--restart", str(part), "--set", "run.max_steps=0"], np_=2)
+    _same(read_run(runs / "full")[0], read_run(part)[0])
+
+
 def test_restart_other_rank_count(runs, tmp_path):
     out = tmp_path / "three"
     run_cli(["run", "--restart", str(runs / "part" / "checkpoints" / "ckpt_000000050.h5"),

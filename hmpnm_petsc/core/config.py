@@ -15,11 +15,9 @@ import os
 import tomllib
 from dataclasses import dataclass, field, fields
 
+from .errors import ConfigError  # noqa: F401  (defined with the other input errors; importable from here too)
+
 FORMAT_VERSION = 2          #: run.h5 layout (docs/file-format.md); 2 added /mesh and the quadrilateral run.xdmf
-
-
-class ConfigError(ValueError):
-    """Bad input: unknown key, wrong type, out-of-range value, unreadable file."""
 
 
 @dataclass(frozen=True)

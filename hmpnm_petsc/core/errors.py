@@ -1,16 +1,30 @@
 """Exceptions that end a run with a defined exit code (see cli.py), and the translation of PETSc's
-own errors into them."""
+own errors into them.
+
+Every error of the user's input (configuration, files, directories, checkpoints, PETSc options)
+derives from :class:`InputError` and ends a job with one message and exit code 2; a solver that
+fails raises :class:`SolverError`, exit code 3."""
 from __future__ import annotations
 
 import re
 import sys
 import time
 
-from .config import ConfigError
-
 # The exit codes of a run (cli.py, job.py): finished, bad input, a solver failed, checkpointed and
 # stopped before the end (signal or wall-time limit).
 EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
+
+
+class InputError(Exception):
+    """Bad input of any kind, caught before or while a job starts: one message, exit code 2."""
+
+
+class ConfigError(InputError, ValueError):
+    """Bad configuration: unknown key, wrong type, out-of-range value, unreadable file."""
+
+
+class OutputError(InputError, OSError):
+    """The output directory or file cannot be made or written."""
 
 
 class SolverError(RuntimeError):
@@ -23,7 +37,7 @@ class SolverError(RuntimeError):
         super().__init__(msg + (f" ({detail})" if detail else ""))
 
 
-class SolverSetupError(ConfigError):
+class SolverSetupError(InputError):
     """A solver could not be built from its PETSc options (a misspelt type, a package this PETSc
     lacks): bad input, exit code 2, raised alike on every rank (the options are the same there)."""
 

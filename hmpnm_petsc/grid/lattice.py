@@ -30,7 +30,7 @@ from ..core.config import Config
 from .disorder import draw_apertures, inlet_mask, throat_grid, throat_offset
 from .reductions import Reductions
 
-EAST, NORTH, TOP = 0, 1, 2      #: dof of the x-, y- and z-throat (and of u_x, u_y, u_z)
+X, Y, Z = 0, 1, 2      #: lattice axes: the dof of the x-, y- and z-throat (and of u_x, u_y, u_z)
 AXES = "xyz"
 
 class Lattice(Reductions):

@@ -30,20 +30,30 @@ import h5py
 import numpy as np
 from petsc4py import PETSc
 
-from ..core.config import Config, ConfigError
+from ..core.config import Config
+from ..core.errors import InputError
 from .h5 import make_directory, open_h5, read_blocks, write_blocks
 from .series import INT_SERIES, SERIES
 
-CHECKPOINT_VERSION = 2          #: 2 added /solver (the pressure solver's memory)
-READABLE_VERSIONS = (1, 2)
+CHECKPOINT_VERSION = 3          #: 2 added /solver (the pressure solver's memory); 3 named the radii aperture_x, ...
+READABLE_VERSIONS = (1, 2, 3)
 _EV_CKPT = PETSc.Log.Event("hmpnm.checkpoint")
 
 
-class CheckpointError(ConfigError):
+class CheckpointError(InputError):
     """A checkpoint that cannot be used (exit code 2)."""
 
 
-_FACES = ("east", "north", "top")      #: names of the throats on a pore's upper faces along x, y, z
+AXES = "xyz"
+#: Versions 1 and 2 named the throat on a pore's upper face along x, y, z by its face.
+_OLD_FACES = ("east", "north", "top")
+
+
+def _aperture_names(version: int, dim: int) -> tuple[list[str], list[str]]:
+    """The state datasets of the current and the initial throat radii [m], axis by axis."""
+    if version >= 3:
+        return [f"aperture_{x}" for x in AXES[:dim]], [f"aperture0_{x}" for x in AXES[:dim]]
+    return [f"radius_{f}" for f in _OLD_FACES[:dim]], [f"radius0_{f}" for f in _OLD_FACES[:dim]]
 
 
 def _state_blocks(sim) -> dict:
@@ -53,10 +63,11 @@ def _state_blocks(sim) -> dict:
     pore = lambda a: (pores, lat.pore_ranges, np.ascontiguousarray(a))
     out = {"saturation": pore(lat.pores(st.s)), "trapped": pore(lat.pores(st.trapped)),
            "pressure": pore(lat.pores(st.p))}
-    for d in range(lat.dim):
-        out[f"radius_{_FACES[d]}"] = pore(r[..., d])
-    for d in range(lat.dim):
-        out[f"radius0_{_FACES[d]}"] = pore(r0[..., d])
+    now, initial = _aperture_names(CHECKPOINT_VERSION, lat.dim)
+    for d, name in enumerate(now):
+        out[name] = pore(r[..., d])
+    for d, name in enumerate(initial):
+        out[name] = pore(r0[..., d])
     out["displacement"] = ((lat.n + 1,) * lat.dim, lat.node_ranges, lat.nodes(st.u).copy())
     return out
 
@@ -238,17 +249,19 @@ def check_compatible(ckpt_cfg: Config, cfg: Config, path: str) -> None:
 def load_state(path: str, lat, state) -> dict:
     """Fill ``state`` (a fresh State on ``lat``) from checkpoint ``path``; return the series, the
     wall time and the pressure solver's memory (None for a version 1 checkpoint)."""
-    faces = _FACES[:lat.dim]
-    names = ["saturation", "trapped", "pressure"] + [f"radius_{f}" for f in faces] + [f"radius0_{f}" for f in faces]
+    with h5py.File(path, "r", locking=False) as h5:
+        version = int(h5.attrs["checkpoint_version"])
+    now, initial = _aperture_names(version, lat.dim)
+    names = ["saturation", "trapped", "pressure"] + now + initial
     blocks = read_blocks(path, "state", {k: lat.pore_ranges for k in names})
     disp = read_blocks(path, "state", {"displacement": lat.node_ranges})["displacement"]
     lat.pores(state.s)[:] = blocks["saturation"]
     lat.pores(state.trapped)[:] = blocks["trapped"]
     lat.pores(state.p)[:] = blocks["pressure"]
     r, r0 = lat.throats(state.r), lat.throats(state.r0)
-    for d, f in enumerate(faces):
-        r[..., d] = blocks[f"radius_{f}"]
-        r0[..., d] = blocks[f"radius0_{f}"]
+    for d in range(lat.dim):
+        r[..., d] = blocks[now[d]]
+        r0[..., d] = blocks[initial[d]]
     state.u.getArray()[:] = disp.ravel()
     for v in (state.s, state.trapped, state.p, state.r, state.r0, state.u):
         v.assemble()

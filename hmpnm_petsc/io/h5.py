@@ -8,9 +8,9 @@ import os
 import h5py
 import numpy as np
 
+from ..core.errors import OutputError  # noqa: F401  (raised here; importable from here)
 
-class OutputError(OSError):
-    """The output directory or file cannot be written (exit code 2)."""
+
 
 
 def make_directory(path: str, comm) -> None:

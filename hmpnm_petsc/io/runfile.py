@@ -11,11 +11,13 @@ import tomllib
 
 import numpy as np
 
+from ..core.errors import InputError
+
 FORMAT_VERSIONS = (1, 2)    # the run.h5 layouts this module reads (2 = hmpnm_petsc.core.config.FORMAT_VERSION;
                             # version 1 lacks only /mesh, which nothing here reads)
 
 
-class RunFileError(ValueError):
+class RunFileError(InputError, ValueError):
     """The run directory or file is missing, unreadable, of another format or lacks a group."""
 
 

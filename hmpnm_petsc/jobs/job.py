@@ -85,7 +85,7 @@ def _snapshot_list(steps: list[int]) -> str:
 
 def resolve(req: Request):
     """Rank 0: the configuration, the checkpoint's own configuration, the checkpoint, the output
-    directory and notes; raises ConfigError.  No file is touched here."""
+    directory and notes; raises an InputError.  No file is touched here."""
     from ..io.checkpoint import check_compatible, find_checkpoint, validate
     from ..core.config import Config, ConfigError, parse_walltime
     from ..solvers.pressure_ksp import resolve_pc
@@ -110,7 +110,7 @@ def resolve(req: Request):
 
 def take_lock(out: str, notes: list):
     """Rank 0: the output directory's lock (rundir.py), held until the job ends."""
-    from ..io.h5 import OutputError
+    from ..core.errors import OutputError
     from .rundir import RunLock
     try:
         lock = RunLock(out).acquire()
@@ -166,7 +166,8 @@ def claim(req: Request, ckpt_cfg, ckpt, out: str, notes: list, lock=None):
 def prepare(req: Request, comm, claim_directory: bool = True):
     """Collective: rank 0 resolves (and claims the directory), the others receive the outcome.
     Returns (plan, error message, lock); the lock is rank 0's, None elsewhere."""
-    from ..core.config import Config, ConfigError
+    from ..core.config import Config
+    from ..core.errors import InputError
     lock = None
     if comm.Get_rank() == 0:
         try:
@@ -189,7 +190,7 @@ def prepare(req: Request, comm, claim_directory: bool = True):
                 if claim_directory:
                     lock = claim(req, ckpt_cfg, ckpt, out, notes)
             msg = ("ok", (cfg.to_toml(), ckpt, out, notes))
-        except (ConfigError, OSError) as exc:       # OutputError is an OSError
+        except (InputError, OSError) as exc:
             msg = ("error", str(exc))
         except Exception as exc:          # unreadable file, bad checkpoint attributes, ...: never hang
             msg = ("error", f"{type(exc).__name__}: {exc}")
@@ -207,9 +208,8 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
     directory.  ``start`` is the time (``time.perf_counter``) the wall-time limit counts from;
     ``tick()`` is called after every step (a sweep's progress line)."""
     from petsc4py import PETSc
-    from ..core.config import ConfigError
+    from ..core.errors import InputError
     from ..grid.lattice import Lattice
-    from ..io.h5 import OutputError
     console = console or Console(comm)
     plan, err, lock = prepare(req, comm)
     if err is not None:
@@ -221,7 +221,7 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
         lat = Lattice(plan.cfg, PETSc.Comm(comm))
         try:
             code = simulate(plan, lat, req.walltime, console, start, tick)
-        except (OutputError, ConfigError) as exc:     # the same on all ranks
+        except InputError as exc:     # the same on all ranks
             console.error(str(exc))
             code = EXIT_INPUT
         lat.destroy()

@@ -21,13 +21,13 @@ import os
 import socket
 import time
 
-from ..core.config import ConfigError
+from ..core.errors import InputError
 
 LOCK_NAME = "hmpnm.lock"
 RUN_FILES = ("run.h5", "run.xdmf")
 
 
-class RunDirectoryError(ConfigError):
+class RunDirectoryError(InputError):
     """The output directory cannot be used as asked (exit code 2)."""
 
 

@@ -18,7 +18,8 @@ import os
 import socket
 import time
 
-from ..core.config import ConfigError, parse_walltime
+from ..core.config import parse_walltime
+from ..core.errors import InputError
 from .sweep_file import Case, Sweep, SweepError, load
 from .sweep_store import Claim, case_dir, case_state, read_status, write_status, write_summary
 
@@ -62,7 +63,7 @@ def run(path: str, out: str, walltime: str, comm) -> int:
     if comm.Get_rank() == 0:
         try:
             msg = ("ok", _prepare(path, out, walltime, comm.Get_size()))
-        except (ConfigError, OSError) as exc:
+        except (InputError, OSError) as exc:
             msg = ("error", str(exc))
         except Exception as exc:                # whatever it is, every rank must hear of it
             msg = ("error", f"{type(exc).__name__}: {exc}")

@@ -19,12 +19,13 @@ import os
 import tomllib
 from dataclasses import dataclass
 
-from ..core.config import Config, ConfigError, _toml_value
+from ..core.config import Config, _toml_value
+from ..core.errors import ConfigError, InputError
 
 SWEEP_KEYS = ("base", "ranks_per_case", "seeds", "zip", "set", "vary")
 
 
-class SweepError(ConfigError):
+class SweepError(InputError):
     """A sweep file or sweep directory that cannot be used (exit code 2)."""
 
 

@@ -26,7 +26,7 @@ from petsc4py import PETSc
 
 from ..core.config import Config
 from ..core.errors import SolverError
-from ..grid.lattice import EAST, NORTH, Lattice
+from ..grid.lattice import X, Y, Lattice
 from ..physics.contact import (aperture, contact_force, contact_stiffness, hertz_force, hertz_stiffness,
                                initial_contraction, pore_force_coefficient, pore_forces, window_aperture)
 from .fixed_pattern import FixedPattern
@@ -203,8 +203,8 @@ class HertzNetwork:
             # padded node index of node (i, j) is (j - ys + 1, i - xs + 1)
             hy_e = self.h0 - (uy[2:ny + 2, 2:nx + 2] - uy[1:ny + 1, 2:nx + 2])      # spring (i+1, j)-(i+1, j+1)
             hx_n = self.h0 - (ux[2:ny + 2, 2:nx + 2] - ux[2:ny + 2, 1:nx + 1])      # spring (i, j+1)-(i+1, j+1)
-            targets = (aperture(hy_e, r0[..., EAST], self.h0, self.l),
-                       aperture(hx_n, r0[..., NORTH], self.h0, self.l))
+            targets = (aperture(hy_e, r0[..., X], self.h0, self.l),
+                       aperture(hx_n, r0[..., Y], self.h0, self.l))
         else:
             targets = []
             for d in range(3):
