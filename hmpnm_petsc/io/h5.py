@@ -40,13 +40,9 @@ def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):
 
     ``reuse_freed_space`` (for a file created with mode "w" that later drops data: run.h5) keeps
     HDF5's free-space records in the file, so that space freed in one open (the "final" fields of
-    a stopped run, deleted when it is restarted) is reused by a later open.  Without them HDF5
-    forgets freed space at close: the 1024 x 1024 run's run.h5, stopped and restarted a dozen
-    times, held 345 MB of data in 832 MB.  Such a file needs HDF5 >= 1.10 to read.  The records are
-    written at close: a writer must not flush() such a file and keep it open (a process killed
-    after a flush left a file that opened read-only but not for writing, with h5py 3.7 and HDF5
-    1.10.8).  Records damaged all the same (by a kill inside the close, or a truncated file) are
-    found by a restart (check_run_file), which then rebuilds the file."""
+    a stopped run, deleted when it is restarted) is reused by a later open; such a file needs
+    HDF5 >= 1.10.  The records are written at close, so a writer must not flush() such a file and
+    keep it open (docs/file-format.md, "Free-space records", has what was measured)."""
     size, rank = comm.Get_size(), comm.Get_rank()
     parallel = size > 1 and h5py.get_config().mpi
     create = dict(fs_strategy="fsm", fs_persist=True) if reuse_freed_space and mode == "w" else {}

@@ -31,12 +31,9 @@ def check_run_file(path: str) -> str | None:
                 if isinstance(obj, h5py.Dataset) and obj.size:
                     obj[tuple(s - 1 for s in obj.shape)]
             h5.visititems(probe)
-            # The free-space records (open_h5's reuse_freed_space) are written at close, at the end
-            # of the file, and read only when a writer allocates: damaged, the file opens and reads
-            # but the restart's first write fails, with a traceback on every rank (seen after a
-            # kill -9 and a truncation, 1 in 25 runs of the random kill test's sequence).  Their
-            # header is read here; damage to the sections alone is not found (H5Fget_free_sections,
-            # which h5py does not wrap, crashed HDF5 1.10.8 on such a file).
+            # Damaged free-space records (open_h5's reuse_freed_space) let the file open and read
+            # but fail the restart's first write; their header is read here (docs/file-format.md,
+            # "Free-space records").
             try:
                 h5.id.get_freespace()
             except Exception as exc:

@@ -67,27 +67,16 @@ class MechanicsSolver:
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
         self.snes.setFunction(self.network.formFunction, self.F)
         self.snes.setJacobian(self._jacobian, self.J)
-        # Residuals are forces [N].  Converged when their rms over the unknowns is below
-        # solver.mech_atol (1e-8) of the confining contact force F(h0): the rms displacement error is
-        # then ~1e-8 F(h0) / K(h0) = 7e-9 h0, a relative aperture error below 1e-7.  Newton needs 2
-        # iterations per step at N >= 256 instead of the 3 that a fixed 1e-10 F(h0) on the 2-norm
-        # took (it tightens with the lattice size).
+        # Residuals are forces [N]: converged when their rms is below solver.mech_atol of F(h0), a
+        # tolerance that does not tighten with the lattice size (docs/performance-notes.md).
         self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(self.n_unknowns),
                                 stol=1e-14, max_it=100)
         ksp = self.snes.getKSP()
         ksp.setType(PETSc.KSP.Type.CG)
         ksp.setTolerances(rtol=1e-10, atol=1e-14 * self.f0)
-        # The tangent stiffness of axial springs is a set of independent tridiagonal chains: u_x along
-        # each row of nodes, u_y along each column.  On one rank, block Jacobi with ILU(0) is their
-        # exact LU (a chain kept in its own order has no fill), with no copy of the matrix.  On more
-        # ranks the default (solver.mech_pc = "chains") is the partitioned elimination of
-        # chain_solver.ChainSolver: exact, one CG iteration per Newton step, and traffic of two
-        # values per chain a rank boundary cuts.  "asm", the former default, is additive Schwarz
-        # with one subdomain per rank made of whole chains (chain_subdomain): also exact, but every
-        # Jacobian copies whole chains across the process line, traffic that grows like the area
-        # (docs/scaling.md).  (Block Jacobi + LU cuts the chains at rank boundaries: ~10 CG
-        # iterations per Newton step on 2 ranks; GAMG needed ~12 and cost 6x more at N = 400.)
-        # Command-line options still take precedence.
+        # The tangent stiffness of axial springs is a set of independent tridiagonal chains, so each
+        # default below is an exact solve of them: one CG iteration per Newton step (the choice and
+        # its measurements: docs/performance-notes.md, "Solver defaults").  Options still win.
         pc = ksp.getPC()
         self._chains = self.chain_solver = None
         defaults = {}

@@ -62,21 +62,9 @@ class PressureKSP:
             return {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
                     "pc_gamg_reuse_interpolation": "false"}
         if self.pc_type == "ml":
-            # One SOR sweep per level, and coarsening stopped at <= 20000 unknowns (3 levels at
-            # N = 1024, solved exactly on the coarsest), were the fastest per step at N = 512 and
-            # 1024 (1 and 2 ranks, docs/performance.md); at most (number of pores)/8 so that a small
-            # lattice still gets a coarse level (with none, ML is plain SOR).  Anorm: damp the
-            # prolongator with a matrix norm instead of ML's eigenvalue estimate, which starts from a
-            # random vector whose seed advances from one set-up to the next in a process, so a
-            # restarted run could not repeat the original.
-            # On the cubic lattice the coarsest level's direct solve fills in far more (a 3D graph):
-            # 50 unknowns there was the fastest of 50, 200 and N^3/8 (0.29, 0.37 and 0.61 s per rigid
-            # batched step at N = 48 on 1 rank, 0.16 against 0.25 s at N = 32).
-            # In parallel PETSc solves ML's coarsest level redundantly (PCREDUNDANT + LU on every
-            # rank): that work does not fall with the rank count, so beyond 2 ranks the 2D coarse
-            # size shrinks like 2/P.  At N = 512 on 16 ranks (20000 -> 2500 unknowns, one more
-            # level) the busiest rank's flops per CG iteration fell 1.85x, the bytes per CG
-            # iteration 2.7x, and CG needed 82 instead of 98 iterations per step (docs/scaling.md).
+            # One SOR sweep per level and the coarse size below were the fastest measured; Anorm
+            # (not ML's randomly started eigenvalue estimate) lets a restart repeat the original
+            # run.  Measurements: docs/performance-notes.md, "Solver defaults".
             coarse = min(20000, max(100, self.n_pores // 8)) if self.dim == 2 else 50
             if self.dim == 2 and self.comm.getSize() > 2:
                 coarse = max(100, 2 * coarse // self.comm.getSize())
