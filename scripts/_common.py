@@ -71,8 +71,10 @@ def run(cmd: list[str], **kwargs) -> subprocess.CompletedProcess:
 def run_sweep(sweep_file: str, output: str, ranks: int, **kwargs) -> subprocess.CompletedProcess:
     """``hmpnm sweep SWEEP_FILE --output OUTPUT`` on ``ranks`` ranks (the sweep runs its cases side
     by side on them and continues a sweep that stopped).  Exit codes: 0 all cases finished, 3 some
-    case failed (its row says how), others: the sweep itself stopped."""
-    return run(cli_cmd(ranks, "sweep", sweep_file, "--output", output), **kwargs)
+    case failed (its row says how), others: the sweep itself stopped.  Logs the command first."""
+    cmd = cli_cmd(ranks, "sweep", sweep_file, "--output", output)
+    log(" ".join(cmd[len(MPIRUN):]))
+    return run(cmd, **kwargs)
 
 
 def sweep_rows(output: str) -> list[dict]:
@@ -142,9 +144,18 @@ def markdown_table(header, rows) -> list[str]:
     return [line(header), "|" + "---|" * len(header), *(line(r) for r in rows)]
 
 
-def write_doc(path: str, lines: list[str]) -> None:
-    """Write a document's lines (one newline at the end) and say so."""
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files only: the scripts run without a display)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def write_doc(path: str, lines: list[str], quiet: bool = False) -> None:
+    """Write a document's lines (one newline at the end) and say so (unless ``quiet``)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")
-    log(f"wrote {path}")
+    if not quiet:
+        log(f"wrote {path}")

@@ -1,7 +1,10 @@
 """Performance report: per-step cost split, solver comparison, memory and scaling to percolation.
 
-Writes ``docs/performance.md`` (and ``docs/figures/scaling.png``) and prints the same tables.
-Plain Python (time.perf_counter and PETSc log events); nothing is asserted on timings.
+Writes ``docs/performance.md`` (and ``figures/scaling.png`` beside it) and prints it.  Plain
+Python (time.perf_counter and PETSc log events); nothing is asserted on timings.  The measurements
+go to ``--json`` (default ``output/bench/performance.json``), saved after every part, and the
+document is written from that file alone (again after every part, so that an interrupted run
+leaves its finished parts); ``--from-json FILE`` writes it again from saved measurements.
 
 Parts (each measured in this run):
 
@@ -23,28 +26,29 @@ Run from the repository root::
 
     /usr/bin/python3 scripts/bench.py            # full report (~15-20 min on 2 cores)
     /usr/bin/python3 scripts/bench.py --quick    # smaller sizes (~3 min)
+    /usr/bin/python3 scripts/bench.py --from-json output/bench/performance.json   # the document again
 """
 from __future__ import annotations
 
 import argparse
-import re
+import glob
 import json
+import math
 import os
 import platform
+import re
 import shlex
-import subprocess
+import shutil
 import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
-sys.path.insert(0, ROOT)
-import bench_flow  # noqa: E402  (reused: worker, PHASES, MPIRUN, TAG)
+from _common import (MPIRUN, PYTHON, ROOT, cli_cmd, load_json, log, markdown_table, mpirun_cmd, python_cmd, read_run,
+                     pyplot, run, save_json, write_doc)
+import bench_flow  # (reused: worker, PHASES, TAG; scripts/ is on sys.path)
 
 TAG2 = "BENCH2_JSON "
 OUTPUT_EVERY = 100          # output.every of runs/reference.toml: one snapshot per 100 steps
-PY = sys.executable
 
 
 # ----------------------------------------------------------------------------------------- workers
@@ -74,7 +78,6 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int =
         times.append(time.perf_counter() - t)
     every = OUTPUT_EVERY
     if comm.rank == 0:
-        import shutil
         shutil.rmtree(tmp, ignore_errors=True)
         print(TAG2 + json.dumps(dict(n=n, ranks=comm.size, rss=rss, rss_max_rank=rss_max,
                                      snapshot=min(times), output=min(times) / every, every=every)),
@@ -139,9 +142,10 @@ def solver_worker(n: int, steps: int, pyamg_path: str | None) -> None:
     print(TAG2 + json.dumps(out), flush=True)
 
 
-# ------------------------------------------------------------------------------------------ driver
-def run_tagged(cmd: list[str], env=None) -> list[dict]:
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+# ------------------------------------------------------------------------------------------ measuring
+def run_tagged(cmd: list[str]) -> list[dict]:
+    """Run a worker and return the JSON rows it printed (``bench_flow.TAG``, ``TAG2``); [] on failure."""
+    proc = run(cmd, capture_output=True, text=True)
     rows = []
     for line in proc.stdout.splitlines():
         for tag in (bench_flow.TAG, TAG2):
@@ -155,21 +159,10 @@ def run_tagged(cmd: list[str], env=None) -> list[dict]:
 
 
 def step_row(n: int, k: int, steps: int, warm: int, extra=()) -> dict | None:
-    """One step-split measurement (``--step-worker`` on k ranks); None if it failed."""
-    rows = run_tagged(bench_flow.MPIRUN + ["-n", str(k), PY, os.path.abspath(__file__), "--step-worker",
-                                           str(n), str(steps), str(warm), *extra])
+    """One step-split measurement (``--step-worker`` on k ranks); None if it failed.  Times in s
+    per step (bench_flow's keys), ``rss`` peak resident memory of all ranks [bytes]."""
+    rows = run_tagged(mpirun_cmd(k, os.path.abspath(__file__), "--step-worker", n, steps, warm, *extra))
     return {**rows[0], **rows[1]} if len(rows) >= 2 else None
-
-
-def phase_cells(r: dict, steps: int, base: dict | None, compare: bool) -> tuple[str, str]:
-    """The table cells steps .. other of a step-split row, and its speedup against ``base``."""
-    ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
-    other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
-    speedup = f"{base['total'] / r['total']:.2f}" if base and compare else "-"
-    cells = (f"{steps}{'*' if r['percolated'] else ''} | {ms['assembly']:.1f} | {ms['ksp']:.1f} | "
-             f"{r['as_it']:.2f} | {r['ksp_it']:.1f} | {ms['invasion']:.1f} | {ms['trapping']:.1f} | "
-             f"{ms['mech']:.1f} | {ms['output']:.2f} | {other:.1f}")
-    return cells, speedup
 
 
 def steps_for(n: int, quick: bool) -> tuple[int, int]:
@@ -182,24 +175,22 @@ def steps_for(n: int, quick: bool) -> tuple[int, int]:
 
 
 def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
-    import h5py
+    """The reference case at N x N to percolation through the CLI: its steps, own wall time
+    (``series/wall_time``) and the process's [s]; None if it failed."""
     out = tempfile.mkdtemp(prefix=f"hmpnm_perc_{n}_")
-    cmd = bench_flow.MPIRUN + ["-n", str(ranks), PY, "-m", "hmpnm_petsc.cli", "run", "runs/reference.toml",
-                               "--set", f"lattice.n={n}", "--set", "output.progress_seconds=0",
-                               "--set", f"run.step_rule={step_rule}", "--output", out]
+    cmd = cli_cmd(ranks, "run", "runs/reference.toml", "--set", f"lattice.n={n}", "--set", "output.progress_seconds=0",
+                  "--set", f"run.step_rule={step_rule}", "--output", out)
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    proc = run(cmd, capture_output=True, text=True)
     wall_proc = time.perf_counter() - t
     if proc.returncode != 0:
         print(f"failed: {shlex.join(cmd)}\n{(proc.stdout + proc.stderr)[-2000:]}", file=sys.stderr)
         return None
-    with h5py.File(os.path.join(out, "run.h5"), "r") as h5:
-        steps = int(h5["series/step"][-1])
-        wall = float(h5["series/wall_time"][-1])
-        perc = bool(h5.attrs.get("percolated", False))
-    subprocess.run(["rm", "-rf", out])
-    return dict(n=n, ranks=ranks, rule=step_rule, steps=steps, wall=wall, wall_process=wall_proc,
-                percolated=perc)
+    r = read_run(out)
+    shutil.rmtree(out, ignore_errors=True)
+    return dict(n=n, ranks=ranks, rule=step_rule, steps=int(r["series"]["step"][-1]),
+                wall=float(r["series"]["wall_time"][-1]), wall_process=wall_proc,
+                percolated=bool(r["attrs"].get("percolated", False)))
 
 
 def large_run(directory: str) -> dict | None:
@@ -207,23 +198,20 @@ def large_run(directory: str) -> dict | None:
     scripts/large_domain.py (not redone here: it takes hours), read from its run.h5, which may be
     open for writing by the run itself; None if there is none.  Also its series of steps,
     saturation and own wall time (``curve``), for :func:`middle_window`."""
-    import h5py
-    path = os.path.join(directory, "run.h5")
-    if not os.path.exists(path):
+    if not os.path.exists(os.path.join(directory, "run.h5")):
         return None
     try:
-        with h5py.File(path, "r", locking=False) as h5:
-            n = int(re.search(r"^n = (\d+)", h5.attrs["config"], re.M).group(1))      # [lattice] n
-            steps, wall = h5["series/step"][:], h5["series/wall_time"][:]
-            sat = h5["series/saturation"][:]
-            out = dict(n=n, steps=int(steps[-1]), wall=float(wall[-1]),
-                       percolated=bool(h5.attrs.get("percolated", False)),
-                       saturation=float(sat[-1]), curve=(steps, sat, wall))
+        r = read_run(directory)
+        n = int(r["config"]["lattice"]["n"])
+        steps, wall, sat = r["series"]["step"], r["series"]["wall_time"], r["series"]["saturation"]
+        out = dict(n=n, steps=int(steps[-1]), wall=float(wall[-1]),
+                   percolated=bool(r["attrs"].get("percolated", False)),
+                   saturation=float(sat[-1]), curve=(steps, sat, wall))
     except (OSError, KeyError, IndexError):
         return None
     import large_domain                        # its log's parts, read as its document reads them
-    log = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
-    out["parts"] = max(1, len(large_domain.parts_of(log)))
+    log_path = os.path.join(os.path.dirname(os.path.abspath(directory)), f"n{n}.log")
+    out["parts"] = max(1, len(large_domain.parts_of(log_path)))
     return out
 
 
@@ -280,7 +268,6 @@ def restart_memory(directory: str, steps: int = 3, ranks: int = 2) -> dict | Non
     checkpoint of a large run (the real run's late state: its open set, trapped clusters and
     preconditioner, and what a restart loads), as the job itself reports it; None without a
     checkpoint.  Written into a scratch directory: the run's own directory is not touched."""
-    import glob
     # The newest whole one: a live run renames a checkpoint into place before writing its digest.
     ckpts = [c for c in sorted(glob.glob(os.path.join(directory, "checkpoints", "ckpt_*.h5")))
              if os.path.isfile(c + ".sha256")]
@@ -289,10 +276,10 @@ def restart_memory(directory: str, steps: int = 3, ranks: int = 2) -> dict | Non
     ckpt = ckpts[-1]
     step = int(re.search(r"ckpt_(\d+)\.h5$", ckpt).group(1))
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = bench_flow.MPIRUN + ["-n", str(ranks), PY, "-m", "hmpnm_petsc.cli", "run", "--restart", ckpt,
-                                   "--output", os.path.join(tmp, "run"), "--set", f"run.max_steps={step + steps}",
-                                   "--set", "checkpoint.at_end=false", "--set", "checkpoint.every_seconds=0"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+        cmd = cli_cmd(ranks, "run", "--restart", ckpt, "--output", os.path.join(tmp, "run"),
+                      "--set", f"run.max_steps={step + steps}", "--set", "checkpoint.at_end=false",
+                      "--set", "checkpoint.every_seconds=0")
+        proc = run(cmd, capture_output=True, text=True)
     m = re.search(r"peak memory (\d+) MiB", proc.stdout)
     if "nothing to do" in proc.stdout:
         return None                              # the run has finished: its own peak is in run.h5
@@ -303,10 +290,479 @@ def restart_memory(directory: str, steps: int = 3, ranks: int = 2) -> dict | Non
     return dict(n=n, step=step, steps=steps, ranks=ranks, rss=int(m.group(1)) * 2**20)
 
 
+def environment(argv: list[str]) -> dict:
+    """The machine and the software the measurements ran on, and the load average at the start."""
+    # PETSc is not imported here: an MPI-initialised driver would break the mpirun children.
+    pv = run(python_cmd("-c", "from petsc4py import PETSc; print('.'.join(map(str, PETSc.Sys.getVersion())))"),
+             capture_output=True, text=True).stdout.strip()
+    return dict(cmdline=shlex.join(["/usr/bin/python3", "scripts/bench.py"] + argv),
+                processor=platform.processor() or platform.machine(), nproc=os.cpu_count(),
+                release=platform.release(), python=platform.python_version(), executable=PYTHON, petsc=pv,
+                mpirun=" ".join(MPIRUN), load_start=list(os.getloadavg()))
+
+
+def measure_split(m: dict, save) -> None:
+    """Part 1: the step split for every N and rank count, then the batched step at the largest N
+    on 2 ranks (what a long run pays per step)."""
+    split = m["split"] = []
+    for n in m["sizes"]:
+        steps, warm = steps_for(n, m["quick"])
+        for k in sorted(m["ranks"]):
+            load = os.getloadavg()[0]          # the 1-minute load just before the case
+            split.append(dict(n=n, k=k, steps=steps, load=load, row=step_row(n, k, steps, warm)))
+            log(f"step split N = {n} on {k} rank(s): {'failed' if split[-1]['row'] is None else 'done'}")
+            save()
+    nb = max(m["sizes"])
+    m["batched_step"] = None
+    if m["batched_sizes"] and 2 in m["ranks"]:
+        steps, warm = steps_for(nb, m["quick"])
+        m["batched_step"] = step_row(nb, 2, steps, warm, ["--rule", "batched"])
+    save()
+
+
+def measure_dim3(m: dict, save) -> None:
+    """Part 1b: the step split of the cubic lattice."""
+    split3 = m["split3"] = []
+    for n in m["dim3_sizes"]:
+        steps, warm = (4, 2) if n >= 128 else (10, 2)
+        for k in sorted(m["ranks"]):
+            split3.append(dict(n=n, k=k, steps=steps, row=step_row(n, k, steps, warm, ["--dim", "3"])))
+            log(f"3D step split N = {n} on {k} rank(s): {'failed' if split3[-1]['row'] is None else 'done'}")
+    save()
+
+
+def measure_solver(m: dict, pyamg_path: str, save) -> None:
+    """Part 2: the pressure solve of one step (1 rank), PETSc against spsolve and pyamg."""
+    m["solver"] = []
+    for n in m["solver_sizes"]:
+        rows = run_tagged(python_cmd(os.path.abspath(__file__), "--solver-worker", n, 3, "--pyamg-path", pyamg_path))
+        m["solver"].append(dict(n=n, row=rows[0] if rows else None))
+        log(f"pressure solve N = {n}: {'done' if rows else 'failed'}")
+    save()
+
+
+def measure_percolation(m: dict, save) -> None:
+    """Part 3: the reference case to percolation (2 ranks) for every size and step rule, and at
+    N = 50 on 1 rank."""
+    m["perc"] = []
+    for rule in m["rules"]:
+        for n in (m["perc_sizes"] if rule == "event" else m["batched_sizes"]):
+            m["perc"].append(dict(n=n, rule=rule, row=percolation_run(n, 2, rule)))
+            log(f"to percolation N = {n} ({rule}): {'failed' if m['perc'][-1]['row'] is None else 'done'}")
+    m["ref1"] = percolation_run(50, 1, "event")
+    save()
+
+
+def measure_large(m: dict, args, save) -> None:
+    """The large runs of scripts/large_domain.py (read, not rerun), where the middle of the one in
+    progress lies, the late memory of the real run (not with --quick)."""
+    large = large_run(args.large_run)
+    m["late"] = None if args.quick else restart_memory(args.mid_run)
+    mid = large_run(args.mid_run)
+    small = large_run(args.small_run) if large and large["percolated"] else None
+    whole = large if large and large["percolated"] else None
+    m["mid_window"] = middle_window(mid, whole) if mid and not mid["percolated"] and whole else None
+    # The method's own check: the same estimate for the large run, which did finish.
+    m["large_window"] = middle_window(large, small) if small and small["percolated"] else None
+    for r in (large, mid, small):
+        if r:
+            del r["curve"]                  # the series: the windows above are what is kept of them
+    m.update(large=large, mid=mid, small=small, mid_run=os.path.relpath(args.mid_run, ROOT))
+    save()
+
+
+def measure(args) -> dict:
+    """Every measurement of the report, saved to ``args.json`` (and the document rewritten) after
+    each part."""
+    m = dict(quick=args.quick, ranks=args.ranks,
+             sizes=args.sizes or ([64, 128, 256] if args.quick else [64, 128, 256, 512, 1024]),
+             solver_sizes=args.solver_sizes or ([128, 256] if args.quick else [256, 512, 1024]),
+             perc_sizes=args.perc_sizes or ([16, 24, 32] if args.quick else [16, 24, 32, 50, 64]),
+             batched_sizes=(args.batched_sizes if args.batched_sizes is not None
+                            else ([32, 64] if args.quick else [32, 64, 128, 256])),
+             dim3_sizes=args.dim3_sizes if args.dim3_sizes is not None else ([16, 32] if args.quick else [64, 128]))
+    m["rules"] = ["event"] + (["batched"] if m["batched_sizes"] else [])
+    t_start = time.perf_counter()
+    m["environment"] = environment(sys.argv[1:])
+
+    def save():
+        save_json(args.json, m)
+        write_doc(args.out, render(m), quiet=True)
+    save()
+    measure_split(m, save)
+    if m["dim3_sizes"]:
+        measure_dim3(m, save)
+    measure_solver(m, args.pyamg_path, save)
+    measure_percolation(m, save)
+    measure_large(m, args, save)
+    m["end"] = dict(wall=time.perf_counter() - t_start, load=list(os.getloadavg()))
+    save()
+    return m
+
+
 def fit(xs, ys):
+    """(k, c) of log y = k log x + c."""
     import numpy as np
     k, c = np.polyfit(np.log(xs), np.log(ys), 1)
     return float(k), float(c)
+
+
+# ------------------------------------------------------------------------------------------ the document
+def render(m: dict, figdir: str | None = None) -> list[str]:
+    """The report's lines from the measurements (as far as they go: a part not measured yet ends
+    it); ``figdir``: where figures/scaling.png is drawn (None: not drawn)."""
+    lines = header_lines(m)
+    if "split" not in m:
+        return lines
+    lines += split_lines(m)
+    if m["dim3_sizes"] and "split3" in m:
+        lines += dim3_lines(m)
+    if "solver" not in m:
+        return lines
+    lines += solver_lines(m)
+    if "perc" not in m:
+        return lines
+    perc_text, est = percolation_lines(m, figdir)
+    lines += perc_text
+    if "large" not in m:
+        return lines
+    lines += target_lines(m, est)
+    if "end" in m:
+        lines += footer_lines(m)
+    return lines
+
+
+def header_lines(m: dict) -> list[str]:
+    e = m["environment"]
+    load0 = e["load_start"]
+    return ["# Performance", "",
+            f"Generated by `{e['cmdline']}` (the numbers below are from one run of that command; no timing is "
+            f"asserted anywhere).", "",
+            f"Machine: {e['processor']}, `nproc` = {e['nproc']}, Linux {e['release']}, Python {e['python']} "
+            f"({e['executable']}), PETSc {e['petsc']}, MPI via `{e['mpirun']} -n K`.", "",
+            f"Load average at the start: {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (1/5/15 min). "
+            f"A load above `nproc` means other processes competed for the cores during the run: all "
+            f"times are then pessimistic, the 2-rank ones most (each rank wants a whole core). The "
+            f"'load' column gives the 1-minute load average just before each case.", ""]
+
+
+def phase_cells(r: dict, steps: int, base: dict | None, compare: bool) -> tuple[list[str], str]:
+    """The table cells steps .. other of a step-split row, and its speedup against ``base``."""
+    ms = {key: 1e3 * r[key] for key in (*bench_flow.PHASES, "mech", "total", "output")}
+    other = ms["total"] - sum(ms[key] for key in (*bench_flow.PHASES, "mech"))
+    speedup = f"{base['total'] / r['total']:.2f}" if base and compare else "-"
+    cells = [f"{steps}{'*' if r['percolated'] else ''}", f"{ms['assembly']:.1f}", f"{ms['ksp']:.1f}",
+             f"{r['as_it']:.2f}", f"{r['ksp_it']:.1f}", f"{ms['invasion']:.1f}", f"{ms['trapping']:.1f}",
+             f"{ms['mech']:.1f}", f"{ms['output']:.2f}", f"{other:.1f}"]
+    return cells, speedup
+
+
+def by_case(entries: list[dict]) -> dict:
+    """{(N, ranks): row} of the measured cases, in the order they were measured."""
+    return {(e["n"], e["k"]): e["row"] for e in entries if e["row"] is not None}
+
+
+def split_rows(entries: list[dict], k0: int, lead, tail) -> list[list]:
+    """Table rows of step-split cases: ``lead(e)`` cells, then steps .. other, then ``tail(e, r,
+    speedup)`` cells; a failed case is its lead cells and 'failed'."""
+    done, rows = by_case(entries), []
+    for e in entries:
+        r = e["row"]
+        if r is None:
+            rows.append([*lead(e), "failed"])
+            continue
+        cells, sp_ = phase_cells(r, e["steps"], done.get((e["n"], k0)), e["k"] != k0)
+        rows.append([*lead(e), *cells, *tail(e, r, sp_)])
+    return rows
+
+
+def split_lines(m: dict) -> list[str]:
+    """Part 1: the step-split table, and the batched step at the largest N."""
+    split = by_case(m["split"])
+
+    def tail(e, r, sp_):
+        n, sps = e["n"], 1 / r["total"]
+        return [f"{1e3 * r['total']:.1f}", f"{sps:.2f}", f"{n * n * sps:.3g}", sp_, f"{r['rss'] / 2**20:.0f}",
+                f"{r['rss'] / n**2:.0f}", f"{e['load']:.1f}"]
+    rows = split_rows(m["split"], min(m["ranks"]), lambda e: [e["n"], e["k"]], tail)
+    pcs = sorted({r.get("pc", "?") for r in split.values()})
+    lines = ["## 1. Per-step cost split (reference case, mechanics on, no output during timed steps)", "",
+             "ms per step, maximum over ranks (PETSc log events, see `scripts/bench_flow.py`). "
+             "assembly and ksp cover all active-set iterations of a step (AS it = their mean count, "
+             "KSP it = flow CG iterations per step). output = one `Writer.snapshot` measured after the "
+             "timed steps / `output.every` (100). other = total - the columns before it except output. "
+             "pore-upd/s = N^2 x steps/s. RSS = peak resident memory summed over ranks.", "",
+             *markdown_table(["N", "ranks", "steps", "assembly", "ksp", "AS it", "KSP it", "invasion", "trapping",
+                              "mech", "output", "other", "total", "steps/s", "pore-upd/s", "speedup", "RSS MB",
+                              "B/pore", "load"], rows), "",
+             "steps: timed steps (after 2-3 untimed warm-up steps that include the first preconditioner "
+             f"set-up; pressure preconditioner {', '.join(pcs)}); '*' = percolated during timing. "
+             "speedup = total(1 rank) / total(this row).", ""]
+    b = m.get("batched_step")
+    if b:
+        lines += [f"Batched step (`run.step_rule = \"batched\"`, theta = 0.1) at N = {max(m['sizes'])} on 2 ranks, the "
+                  f"same warm-up and timing: {1e3 * b['total']:.0f} ms per step (assembly "
+                  f"{1e3 * b['assembly']:.0f}, ksp {1e3 * b['ksp']:.0f}, mech {1e3 * b['mech']:.0f}), "
+                  f"{b['as_it']:.2f} active-set solves and {b['filled']:.1f} pores filled per step.", ""]
+    return lines + [""]
+
+
+def dim3_lines(m: dict) -> list[str]:
+    """Part 1b: the step split of the cubic lattice and its memory per pore."""
+    split3 = by_case(m["split3"])
+    rows = split_rows(m["split3"], min(m["ranks"]), lambda e: [e["n"], e["n"] ** 3, e["k"]],
+                      lambda e, r, sp_: [f"{1e3 * r['total']:.1f}", sp_, f"{r['rss'] / 2**20:.0f}",
+                                         f"{r['rss'] / e['n']**3:.0f}"])
+    lines = ["## 1b. The cubic lattice (docs/model.md section 13): the coupled step in 3D", "",
+             "The same measurement with `lattice.dim = 3` (runs/reference_3d.toml's physics, event step, "
+             "N^3 pores, (N+1)^3 grains with 3 unknowns each): ms per step, maximum over ranks, after the "
+             "same warm-up. B/pore = peak resident memory of all ranks / N^3.", "",
+             *markdown_table(["N", "pores", "ranks", "steps", "assembly", "ksp", "AS it", "KSP it", "invasion",
+                              "trapping", "mech", "output", "other", "total", "speedup", "RSS MB", "B/pore"], rows),
+             ""]
+    if split3:
+        big = max(split3)
+        r = split3[big]
+        lines += [f"Memory per pore at N = {big[0]} on {big[1]} rank(s): {r['rss'] / big[0] ** 3:.0f} B (all ranks, "
+                  f"peak over a whole step, the fixed ~100 MB per process of Python, PETSc and MPI included); "
+                  f"one double-precision snapshot is {8 * (2 + 3 + 3 + 3)} B per pore, {4 * (2 + 3 + 3 + 3)} in "
+                  f"single precision (saturation, pressure and 3 apertures per pore; 3 displacement "
+                  f"components and 3 contractions per node).", ""]
+    return lines
+
+
+def solver_lines(m: dict) -> list[str]:
+    """Part 2: PETSc against spsolve and pyamg on one step's pressure system."""
+    rows, solver, pyamg_note = [], {}, None
+    f = (lambda v: f"{v:.3g}" if v is not None else "n/a")
+    for e in m["solver"]:
+        n, r = e["n"], e["row"]
+        if r is None:
+            rows.append([n, "failed"])
+            continue
+        solver[n] = r
+        pa = r.get("pyamg")
+        if pa is None:
+            pyamg_note = r.get("pyamg_error")
+        rows.append([n, r["unknowns"], r["nnz"], r.get("pc", "?"), f"{r['petsc_setup_solve']:.3f}",
+                     f"{r['petsc_resolve']:.3f}", r["petsc_its"], f"{r['spsolve']:.3f}", f(pa),
+                     r.get("pyamg_its", "n/a"), f"{r['spsolve'] / r['petsc_setup_solve']:.1f}",
+                     f"{r['spsolve'] / r['petsc_resolve']:.1f}",
+                     f(pa / r["petsc_setup_solve"] if pa else None), f"{r['petsc_reldiff']:.1e}",
+                     f(r.get("pyamg_reldiff"))])
+    lines = ["## 2. Pressure solve of one step: PETSc CG + multigrid vs scipy spsolve vs pyamg (1 rank)", "",
+             "Matrix and right-hand side of the last assembled pressure system after 3 steps of the "
+             "reference case. PETSc: a fresh KSP from `PressureKSP._make` (pressure_ksp.py) (CG and the default "
+             "preconditioner of `solver.flow_pc`, named in the 'PC' column, zero initial guess): "
+             "'setup+solve' includes the preconditioner set-up, 're-solve' reuses it (as the step loop does). pyamg: `smoothed_aggregation_solver(A).solve(b, tol=rtol, "
+             "accel='cg')`, setup included. reldiff = ||x - x_spsolve|| / ||x_spsolve||. Ratios are "
+             "spsolve (or pyamg) time / PETSc time, all measured in the same process.", "",
+             *markdown_table(["N", "unknowns", "nnz", "PC", "PETSc setup+solve s", "PETSc re-solve s", "KSP it",
+                              "spsolve s", "pyamg s", "pyamg it", "spsolve/PETSc(setup)", "spsolve/PETSc(re-solve)",
+                              "pyamg/PETSc(setup)", "PETSc reldiff", "pyamg reldiff"], rows), ""]
+    if pyamg_note:
+        lines.append(f"pyamg could not be imported ({pyamg_note}); its columns are n/a.")
+    elif solver:
+        v = next(iter(solver.values())).get("pyamg_version")
+        lines.append(f"pyamg {v} was installed for the benchmark only (`pip install --no-deps --target "
+                     f"/tmp/pyamg_site pyamg==5.0.1`; Debian has no python3-pyamg, and newer pyamg needs a newer "
+                     f"scipy than Debian's).")
+    return lines + [""]
+
+
+def percolation_fits(m: dict) -> tuple[dict, dict]:
+    """Power-law fits of steps and wall time to percolation against N per step rule (from the
+    runs that percolated, two at least), and the estimates at N = 1024: steps, wall time from the
+    fit and, where the N = 1024 step was measured on 2 ranks, steps x that step's cost [s]."""
+    perc = [e["row"] for e in m["perc"] if e["row"] is not None]
+    split = by_case(m["split"])
+    fits = {}
+    for rule in m["rules"]:
+        pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
+        if len(pr) >= 2:
+            ns = [r["n"] for r in pr]
+            fits[rule] = dict(steps=fit(ns, [r["steps"] for r in pr]), wall=fit(ns, [r["wall"] for r in pr]))
+    est = {}
+    for rule, fr in fits.items():
+        (ks, cs), (kw, cw) = fr["steps"], fr["wall"]
+        est[rule] = dict(steps=math.exp(cs) * 1024 ** ks, wall_fit=math.exp(cw) * 1024 ** kw)
+        b = m.get("batched_step")
+        step = (b if rule == "batched" and b and b["n"] == 1024 else split.get((1024, 2)) if rule == "event" else None)
+        if step:
+            est[rule].update(wall_step=est[rule]["steps"] * step["total"], step=step["total"])
+    return fits, est
+
+
+def percolation_lines(m: dict, figdir: str | None) -> tuple[list[str], dict]:
+    """Part 3: steps and wall time to percolation against N, the fits and the figure."""
+    rows = []
+    for e in m["perc"]:
+        r = e["row"]
+        rows.append([e["n"], e["rule"], "failed"] if r is None else
+                    [r["n"], r["rule"], r["steps"], f"{r['wall']:.1f}", f"{r['wall_process']:.1f}", r["percolated"]])
+    lines = ["## 3. Steps to percolation and wall time against N (reference case, 2 ranks)", "",
+             "Full runs `mpirun -n 2 /usr/bin/python3 -m hmpnm_petsc.cli run runs/reference.toml --set "
+             "lattice.n=N --set output.progress_seconds=0 --output DIR` (output every 100 steps on), "
+             "steps and wall time read from the last row of `DIR/run.h5` series (`step`, `wall_time`).", "",
+             *markdown_table(["N", "step rule", "steps", "wall s (series)", "process s", "percolated"], rows), ""]
+    ref1 = m["ref1"]
+    if ref1:
+        lines += [f"The reference case (N = 50, event step) on 1 rank: {ref1['steps']} steps in {ref1['wall']:.1f} s "
+                  f"({1e3 * ref1['wall'] / ref1['steps']:.1f} ms per step).", ""]
+    fits, est = percolation_fits(m)
+    for rule, fr in fits.items():
+        (ks, _), (kw, _) = fr["steps"], fr["wall"]
+        e = est[rule]
+        lines.append(f"Fit ({rule}): steps ~ N^{ks:.2f}, wall ~ N^{kw:.2f}; extrapolated to N = 1024: "
+                     f"{e['steps']:.3g} steps, {e['wall_fit'] / 3600:.3g} h from the wall-time fit.")
+        if "wall_step" in e:
+            lines.append(f"  From the measured N = 1024 {rule} step on 2 ranks ({e['step']:.2f} s/step, "
+                         f"early steps) x {e['steps']:.3g} steps: {e['wall_step'] / 3600:.3g} h.")
+        lines.append("")
+    if fits:
+        try:
+            if figdir is not None:
+                scaling_figure(m, fits, os.path.join(figdir, "scaling.png"))
+            lines += ["![steps and wall time to percolation against N](figures/scaling.png)", ""]
+        except Exception as exc:  # noqa: BLE001 - the plot is optional
+            lines.append(f"(plot failed: {exc})")
+    return lines, est
+
+
+def scaling_figure(m: dict, fits: dict, path: str) -> None:
+    """Steps and wall time to percolation against N with the fits, log-log."""
+    import numpy as np
+    plt = pyplot()
+    perc = [e["row"] for e in m["perc"] if e["row"] is not None]
+    fig, ax = plt.subplots(1, 2, figsize=(8, 3.2), dpi=80)
+    for rule in fits:
+        pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
+        ns = np.array([r["n"] for r in pr], dtype=float)
+        grid = np.geomspace(ns.min(), 1024, 50)
+        for a, key, lab in ((ax[0], "steps", "steps"), (ax[1], "wall", "wall time [s]")):
+            k, c = fits[rule][key]
+            a.loglog(ns, [r[key] for r in pr], "o", label=f"{rule}")
+            a.loglog(grid, np.exp(c) * grid ** k, "--", label=f"fit N^{k:.2f}")
+            a.set_xlabel("N"); a.set_ylabel(lab); a.legend(fontsize=7)
+    fig.suptitle("reference case to percolation, 2 ranks", fontsize=9)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------ checking
+def target(name: str, value: str, ok: bool | None) -> list:
+    """A row of the targets table: reached yes/no, or n/a where it was not measured (None)."""
+    return [name, value, "n/a (not measured)" if ok is None else ("yes" if ok else "no")]
+
+
+def step_targets(m: dict) -> list[list]:
+    """The targets on the step: pressure solve and coupled step at N = 1024, speedup, memory."""
+    split = by_case(m["split"])
+    solver = {e["n"]: e["row"] for e in m["solver"] if e["row"] is not None}
+    rows = []
+    nmax = max(solver) if solver else None
+    s1024 = solver.get(1024)
+    for kk in (1, 2):
+        r = split.get((1024, kk))
+        if r:
+            rows.append(target(f"pressure solve (assembly+ksp) at N=1024 < 0.5 s per step, {kk} rank(s)",
+                               f"{r['ksp']:.2f} s ksp + {r['assembly']:.2f} s assembly", r["ksp"] + r["assembly"] < 0.5))
+    rows.append(target("pressure solve >= 10x faster than spsolve (N=1024, setup included)",
+                       f"{s1024['spsolve'] / s1024['petsc_setup_solve']:.1f}x (re-solve {s1024['spsolve'] / s1024['petsc_resolve']:.1f}x)"
+                       if s1024 else f"largest N measured: {nmax}",
+                       s1024['spsolve'] / s1024['petsc_setup_solve'] >= 10 if s1024 else None))
+    r2 = split.get((1024, 2))
+    rows.append(target("coupled step at N=1024 < 1.5 s on 2 ranks", f"{r2['total']:.2f} s" if r2 else "-",
+                       r2["total"] < 1.5 if r2 else None))
+    for n in m["sizes"]:
+        if n >= 512 and (n, 1) in split and (n, 2) in split:
+            s = split[(n, 1)]["total"] / split[(n, 2)]["total"]
+            rows.append(target(f"2 ranks >= 1.6x faster than 1 at N={n}", f"{s:.2f}x", s >= 1.6))
+    if r2 or (1024, 1) in split:
+        rr = r2 or split[(1024, 1)]
+        rows.append(target(f"<= 2 KB memory per pore at N=1024 (all ranks, {rr['ranks']} rank(s))",
+                           f"{rr['rss'] / 1024**2:.0f} B/pore", rr["rss"] / 1024**2 <= 2048))
+    late = m["late"]
+    if late:
+        rows.append(target(f"<= 2 KB memory per pore at N={late['n']} late in the real run (all ranks, {late['ranks']} "
+                           f"rank(s), {late['steps']} steps restarted from its step {late['step']}, the restart included)",
+                           f"{late['rss'] / late['n'] ** 2:.0f} B/pore", late["rss"] / late["n"] ** 2 <= 2048))
+    return rows
+
+
+def run_targets(m: dict, est: dict) -> list[list]:
+    """The targets on whole runs: the reference case, the large runs, the 1024 x 1024 estimates."""
+    rows = []
+    perc = [e["row"] for e in m["perc"] if e["row"] is not None]
+    ref = [r for r in perc if r["n"] == 50 and r["rule"] == "event"]
+    ref1, large = m["ref1"], m["large"]
+    rows.append(target("reference case (50x50) to percolation < 20 s (2 ranks)",
+                       f"{ref[0]['wall']:.1f} s ({ref[0]['steps']} steps)" if ref else "-",
+                       ref[0]["wall"] < 20 if ref else None))
+    rows.append(target("reference case (50x50) to percolation < 3 s (1 rank)",
+                       f"{ref1['wall']:.1f} s ({ref1['steps']} steps, {1e3 * ref1['wall'] / ref1['steps']:.1f} ms per step)"
+                       if ref1 else "-", ref1["wall"] < 3 if ref1 else None))
+    if large:
+        rows.append(target(f"coupled {large['n']}x{large['n']} to percolation < 30 min on 2 ranks (measured whole run, "
+                           f"{large['parts']} parts: docs/large-domain.md)",
+                           f"{large['wall'] / 60:.0f} min ({large['steps']} steps{'' if large['percolated'] else ', not yet percolated'})",
+                           large["wall"] < 1800 if large["percolated"] else None))
+    for rule in ("batched", "event"):
+        e = est.get(rule)
+        if e:
+            # Only steps x the measured N = 1024 step counts: the wall-time fit of small lattices is
+            # dominated by per-step Python overhead and extrapolates far too low.
+            w = e.get("wall_step")
+            rows.append(target(f"coupled 1024x1024 to percolation < 2 h on 2 ranks ({rule} step; estimate, not run)",
+                               f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if w
+                               else f"wall-time fit only: ~{e['wall_fit'] / 3600:.2g} h", w < 7200 if w else None))
+    mid = m["mid"]
+    if mid:
+        rows.append(mid_target(mid, m["mid_window"], large, m["mid_run"]))
+    return rows
+
+
+def mid_target(mid: dict, w: dict | None, large: dict | None, mid_run: str) -> list:
+    """The real 1024 x 1024 run: its own wall time if it finished, else the estimate from its middle."""
+    name = f"coupled {mid['n']}x{mid['n']} to percolation < 2 h on 2 ranks (the real run, {mid_run})"
+    if mid["percolated"]:
+        return target(name, f"{mid['wall'] / 3600:.2g} h ({mid['steps']} steps, whole run)", mid["wall"] < 7200)
+    if w and w["reached"]:
+        a, b = w["window"]
+        return target(name, f"~{w['whole_run'] / 3600:.2g} h: steps {a}-{b}, around the middle of the "
+                             f"~{w['total']:.3g} steps projected from the N = {large['n']} run, "
+                             f"{w['per_step']:.2f} s per step (own wall time); the run is at step {mid['steps']}",
+                      w["whole_run"] < 7200)
+    where = (f"; its middle, steps {w['window'][0]}-{w['window'][1]} of ~{w['total']:.3g} projected "
+             f"from the N = {large['n']} run, not reached yet") if w else ""
+    return target(name, f"in progress at step {mid['steps']}, S = {mid['saturation']:.3f} (own wall time "
+                        f"{mid['wall'] / 3600:.1f} h){where}", None)
+
+
+def target_lines(m: dict, est: dict) -> list[str]:
+    """The targets table, and the middle-of-the-run estimate checked on the finished large run."""
+    lines = ["## Targets", "", *markdown_table(["target", "measured", "reached"],
+                                              step_targets(m) + run_targets(m, est))]
+    w, large, small = m["large_window"], m["large"], m["small"]
+    if w and w["reached"]:
+        a, b = w["window"]
+        cost = w["per_step"] / (large["wall"] / large["steps"])
+        lines += ["", f"The estimate from the middle, checked on the N = {large['n']} run, which finished: its total "
+                  f"projected from the N = {small['n']} run, {w['total']:.0f} steps (it took {large['steps']}: "
+                  f"x {w['total'] / large['steps']:.2f}), its steps {a}-{b} at {w['per_step']:.2f} s per step "
+                  f"(its average {large['wall'] / large['steps']:.2f} s: x {cost:.2f}), {w['whole_run'] / 3600:.2f} h "
+                  f"against the {large['wall'] / 3600:.2f} h it took (x {w['whole_run'] / large['wall']:.2f})."]
+    return lines + [""]
+
+
+def footer_lines(m: dict) -> list[str]:
+    load1 = m["end"]["load"]
+    return [f"Total wall time of this benchmark: {m['end']['wall']:.0f} s; load average at "
+            f"the end {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.", "",
+            "Notes written by hand on these figures (what made the step faster, where the targets stand, "
+            "how far this machine's timings spread): [performance-notes.md](performance-notes.md)."]
 
 
 def main() -> None:
@@ -321,6 +777,9 @@ def main() -> None:
     p.add_argument("--pyamg-path", default=os.environ.get("PYAMG_PATH", "/tmp/pyamg_site"),
                    help="extra sys.path entry for pyamg (benchmark-only install)")
     p.add_argument("--out", default=os.path.join(ROOT, "docs", "performance.md"))
+    p.add_argument("--json", default=os.path.join(ROOT, "output", "bench", "performance.json"),
+                   help="where the measurements are saved (after every part)")
+    p.add_argument("--from-json", metavar="FILE", help="write --out from saved measurements instead of measuring")
     p.add_argument("--large-run", default=os.path.join(ROOT, "output", "large", "n512"),
                    help="run directory of the large batched run of scripts/large_domain.py (read, not rerun)")
     p.add_argument("--mid-run", default=os.path.join(ROOT, "output", "large", "n1024"),
@@ -339,350 +798,10 @@ def main() -> None:
     if args.solver_worker:
         solver_worker(*args.solver_worker, args.pyamg_path)
         return
-
-    sizes = args.sizes or ([64, 128, 256] if args.quick else [64, 128, 256, 512, 1024])
-    solver_sizes = args.solver_sizes or ([128, 256] if args.quick else [256, 512, 1024])
-    perc_sizes = args.perc_sizes or ([16, 24, 32] if args.quick else [16, 24, 32, 50, 64])
-    batched_sizes = (args.batched_sizes if args.batched_sizes is not None
-                     else ([32, 64] if args.quick else [32, 64, 128, 256]))
-    dim3_sizes = args.dim3_sizes if args.dim3_sizes is not None else ([16, 32] if args.quick else [64, 128])
-    t_start = time.perf_counter()
-    md: list[str] = []
-
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-
-    def emit(line: str = "") -> None:
-        """Print and (re)write the report, so an interrupted run leaves its finished parts."""
-        print(line, flush=True)
-        md.append(line)
-        with open(args.out, "w") as fh:
-            fh.write("\n".join(md) + "\n")
-
-    def emit_head(head: str) -> None:
-        """A markdown table's header row and its separator."""
-        emit(head)
-        emit("|" + "---|" * (head.count("|") - 1))
-
-    # PETSc is not imported here: an MPI-initialised driver would break the mpirun children.
-    pv = subprocess.run([PY, "-c", "from petsc4py import PETSc; print('.'.join(map(str, PETSc.Sys.getVersion())))"],
-                        capture_output=True, text=True).stdout.strip()
-    cmdline = shlex.join(["/usr/bin/python3", "scripts/bench.py"] + sys.argv[1:])
-    emit("# Performance")
-    emit()
-    emit(f"Generated by `{cmdline}` (the numbers below are from one run of that command; no timing is "
-         f"asserted anywhere).")
-    emit()
-    emit(f"Machine: {platform.processor() or platform.machine()}, `nproc` = {os.cpu_count()}, "
-         f"Linux {platform.release()}, Python {platform.python_version()} ({PY}), PETSc {pv}, "
-         f"MPI via `{' '.join(bench_flow.MPIRUN)} -n K`.")
-    emit()
-    load0 = os.getloadavg()
-    emit(f"Load average at the start: {load0[0]:.2f} / {load0[1]:.2f} / {load0[2]:.2f} (1/5/15 min). "
-         f"A load above `nproc` means other processes competed for the cores during the run: all "
-         f"times are then pessimistic, the 2-rank ones most (each rank wants a whole core). The "
-         f"'load' column gives the 1-minute load average just before each case.")
-    emit()
-
-    # ---------------------------------------------------------------- 1. step split
-    emit("## 1. Per-step cost split (reference case, mechanics on, no output during timed steps)")
-    emit()
-    emit("ms per step, maximum over ranks (PETSc log events, see `scripts/bench_flow.py`). "
-         "assembly and ksp cover all active-set iterations of a step (AS it = their mean count, "
-         "KSP it = flow CG iterations per step). output = one `Writer.snapshot` measured after the "
-         "timed steps / `output.every` (100). other = total - the columns before it except output. "
-         "pore-upd/s = N^2 x steps/s. RSS = peak resident memory summed over ranks.")
-    emit()
-    head = ("| N | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | output | "
-            "other | total | steps/s | pore-upd/s | speedup | RSS MB | B/pore | load |")
-    emit_head(head)
-    split = {}
-    for n in sizes:
-        steps, warm = steps_for(n, args.quick)
-        for k in sorted(args.ranks):
-            load = os.getloadavg()[0]
-            r = step_row(n, k, steps, warm)
-            if r is None:
-                emit(f"| {n} | {k} | failed |")
-                continue
-            split[(n, k)] = r
-            cells, sp_ = phase_cells(r, steps, split.get((n, min(args.ranks))), k != min(args.ranks))
-            sps = 1 / r["total"]
-            emit(f"| {n} | {k} | {cells} | {1e3 * r['total']:.1f} | {sps:.2f} | {n * n * sps:.3g} | {sp_} | "
-                 f"{r['rss'] / 2**20:.0f} | "
-                 f"{r['rss'] / n**2:.0f} | {load:.1f} |")
-    emit()
-    pcs = sorted({r.get("pc", "?") for r in split.values()})
-    emit("steps: timed steps (after 2-3 untimed warm-up steps that include the first preconditioner "
-         f"set-up; pressure preconditioner {', '.join(pcs)}); '*' = percolated during timing. "
-         "speedup = total(1 rank) / total(this row).")
-    emit()
-    # The batched step (docs/model.md section 4) at the largest size on 2 ranks: what a long run pays per step.
-    nb = max(sizes)
-    batched_step = None
-    if batched_sizes and 2 in args.ranks:
-        steps, warm = steps_for(nb, args.quick)
-        rows = run_tagged(bench_flow.MPIRUN + ["-n", "2", PY, os.path.abspath(__file__), "--step-worker",
-                                               str(nb), str(steps), str(warm), "--rule", "batched"])
-        if len(rows) >= 2:
-            batched_step = {**rows[0], **rows[1]}
-            b = batched_step
-            emit(f"Batched step (`run.step_rule = \"batched\"`, theta = 0.1) at N = {nb} on 2 ranks, the "
-                 f"same warm-up and timing: {1e3 * b['total']:.0f} ms per step (assembly "
-                 f"{1e3 * b['assembly']:.0f}, ksp {1e3 * b['ksp']:.0f}, mech {1e3 * b['mech']:.0f}), "
-                 f"{b['as_it']:.2f} active-set solves and {b['filled']:.1f} pores filled per step.")
-            emit()
-    emit()
-
-    # ---------------------------------------------------------------- 1b. the cubic lattice
-    if dim3_sizes:
-        emit("## 1b. The cubic lattice (docs/model.md section 13): the coupled step in 3D")
-        emit()
-        emit("The same measurement with `lattice.dim = 3` (runs/reference_3d.toml's physics, event step, "
-             "N^3 pores, (N+1)^3 grains with 3 unknowns each): ms per step, maximum over ranks, after the "
-             "same warm-up. B/pore = peak resident memory of all ranks / N^3.")
-        emit()
-        head3 = ("| N | pores | ranks | steps | assembly | ksp | AS it | KSP it | invasion | trapping | mech | "
-                 "output | other | total | speedup | RSS MB | B/pore |")
-        emit_head(head3)
-        split3 = {}
-        for n in dim3_sizes:
-            steps, warm = (4, 2) if n >= 128 else (10, 2)
-            for k in sorted(args.ranks):
-                r = step_row(n, k, steps, warm, ["--dim", "3"])
-                if r is None:
-                    emit(f"| {n} | {n ** 3} | {k} | failed |")
-                    continue
-                split3[(n, k)] = r
-                cells, sp_ = phase_cells(r, steps, split3.get((n, min(args.ranks))), k != min(args.ranks))
-                emit(f"| {n} | {n ** 3} | {k} | {cells} | "
-                     f"{1e3 * r['total']:.1f} | {sp_} | {r['rss'] / 2**20:.0f} | {r['rss'] / n**3:.0f} |")
-        emit()
-        if split3:
-            big = max(split3)
-            r = split3[big]
-            emit(f"Memory per pore at N = {big[0]} on {big[1]} rank(s): {r['rss'] / big[0] ** 3:.0f} B (all ranks, "
-                 f"peak over a whole step, the fixed ~100 MB per process of Python, PETSc and MPI included); "
-                 f"one double-precision snapshot is {8 * (2 + 3 + 3 + 3)} B per pore, {4 * (2 + 3 + 3 + 3)} in "
-                 f"single precision (saturation, pressure and 3 apertures per pore; 3 displacement "
-                 f"components and 3 contractions per node).")
-            emit()
-
-    # ---------------------------------------------------------------- 2. solver comparison
-    emit("## 2. Pressure solve of one step: PETSc CG + multigrid vs scipy spsolve vs pyamg (1 rank)")
-    emit()
-    emit("Matrix and right-hand side of the last assembled pressure system after 3 steps of the "
-         "reference case. PETSc: a fresh KSP from `PressureKSP._make` (pressure_ksp.py) (CG and the default "
-         "preconditioner of `solver.flow_pc`, named in the 'PC' column, zero initial guess): "
-         "'setup+solve' includes the preconditioner set-up, 're-solve' reuses it (as the step loop does). pyamg: `smoothed_aggregation_solver(A).solve(b, tol=rtol, "
-         "accel='cg')`, setup included. reldiff = ||x - x_spsolve|| / ||x_spsolve||. Ratios are "
-         "spsolve (or pyamg) time / PETSc time, all measured in the same process.")
-    emit()
-    emit_head("| N | unknowns | nnz | PC | PETSc setup+solve s | PETSc re-solve s | KSP it | spsolve s | pyamg s | "
-              "pyamg it | spsolve/PETSc(setup) | spsolve/PETSc(re-solve) | pyamg/PETSc(setup) | "
-              "PETSc reldiff | pyamg reldiff |")
-    solver = {}
-    pyamg_note = None
-    for n in solver_sizes:
-        rows = run_tagged([PY, os.path.abspath(__file__), "--solver-worker", str(n), "3",
-                           "--pyamg-path", args.pyamg_path])
-        if not rows:
-            emit(f"| {n} | failed |")
-            continue
-        r = rows[0]
-        solver[n] = r
-        pa = r.get("pyamg")
-        if pa is None:
-            pyamg_note = r.get("pyamg_error")
-        f = (lambda v: f"{v:.3g}" if v is not None else "n/a")
-        emit(f"| {n} | {r['unknowns']} | {r['nnz']} | {r.get('pc', '?')} | {r['petsc_setup_solve']:.3f} | "
-             f"{r['petsc_resolve']:.3f} | {r['petsc_its']} | {r['spsolve']:.3f} | {f(pa)} | "
-             f"{r.get('pyamg_its', 'n/a')} | {r['spsolve'] / r['petsc_setup_solve']:.1f} | "
-             f"{r['spsolve'] / r['petsc_resolve']:.1f} | "
-             f"{f(pa / r['petsc_setup_solve'] if pa else None)} | {r['petsc_reldiff']:.1e} | "
-             f"{f(r.get('pyamg_reldiff'))} |")
-    emit()
-    if pyamg_note:
-        emit(f"pyamg could not be imported ({pyamg_note}); its columns are n/a.")
-    elif solver:
-        v = next(iter(solver.values())).get("pyamg_version")
-        emit(f"pyamg {v} was installed for the benchmark only (`pip install --no-deps --target "
-             f"/tmp/pyamg_site pyamg==5.0.1`; Debian has no python3-pyamg, and newer pyamg needs a newer "
-             f"scipy than Debian's).")
-    emit()
-
-    # ---------------------------------------------------------------- 3. percolation scaling
-    emit("## 3. Steps to percolation and wall time against N (reference case, 2 ranks)")
-    emit()
-    emit("Full runs `mpirun -n 2 /usr/bin/python3 -m hmpnm_petsc.cli run runs/reference.toml --set "
-         "lattice.n=N --set output.progress_seconds=0 --output DIR` (output every 100 steps on), "
-         "steps and wall time read from the last row of `DIR/run.h5` series (`step`, `wall_time`).")
-    emit()
-    emit("| N | step rule | steps | wall s (series) | process s | percolated |")
-    emit("|---|---|---|---|---|---|")
-    perc = []
-    rules = ["event"] + (["batched"] if batched_sizes else [])
-    for rule in rules:
-        for n in (perc_sizes if rule == "event" else batched_sizes):
-            r = percolation_run(n, 2, rule)
-            if r is None:
-                emit(f"| {n} | {rule} | failed |")
-                continue
-            perc.append(r)
-            emit(f"| {n} | {rule} | {r['steps']} | {r['wall']:.1f} | {r['wall_process']:.1f} | "
-                 f"{r['percolated']} |")
-    emit()
-    ref1 = percolation_run(50, 1, "event")
-    if ref1:
-        emit(f"The reference case (N = 50, event step) on 1 rank: {ref1['steps']} steps in {ref1['wall']:.1f} s "
-             f"({1e3 * ref1['wall'] / ref1['steps']:.1f} ms per step).")
-        emit()
-    large = large_run(args.large_run)
-    fits = {}
-    for rule in rules:
-        pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
-        if len(pr) >= 2:
-            ns = [r["n"] for r in pr]
-            fits[rule] = dict(steps=fit(ns, [r["steps"] for r in pr]), wall=fit(ns, [r["wall"] for r in pr]))
-    import math
-    est = {}
-    for rule, fr in fits.items():
-        ks, cs = fr["steps"]
-        kw, cw = fr["wall"]
-        s1024 = math.exp(cs) * 1024 ** ks
-        w1024 = math.exp(cw) * 1024 ** kw
-        est[rule] = dict(steps=s1024, wall_fit=w1024)
-        emit(f"Fit ({rule}): steps ~ N^{ks:.2f}, wall ~ N^{kw:.2f}; extrapolated to N = 1024: "
-             f"{s1024:.3g} steps, {w1024 / 3600:.3g} h from the wall-time fit.")
-        step = (batched_step if rule == "batched" and batched_step and batched_step["n"] == 1024
-                else split.get((1024, 2)) if rule == "event" else None)
-        if step:
-            w = s1024 * step["total"]
-            est[rule]["wall_step"] = w
-            emit(f"  From the measured N = 1024 {rule} step on 2 ranks ({step['total']:.2f} s/step, "
-                 f"early steps) x {s1024:.3g} steps: {w / 3600:.3g} h.")
-        emit()
-    if fits:
-        try:
-            import matplotlib
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-            import numpy as np
-            fig, ax = plt.subplots(1, 2, figsize=(8, 3.2), dpi=80)
-            for rule in fits:
-                pr = [r for r in perc if r["rule"] == rule and r["percolated"]]
-                ns = np.array([r["n"] for r in pr], dtype=float)
-                grid = np.geomspace(ns.min(), 1024, 50)
-                for a, key, lab in ((ax[0], "steps", "steps"), (ax[1], "wall", "wall time [s]")):
-                    k, c = fits[rule][key]
-                    a.loglog(ns, [r[key] for r in pr], "o", label=f"{rule}")
-                    a.loglog(grid, np.exp(c) * grid ** k, "--", label=f"fit N^{k:.2f}")
-                    a.set_xlabel("N"); a.set_ylabel(lab); a.legend(fontsize=7)
-            fig.suptitle("reference case to percolation, 2 ranks", fontsize=9)
-            fig.tight_layout()
-            os.makedirs(os.path.join(ROOT, "docs", "figures"), exist_ok=True)
-            fig.savefig(os.path.join(ROOT, "docs", "figures", "scaling.png"))
-            emit("![steps and wall time to percolation against N](figures/scaling.png)")
-            emit()
-        except Exception as exc:  # noqa: BLE001 - the plot is optional
-            emit(f"(plot failed: {exc})")
-
-    # ---------------------------------------------------------------- targets
-    emit("## Targets")
-    emit()
-    emit("| target | measured | reached |")
-    emit("|---|---|---|")
-
-    def target(name, value, ok):
-        emit(f"| {name} | {value} | {'n/a (not measured)' if ok is None else ('yes' if ok else 'no')} |")
-    nmax = max(solver) if solver else None
-    s1024 = solver.get(1024)
-    for kk in (1, 2):
-        r = split.get((1024, kk))
-        if r:
-            target(f"pressure solve (assembly+ksp) at N=1024 < 0.5 s per step, {kk} rank(s)",
-                   f"{r['ksp']:.2f} s ksp + {r['assembly']:.2f} s assembly", r["ksp"] + r["assembly"] < 0.5)
-    target("pressure solve >= 10x faster than spsolve (N=1024, setup included)",
-           f"{s1024['spsolve'] / s1024['petsc_setup_solve']:.1f}x (re-solve {s1024['spsolve'] / s1024['petsc_resolve']:.1f}x)"
-           if s1024 else f"largest N measured: {nmax}",
-           s1024['spsolve'] / s1024['petsc_setup_solve'] >= 10 if s1024 else None)
-    r2 = split.get((1024, 2))
-    target("coupled step at N=1024 < 1.5 s on 2 ranks", f"{r2['total']:.2f} s" if r2 else "-",
-           r2["total"] < 1.5 if r2 else None)
-    for n in sizes:
-        if n >= 512 and (n, 1) in split and (n, 2) in split:
-            s = split[(n, 1)]["total"] / split[(n, 2)]["total"]
-            target(f"2 ranks >= 1.6x faster than 1 at N={n}", f"{s:.2f}x", s >= 1.6)
-    if r2 or (1024, 1) in split:
-        rr = r2 or split[(1024, 1)]
-        target(f"<= 2 KB memory per pore at N=1024 (all ranks, {rr['ranks']} rank(s))",
-               f"{rr['rss'] / 1024**2:.0f} B/pore",
-               rr["rss"] / 1024**2 <= 2048)
-    late = restart_memory(args.mid_run) if not args.quick else None
-    if late:
-        target(f"<= 2 KB memory per pore at N={late['n']} late in the real run (all ranks, {late['ranks']} "
-               f"rank(s), {late['steps']} steps restarted from its step {late['step']}, the restart included)",
-               f"{late['rss'] / late['n'] ** 2:.0f} B/pore", late["rss"] / late["n"] ** 2 <= 2048)
-    ref = [r for r in perc if r["n"] == 50 and r["rule"] == "event"]
-    target("reference case (50x50) to percolation < 20 s (2 ranks)",
-           f"{ref[0]['wall']:.1f} s ({ref[0]['steps']} steps)" if ref else "-",
-           ref[0]["wall"] < 20 if ref else None)
-    target("reference case (50x50) to percolation < 3 s (1 rank)",
-           f"{ref1['wall']:.1f} s ({ref1['steps']} steps, {1e3 * ref1['wall'] / ref1['steps']:.1f} ms per step)"
-           if ref1 else "-", ref1["wall"] < 3 if ref1 else None)
-    if large:
-        target(f"coupled {large['n']}x{large['n']} to percolation < 30 min on 2 ranks (measured whole run, "
-               f"{large['parts']} parts: docs/large-domain.md)",
-               f"{large['wall'] / 60:.0f} min ({large['steps']} steps{'' if large['percolated'] else ', not yet percolated'})",
-               large["wall"] < 1800 if large["percolated"] else None)
-    for rule in ("batched", "event"):
-        e = est.get(rule)
-        if e:
-            # Only steps x the measured N = 1024 step counts: the wall-time fit of small lattices is
-            # dominated by per-step Python overhead and extrapolates far too low.
-            w = e.get("wall_step")
-            target(f"coupled 1024x1024 to percolation < 2 h on 2 ranks ({rule} step; estimate, not run)",
-                   f"~{w / 3600:.2g} h ({e['steps']:.3g} steps x measured step cost)" if w
-                   else f"wall-time fit only: ~{e['wall_fit'] / 3600:.2g} h", w < 7200 if w else None)
-    mid = large_run(args.mid_run)
-    if mid:
-        name = (f"coupled {mid['n']}x{mid['n']} to percolation < 2 h on 2 ranks (the real run, "
-                f"{os.path.relpath(args.mid_run, ROOT)})")
-        if mid["percolated"]:
-            target(name, f"{mid['wall'] / 3600:.2g} h ({mid['steps']} steps, whole run)", mid["wall"] < 7200)
-        else:
-            m = middle_window(mid, large) if large and large["percolated"] else None
-            if m and m["reached"]:
-                a, b = m["window"]
-                target(name, f"~{m['whole_run'] / 3600:.2g} h: steps {a}-{b}, around the middle of the "
-                             f"~{m['total']:.3g} steps projected from the N = {large['n']} run, "
-                             f"{m['per_step']:.2f} s per step (own wall time); the run is at step {mid['steps']}",
-                       m["whole_run"] < 7200)
-            else:
-                where = (f"; its middle, steps {m['window'][0]}-{m['window'][1]} of ~{m['total']:.3g} projected "
-                         f"from the N = {large['n']} run, not reached yet") if m else ""
-                target(name, f"in progress at step {mid['steps']}, S = {mid['saturation']:.3f} (own wall time "
-                             f"{mid['wall'] / 3600:.1f} h){where}", None)
-    small = large_run(args.small_run) if large and large["percolated"] else None
-    if small and small["percolated"]:
-        # The method's own check: the same estimate for the large run, which did finish.
-        m = middle_window(large, small)
-        if m and m["reached"]:
-            a, b = m["window"]
-            cost = m["per_step"] / (large["wall"] / large["steps"])
-            emit()
-            emit(f"The estimate from the middle, checked on the N = {large['n']} run, which finished: its total "
-                 f"projected from the N = {small['n']} run, {m['total']:.0f} steps (it took {large['steps']}: "
-                 f"x {m['total'] / large['steps']:.2f}), its steps {a}-{b} at {m['per_step']:.2f} s per step "
-                 f"(its average {large['wall'] / large['steps']:.2f} s: x {cost:.2f}), {m['whole_run'] / 3600:.2f} h "
-                 f"against the {large['wall'] / 3600:.2f} h it took (x {m['whole_run'] / large['wall']:.2f}).")
-    emit()
-    load1 = os.getloadavg()
-    emit(f"Total wall time of this benchmark: {time.perf_counter() - t_start:.0f} s; load average at "
-         f"the end {load1[0]:.2f} / {load1[1]:.2f} / {load1[2]:.2f}.")
-    emit()
-    emit("Notes written by hand on these figures (what made the step faster, where the targets stand, "
-         "how far this machine's timings spread): [performance-notes.md](performance-notes.md).")
-    print(f"wrote {args.out}")
+    m = load_json(args.from_json) if args.from_json else measure(args)
+    lines = render(m, os.path.join(os.path.dirname(os.path.abspath(args.out)), "figures"))
+    print("\n".join(lines))
+    write_doc(args.out, lines)
 
 
 if __name__ == "__main__":

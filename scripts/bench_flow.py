@@ -100,20 +100,7 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     sim = Simulation(cfg, Lattice(cfg))
     controller = Controller(sim)
 
-    # Time the mechanics part of the step (SNES + aperture update) and log it in its own stage.
-    deform_time = [0.0]
-    deform = sim._deform
-
-    def timed_deform(k):
-        stage.push()
-        t = time.perf_counter()
-        try:
-            deform(k)
-        finally:
-            deform_time[0] += time.perf_counter() - t
-            stage.pop()
-    sim._deform = timed_deform
-
+    deform_time = time_deform(sim, stage)
     controller.run(steps=warmup)
     t_setup = time.perf_counter() - t_setup
 
@@ -139,20 +126,45 @@ def worker(n: int, steps: int, warmup: int, rigid: bool, petsc_args: list[str], 
     wall = comm.allreduce(wall, op=MPI.MAX)
 
     if comm.rank == 0:
-        ser = controller.series
-        row = {k: float(v) / steps for k, v in zip(names, phase)}
-        row["mech"] = float(phase[len(names)]) / steps
-        row.update({f"n_{k}": float(v) / steps for k, v in zip(COUNTS, phase[len(names) + 1:])})
-        row.update(n=n, ranks=comm.size, steps=steps, total=wall / steps, setup_s=t_setup, rigid=rigid,
-                   as_it=float(np.mean(ser["active_set_iterations"][-steps:])),
-                   ksp_it=float(np.mean(ser["flow_iterations"][-steps:])),
-                   newton_it=float(np.mean(ser["mech_iterations"][-steps:])),
-                   mech_ksp_it=float(np.mean(ser["mech_ksp_iterations"][-steps:])),
-                   filled=float(np.mean(np.diff(ser["n_full"][-steps - 1:]))), pc=sim.flow.pc_type,
-                   pc_setups=sim.flow.pc_setups,
-                   percolated=bool(sim.state.percolated))
+        row = result_row(sim, controller.series, names, phase, steps)
+        row.update(n=n, ranks=comm.size, steps=steps, total=wall / steps, setup_s=t_setup, rigid=rigid)
         print(TAG + json.dumps(row), flush=True)
     return sim
+
+
+def time_deform(sim, stage) -> list[float]:
+    """Time the mechanics part of the step (``Simulation._deform``: SNES + aperture update) and log
+    it in its own PETSc stage; returns the one-element list that accumulates its wall time [s]."""
+    deform_time = [0.0]
+    deform = sim._deform
+
+    def timed_deform(k):
+        stage.push()
+        t = time.perf_counter()
+        try:
+            deform(k)
+        finally:
+            deform_time[0] += time.perf_counter() - t
+            stage.pop()
+    sim._deform = timed_deform
+    return deform_time
+
+
+def result_row(sim, ser: dict, names: dict, phase, steps: int) -> dict:
+    """The JSON row of the timed steps: event times [s per step] (maximum over ranks), event
+    counts per step, and the iteration counts per step from the series."""
+    import numpy as np
+    row = {k: float(v) / steps for k, v in zip(names, phase)}
+    row["mech"] = float(phase[len(names)]) / steps
+    row.update({f"n_{k}": float(v) / steps for k, v in zip(COUNTS, phase[len(names) + 1:])})
+    row.update(as_it=float(np.mean(ser["active_set_iterations"][-steps:])),
+               ksp_it=float(np.mean(ser["flow_iterations"][-steps:])),
+               newton_it=float(np.mean(ser["mech_iterations"][-steps:])),
+               mech_ksp_it=float(np.mean(ser["mech_ksp_iterations"][-steps:])),
+               filled=float(np.mean(np.diff(ser["n_full"][-steps - 1:]))), pc=sim.flow.pc_type,
+               pc_setups=sim.flow.pc_setups,
+               percolated=bool(sim.state.percolated))
+    return row
 
 
 def run_case(n: int, k: int, args, petsc_args: list[str]) -> dict | None:

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from _common import MPIRUN, ROOT, cli_cmd, log, markdown_table, read_run, run as run_cmd, write_doc
+from _common import MPIRUN, ROOT, cli_cmd, log, markdown_table, pyplot, read_run, run as run_cmd, write_doc
 
 
 def percolated(directory) -> bool:
@@ -93,13 +93,6 @@ def parts_of(log_path: str) -> list[tuple[str, str]]:
 A = 1e-3                # grain radius a of runs/reference.toml [m]; the grain spacing l is 2 a
 
 
-def _pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def figures(run: dict, n: int, out: str) -> list[str]:
     """The largest run at percolation: saturation on the deformed lattice, displacement and aperture
     change, and its series; the paths of the three PNGs written into ``out``."""
@@ -114,7 +107,7 @@ def figures(run: dict, n: int, out: str) -> list[str]:
 
 
 def _deformation_figure(run: dict, n: int, disp, out: str) -> str:
-    plt = _pyplot()
+    plt = pyplot()
     f, f0 = run["final"], run["initial"]
     l, mm = 2 * A, 1e3
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained")
@@ -144,7 +137,7 @@ def _deformation_figure(run: dict, n: int, disp, out: str) -> str:
 
 
 def _series_figure(run: dict, n: int, out: str) -> str:
-    plt = _pyplot()
+    plt = pyplot()
     s = run["series"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), layout="constrained")
     q = run["config"]["injection"]["rate"]            # [m^3/s]
@@ -166,7 +159,7 @@ def _series_figure(run: dict, n: int, out: str) -> str:
 
 def size_figure(runs: dict, out: str) -> str:
     """Saturation and P_in at percolation, largest displacement and contraction against N."""
-    plt = _pyplot()
+    plt = pyplot()
     ns = sorted(runs)
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), layout="constrained")
     sat = [runs[n]["series"]["saturation"][-1] for n in ns]

@@ -3,6 +3,7 @@
     /usr/bin/python3 scripts/phase_diagram.py                # N = 128, 3 seeds, 2 ranks
     /usr/bin/python3 scripts/phase_diagram.py --n 64 --seeds 1 --np 2 --work output/phase
     /usr/bin/python3 scripts/phase_diagram.py --doc-only     # redo the document from the sweeps
+    /usr/bin/python3 scripts/phase_diagram.py --from-json output/phase/phase_diagram.json   # from the numbers
 
 1. Rigid lattice (runs/rigid.toml), a Lenormand-style map over log10 Ca x log10 M, the viscosity
    ratio M = mu_in / mu_def from 1e-2 to 1e2 (mu_def = 1 mPa s) and the capillary number
@@ -18,40 +19,40 @@
    the drop of P_in against the rigid lattice, and the patterns, ordered by the ratio of the typical
    capillary entry pressure 4 sigma / a to sigma0.
 Sweeps continue where they stopped (`--reuse` is the default; `--fresh` starts them again).
+
+The numbers the document reports are measured from the sweeps into ``WORK/phase_diagram.json``
+(the figures are drawn from the runs at the same time); the document is written from that file
+alone, so that ``--from-json`` writes it again without the runs.
 """
 from __future__ import annotations
 
 import argparse
 import heapq
+import math
 import os
 import shutil
 import subprocess
 import sys
 import time
 
-import h5py
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices  # noqa: E402
-from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension  # noqa: E402
-from hmpnm_petsc.jobs.sweep_store import read_summary  # noqa: E402
+from _common import (ROOT, late_mean_p_in, load_json, log, markdown_table, pyplot, read_run, run_sweep, save_json,
+                     sweep_rows, write_doc)                      # (puts the repository root on sys.path)
+from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices
+from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension
 
-PY = os.path.join(ROOT, ".venv", "bin", "python") if os.path.exists(os.path.join(ROOT, ".venv")) else sys.executable
 LOG_CA = (-10, -9, -8, -7, -6)      # at N = 128: capillary (-10) to viscous dominated (-6)
 LOG_M = (-2, -1, 0, 1, 2)
 SIGMA0 = (100.0, 200.0, 400.0, 1000.0, 3000.0)     # Pa
 MODULI = (5.0e4, 5.0e5)                             # Pa
 A, SIGMA, MU_DEF, LAMBDA = 1.0e-3, 0.045, 1.0e-3, 0.3
+P_C = 4 * SIGMA / A     # entry pressure of a throat of the mean radius a/2 [Pa]
+RIGID = os.path.join(ROOT, "runs", "rigid.toml")
 
 
-def log(msg):
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def sweep(name: str, body: str, work: str, np_: int, fresh: bool) -> dict:
-    """Run one sweep (continuing it if it exists); returns {case: row} of its summary."""
+def sweep(name: str, body: str, work: str, np_: int, fresh: bool) -> tuple[str, list[dict]]:
+    """Run one sweep (continuing it if it exists); returns its directory and the rows of its summary."""
     out = os.path.join(work, name)
     if fresh:
         shutil.rmtree(out, ignore_errors=True)
@@ -61,39 +62,47 @@ def sweep(name: str, body: str, work: str, np_: int, fresh: bool) -> dict:
         shutil.rmtree(out, ignore_errors=True)
     with open(path, "w") as fh:
         fh.write(body)
-    cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-n", str(np_), PY, "-m", "hmpnm_petsc.cli",
-           "sweep", path, "--output", out]
-    log(f"{name}: {' '.join(cmd[3:])}")
     t = time.perf_counter()
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("OMPI_", "PMIX_"))}   # never nested
-    code = subprocess.call(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, env=env)
+    code = run_sweep(path, out, np_, stdout=subprocess.DEVNULL).returncode
     took = time.perf_counter() - t
     log(f"{name}: exit {code} after {took:.0f} s")
     # The time the sweeps took, kept beside them, so that a --doc-only run still reports it.
     times_path = os.path.join(work, "times.json")
-    import json
-    times = json.load(open(times_path)) if os.path.exists(times_path) else {}
+    times = load_json(times_path) if os.path.exists(times_path) else {}
     if took > 5 or name not in times:
         times[name] = times.get(name, 0.0) + took if took > 5 else took
-    with open(times_path, "w") as fh:
-        json.dump(times, fh)
+    save_json(times_path, times)
     if code not in (0, 3):                     # 3: some case failed, which is a result here
         sys.exit(f"sweep {name} stopped (exit {code}); run the script again to continue it")
-    _, rows = read_summary(os.path.join(out, "summary.csv"))
-    return out, rows
+    return out, sweep_rows(out)
 
 
 # ------------------------------------------------------------------ 1. the rigid map
+def capillary_number(n: int, mu_in: float, rate: float) -> float:
+    """Ca of a case of the rigid map (Config.capillary_number of runs/rigid.toml with the map's
+    settings: N, mu_in [Pa s], q [m^3/s])."""
+    from hmpnm_petsc.core.config import Config
+    return Config.load(RIGID, [f"lattice.n={n}", f"fluids.mu_in={mu_in!r}", f"injection.rate={rate!r}",
+                               f"fluids.mu_def={MU_DEF!r}", f"fluids.ift={SIGMA!r}"]).capillary_number
+
+
 def rigid_body(n: int, seeds) -> str:
+    """The sweep file of the rigid map: log10 M x log10 Ca, zipped, times the seeds."""
     l, t = 2 * A, 2 * A
-    mus, rates, labels = [], [], []
+    mus, rates = [], []
     for lm in LOG_M:
         for lc in LOG_CA:
             mu = MU_DEF * 10.0 ** lm
+            # Ca is linear in q: q = Ca sigma N^2 l t / mu_in, written out in the operation order the
+            # existing sweep files were written with (a sweep whose file changes is started again);
+            # checked against the configuration's own definition.
+            rate = 10.0 ** lc * SIGMA * n * n * l * t / mu
+            if not math.isclose(capillary_number(n, mu, rate), 10.0 ** lc, rel_tol=1e-9):
+                raise RuntimeError(f"q = {rate!r} does not give Ca = 1e{lc} under runs/rigid.toml's geometry")
             mus.append(mu)
-            rates.append(10.0 ** lc * SIGMA * n * n * l * t / mu)
+            rates.append(rate)
     return (f'# written by scripts/phase_diagram.py: log10 M in {LOG_M} x log10 Ca in {LOG_CA}\n'
-            f'base = "{os.path.join(ROOT, "runs", "rigid.toml")}"\nranks_per_case = 1\nzip = true\n'
+            f'base = "{RIGID}"\nranks_per_case = 1\nzip = true\n'
             f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
             f'"fluids.mu_def" = {MU_DEF!r}\n"fluids.ift" = {SIGMA!r}\n"lattice.disorder" = {LAMBDA!r}\n'
             f'"run.step_rule" = "batched"\n[vary]\n'
@@ -102,8 +111,8 @@ def rigid_body(n: int, seeds) -> str:
 
 
 def final_pattern(directory: str) -> np.ndarray:
-    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
-        return h5["fields/final/saturation"][:]
+    """The saturation field of a run's last state (N x N)."""
+    return read_run(directory, series=False, fields=("final",))["final"]["saturation"]
 
 
 # ------------------------------------------------------------------ 2. invasion percolation on the same lattice
@@ -162,11 +171,18 @@ def deformable_body(n: int, seeds) -> str:
             f'"mechanics.modulus" = [{", ".join(repr(e) for e in MODULI)}]\n')
 
 
+def deformable_rigid_body(n: int, seeds) -> str:
+    return (f'# written by scripts/phase_diagram.py: the rigid counterpart of the deformable map\n'
+            f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"\nranks_per_case = 1\n'
+            f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
+            f'"mechanics.enabled" = false\n')
+
+
 def opened_contacts(directory: str, n: int) -> tuple[int, float]:
     """Open contacts (h <= 0) of the final state and the largest distance of one from the lattice
     centre, in units of the half-width N a (0 when none is open)."""
-    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
-        hx, hy = h5["fields/final/contraction_x"][:], h5["fields/final/contraction_y"][:]
+    final = read_run(directory, series=False, fields=("final",))["final"]
+    hx, hy = final["contraction_x"], final["contraction_y"]
     jx, ix = np.nonzero(hx <= 0)          # spring G(i,j)-G(i+1,j): midpoint ((i + 1/2) l, j l)
     jy, iy = np.nonzero(hy <= 0)
     x = np.concatenate([ix + 0.5, iy]) * 2 * A - n * A
@@ -175,13 +191,100 @@ def opened_contacts(directory: str, n: int) -> tuple[int, float]:
     return count, float(np.hypot(x, y).max() / (n * A)) if count else 0.0
 
 
-def late_mean(directory: str) -> float:
-    with h5py.File(os.path.join(directory, "run.h5"), "r", locking=False) as h5:
-        p = h5["series/p_in"][:]
-    return float(p[len(p) // 2:].mean())
+def late_p_in(directory: str) -> float:
+    """Mean P_in over the second half of the injection of a run [Pa] (late_mean_p_in)."""
+    return late_mean_p_in(read_run(directory)["series"])
 
 
-# ------------------------------------------------------------------ the document
+# ------------------------------------------------------------------ measuring
+def measure_references(n: int, seeds) -> tuple[dict, dict]:
+    """Invasion percolation with and without trapping on each seed's network: (saturation, D box
+    counting, D mass-radius) per seed, and the invaded masks with trapping by seed."""
+    ip = {"trapping": [], "no_trapping": []}
+    masks = {}
+    for s in seeds:
+        for trap in (True, False):
+            m = invasion_percolation(n, s, trap)
+            ip["trapping" if trap else "no_trapping"].append(
+                [float(m.sum() / n / n), box_counting_dimension(m), mass_radius_dimension(m)])
+            if trap:
+                masks[s] = m
+    return ip, masks
+
+
+def measure_rigid(n: int, rows: list[dict], rigid_dir: str, ip_masks: dict) -> list[dict]:
+    """One entry per cell of the rigid map, in the order of the sweep's rows: log10 M and log10 Ca
+    (``lm``, ``lc``), per finished seed (``seeds``) the saturation at percolation, D box counting and
+    mass-radius, the Jaccard index with invasion percolation with trapping and the run directory;
+    ``failed`` the runs that did not finish."""
+    cells = {}
+    for row in rows:
+        mu, q = float(row["fluids.mu_in"]), float(row["injection.rate"])
+        lm = int(round(np.log10(mu / MU_DEF)))
+        lc = int(round(np.log10(capillary_number(n, mu, q))))
+        cell = cells.setdefault((lm, lc), {"lm": lm, "lc": lc, "seeds": [], "sat": [], "d": [], "dmr": [], "jac": [],
+                                           "dirs": [], "failed": 0})
+        if row["status"] != "finished" or not row["saturation_at_percolation"]:
+            cell["failed"] += 1
+            continue
+        directory = os.path.join(rigid_dir, row["directory"])
+        S = invaded(final_pattern(directory))
+        seed = int(row["lattice.seed"])
+        cell["seeds"].append(seed)
+        cell["sat"].append(float(row["saturation_at_percolation"]))
+        cell["d"].append(box_counting_dimension(S))
+        cell["dmr"].append(mass_radius_dimension(S))
+        cell["jac"].append(float((S & ip_masks[seed]).sum() / (S | ip_masks[seed]).sum()))
+        cell["dirs"].append(directory)
+    return list(cells.values())
+
+
+def measure_deformable(n_def: int, def_rows: list[dict], def_dir: str, rigid_of_def) -> dict:
+    """The deformable map: one entry per run (sigma0 [Pa], E* [Pa], seed, status; finished: the
+    saturation, open contacts at the end and at most, their extent, the late mean P_in [Pa], the
+    directory), the rigid counterpart's late mean P_in per seed, and why the failed runs failed."""
+    entries = []
+    for row in def_rows:
+        directory = os.path.join(def_dir, row["directory"])
+        s0, e = float(row["mechanics.confining_stress"]), float(row["mechanics.modulus"])
+        entry = {"sigma0": s0, "E": e, "seed": int(row["lattice.seed"]), "status": row["status"]}
+        if row["status"] == "finished" and os.path.exists(os.path.join(directory, "run.h5")):
+            count, extent = opened_contacts(directory, n_def)
+            entry.update(sat=float(row["saturation_at_percolation"] or "nan"), open=count, extent=extent,
+                         max_open=int(row["max_open_contacts"] or 0), late=late_p_in(directory), dir=directory)
+        entries.append(entry)
+    rig_out, rig_rows = rigid_of_def
+    rigid_late = [[int(row["lattice.seed"]), late_p_in(os.path.join(rig_out, row["directory"]))] for row in rig_rows]
+    return {"runs": entries, "rigid_late": rigid_late, "failures": failure_reasons(def_rows, def_dir)}
+
+
+def failure_reasons(def_rows: list[dict], def_dir: str) -> list[list[str]]:
+    """[kind, where] of every failed run of the deformable map, from its status.json."""
+    out = []
+    for row in def_rows:
+        if row["status"] == "failed":
+            message = load_json(os.path.join(def_dir, row["directory"], "status.json")).get("message", "")
+            kind = ("a floating chain segment (grains cut loose by open contacts: the fracture outgrows the "
+                    "small-displacement model)" if "floating chain segment" in message else
+                    "Newton not converging (many contacts at the kink between Hertz and the open-contact floor)"
+                    if "DIVERGED" in message else message[:80])
+            step = message.split(" at step ")[1].split(":")[0] if " at step " in message else "?"
+            out.append([kind, f"sigma0 = {float(row['mechanics.confining_stress']):.0f} Pa, "
+                              f"E* = {float(row['mechanics.modulus']):.0e} Pa, seed {row['lattice.seed']}, step {step}"])
+    return out
+
+
+def measure(args, sweeps: dict, wall: float) -> dict:
+    """Every number of the document, from the three sweeps (``sweeps``: name -> (directory, rows))."""
+    ip, masks = measure_references(args.n, args.seeds)
+    rigid_dir, rigid_rows = sweeps["rigid_map"]
+    def_dir, def_rows = sweeps["deformable_map"]
+    return {"n": args.n, "n_deformable": args.n_deformable, "seeds": list(args.seeds), "wall": wall,
+            "date": time.strftime("%Y-%m-%d"), "ip": ip, "cells": measure_rigid(args.n, rigid_rows, rigid_dir, masks),
+            "deformable": measure_deformable(args.n_deformable, def_rows, def_dir, sweeps["deformable_rigid"])}
+
+
+# ------------------------------------------------------------------ checking
 def classify(log_m: int, jaccard: float, sat: float, sat_ip: float) -> str:
     """Regime of a cell.  Capillary fingering (CF) where the invaded set is that of invasion
     percolation with trapping on the same network (mean Jaccard index >= 0.5): found, not assumed.
@@ -197,48 +300,38 @@ def classify(log_m: int, jaccard: float, sat: float, sat_ip: float) -> str:
     return "x"
 
 
-def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_dir, rigid_of_def, wall):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    figdir = os.path.join(os.path.dirname(doc), "figures")
+def rigid_map(m: dict) -> tuple[dict, dict, dict]:
+    """From the measurements: the cells by (log10 M, log10 Ca), the mean of the references with
+    trapping (True) and without (False), and the regime of every cell with a finished run."""
+    cells = {(c["lm"], c["lc"]): c for c in m["cells"]}
+    ip_mean = {True: np.array(m["ip"]["trapping"], dtype=float).mean(axis=0),
+               False: np.array(m["ip"]["no_trapping"], dtype=float).mean(axis=0)}
+    regime = {k: classify(k[0], np.mean(c["jac"]), np.mean(c["sat"]), ip_mean[True][0])
+              for k, c in cells.items() if c["sat"]}
+    return cells, ip_mean, regime
+
+
+# ------------------------------------------------------------------ figures (from the runs)
+def figures(m: dict, figdir: str) -> None:
+    """phase_map.png, phase_corners.png and phase_fracturing.png (when a deformable run finished)
+    in ``figdir``, from the measurements and the runs they name."""
     os.makedirs(figdir, exist_ok=True)
-    rel = lambda p: os.path.relpath(p, os.path.dirname(doc))
-    # ---- rigid map
-    ip = {True: [], False: []}
-    ip_masks = {}
-    for s in seeds:
-        for trap in (True, False):
-            m = invasion_percolation(n, s, trap)
-            ip[trap].append((m.sum() / n / n, box_counting_dimension(m), mass_radius_dimension(m)))
-            if trap:
-                ip_masks[s] = m
-    ip_mean = {k: np.array(v, dtype=float).mean(axis=0) for k, v in ip.items()}
-    cells = {}
-    for row in rigid_rows:
-        mu, q = float(row["fluids.mu_in"]), float(row["injection.rate"])
-        lm = int(round(np.log10(mu / MU_DEF)))
-        lc = int(round(np.log10(mu * q / (SIGMA * n * n * 4 * A * A))))
-        cell = cells.setdefault((lm, lc), {"sat": [], "d": [], "dmr": [], "jac": [], "dirs": {}, "failed": 0})
-        if row["status"] != "finished" or not row["saturation_at_percolation"]:
-            cell["failed"] += 1
-            continue
-        directory = os.path.join(rigid_dir, row["directory"])
-        S = invaded(final_pattern(directory))
-        seed = int(row["lattice.seed"])
-        cell["sat"].append(float(row["saturation_at_percolation"]))
-        cell["d"].append(box_counting_dimension(S))
-        cell["dmr"].append(mass_radius_dimension(S))
-        cell["jac"].append(float((S & ip_masks[seed]).sum() / (S | ip_masks[seed]).sum()))
-        cell["dirs"][seed] = directory
+    cells, _, regime = rigid_map(m)
+    map_figure(m, cells, regime, os.path.join(figdir, "phase_map.png"))
+    corner_figure(m, cells, os.path.join(figdir, "phase_corners.png"))
+    ok = [e for e in m["deformable"]["runs"] if "sat" in e]
+    if ok:
+        fracturing_figure(ok, os.path.join(figdir, "phase_fracturing.png"))
+
+
+def map_figure(m: dict, cells: dict, regime: dict, path: str) -> None:
+    plt = pyplot()
     grid_s = np.full((len(LOG_CA), len(LOG_M)), np.nan)
     grid_d = np.full_like(grid_s, np.nan)
-    regime = {}
     for (lm, lc), c in cells.items():
         if c["sat"]:
-            a, b = LOG_CA.index(lc), LOG_M.index(lm)
-            grid_s[a, b], grid_d[a, b] = np.mean(c["sat"]), np.mean(c["d"])
-            regime[(lm, lc)] = classify(lm, np.mean(c["jac"]), grid_s[a, b], ip_mean[True][0])
+            grid_s[LOG_CA.index(lc), LOG_M.index(lm)] = np.mean(c["sat"])
+            grid_d[LOG_CA.index(lc), LOG_M.index(lm)] = np.mean(c["d"])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), layout="constrained")
     for ax, grid, label in ((axes[0], grid_s, "saturation at percolation"), (axes[1], grid_d, "fractal dimension (box counting)")):
         im = ax.imshow(grid, origin="lower", cmap="viridis", aspect="auto",
@@ -249,47 +342,56 @@ def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_di
             ax.text(lm, lc, f"{v:.2f}\n{r}", ha="center", va="center", fontsize=7, color="w")
         ax.set_xlabel("log10 M")
         ax.set_ylabel("log10 Ca")
-        ax.set_title(f"{label}, mean of {len(seeds)} seeds, N = {n}", fontsize=9)
-    map_png = os.path.join(figdir, "phase_map.png")
-    fig.savefig(map_png, dpi=110)
+        ax.set_title(f"{label}, mean of {len(m['seeds'])} seeds, N = {m['n']}", fontsize=9)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def corner_figure(m: dict, cells: dict, path: str) -> None:
+    """The patterns of the map's four corners (lowest seed) and invasion percolation (first seed)."""
+    plt = pyplot()
     corners = [(LOG_M[0], LOG_CA[-1]), (LOG_M[-1], LOG_CA[-1]), (LOG_M[0], LOG_CA[0]), (LOG_M[-1], LOG_CA[0])]
     fig, axes = plt.subplots(1, 6, figsize=(16, 3.0), layout="constrained")
     for ax, (lm, lc) in zip(axes, corners):
-        d = cells.get((lm, lc), {}).get("dirs", {})
-        if d:
-            ax.imshow(final_pattern(d[min(d)]), origin="lower", cmap="Blues", vmin=0, vmax=1)
+        c = cells.get((lm, lc))
+        if c and c["dirs"]:
+            ax.imshow(final_pattern(c["dirs"][c["seeds"].index(min(c["seeds"]))]), origin="lower", cmap="Blues",
+                      vmin=0, vmax=1)
         ax.set_title(f"log M = {lm}, log Ca = {lc}", fontsize=8)
     for ax, trap in zip(axes[4:], (True, False)):
-        ax.imshow(invasion_percolation(n, seeds[0], trap), origin="lower", cmap="Blues", vmin=0, vmax=1)
+        ax.imshow(invasion_percolation(m["n"], m["seeds"][0], trap), origin="lower", cmap="Blues", vmin=0, vmax=1)
         ax.set_title(f"IP {'with' if trap else 'without'} trapping", fontsize=8)
     for ax in axes:
         ax.set_xticks([])
         ax.set_yticks([])
-    corner_png = os.path.join(figdir, "phase_corners.png")
-    fig.savefig(corner_png, dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
-    # ---- deformable map
-    rigid_late = {}
-    rows_def = []
-    for row in def_rows:
-        directory = os.path.join(def_dir, row["directory"])
-        s0, e = float(row["mechanics.confining_stress"]), float(row["mechanics.modulus"])
-        entry = {"sigma0": s0, "E": e, "seed": int(row["lattice.seed"]), "status": row["status"]}
-        if row["status"] == "finished" and os.path.exists(os.path.join(directory, "run.h5")):
-            count, extent = opened_contacts(directory, n_def)
-            entry.update(sat=float(row["saturation_at_percolation"] or "nan"), open=count, extent=extent,
-                         max_open=int(row["max_open_contacts"] or 0), late=late_mean(directory), dir=directory)
-        rows_def.append(entry)
-    rig_out, rig_rows = rigid_of_def
-    for row in rig_rows:
-        rigid_late[int(row["lattice.seed"])] = late_mean(os.path.join(rig_out, row["directory"]))
 
+def fracturing_figure(ok: list[dict], path: str) -> None:
+    """The deformable map's patterns over sigma0 at the softer modulus (first finished seed)."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(SIGMA0), figsize=(3 * len(SIGMA0), 3.0), layout="constrained")
+    for ax, s0 in zip(axes, sorted(SIGMA0)):
+        pick = [e for e in ok if e["sigma0"] == s0 and e["E"] == MODULI[0]]
+        if pick:
+            ax.imshow(final_pattern(pick[0]["dir"]), origin="lower", cmap="Blues", vmin=0, vmax=1)
+        ax.set_title(f"sigma0 = {s0:.0f} Pa (Pc/sigma0 = {P_C / s0:.2f})", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------ the document (from the measurements)
+def document(m: dict, doc: str) -> list[str]:
+    """docs/phase-diagram.md from the measurements alone (the figures are referenced beside ``doc``)."""
+    n, seeds = m["n"], m["seeds"]
+    rel = lambda name: os.path.relpath(os.path.join(os.path.dirname(doc), "figures", name), os.path.dirname(doc))
     lines = [
         "# Phase diagram",
         "",
-        f"Generated by `scripts/phase_diagram.py --n {n}` ({time.strftime('%Y-%m-%d')}; the sweeps took {wall / 60:.0f} "
+        f"Generated by `scripts/phase_diagram.py --n {n}` ({m['date']}; the sweeps took {m['wall'] / 60:.0f} "
         "minutes on the 2 cores of this project's machine, which other work shared part of the time; every run "
         "through `hmpnm sweep`). Every number below is computed "
         "by the script from the runs.",
@@ -302,13 +404,20 @@ def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_di
         "fractal dimension of the invaded pattern (box counting over boxes of 2 to N/8 pores, docs/model.md "
         "section 12), and the regime it is classified as (below).",
         "",
-        f"![phase map]({rel(map_png)})",
+        f"![phase map]({rel('phase_map.png')})",
         "",
-        f"![patterns at the corners and invasion percolation]({rel(corner_png)})",
+        f"![patterns at the corners and invasion percolation]({rel('phase_corners.png')})",
         "",
-        "| log10 M | log10 Ca | saturation (mean +- std) | D box counting | D mass-radius | Jaccard with IP | regime | failed runs |",
-        "|---|---|---|---|---|---|---|---|",
     ]
+    cells, ip_mean, regime = rigid_map(m)
+    lines += rigid_table(cells, regime)
+    lines += rigid_discussion(n, cells, ip_mean, regime)
+    lines += deformable_section(m, rel)
+    return lines
+
+
+def rigid_table(cells: dict, regime: dict) -> list[str]:
+    rows = []
     for lm in LOG_M:
         for lc in LOG_CA:
             c = cells.get((lm, lc))
@@ -316,18 +425,21 @@ def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_di
                 continue
             if c["sat"]:
                 sd = np.std(c["sat"], ddof=1) if len(c["sat"]) > 1 else 0.0
-                lines.append(f"| {lm} | {lc} | {np.mean(c['sat']):.3f} +- {sd:.3f} | {np.mean(c['d']):.3f} | "
-                             f"{np.mean(c['dmr']):.3f} | {np.mean(c['jac']):.2f} | {regime[(lm, lc)]} | {c['failed']} |")
+                rows.append([lm, lc, f"{np.mean(c['sat']):.3f} +- {sd:.3f}", f"{np.mean(c['d']):.3f}",
+                             f"{np.mean(c['dmr']):.3f}", f"{np.mean(c['jac']):.2f}", regime[(lm, lc)], c["failed"]])
             else:
-                lines.append(f"| {lm} | {lc} | - | - | - | - | - | {c['failed']} |")
+                rows.append([lm, lc, "-", "-", "-", "-", "-", c["failed"]])
+    return markdown_table(["log10 M", "log10 Ca", "saturation (mean +- std)", "D box counting", "D mass-radius",
+                           "Jaccard with IP", "regime", "failed runs"], rows)
+
+
+def rigid_discussion(n: int, cells: dict, ip_mean: dict, regime: dict) -> list[str]:
+    """The regimes, the references on the same lattices and what each regime's cells give."""
     tp, ntp = ip_mean[True], ip_mean[False]
-    jaccard = []
-    lowest = cells.get((0, LOG_CA[0]), {}).get("dirs", {})
-    for s_, directory in sorted(lowest.items()):
-        model, ref = invaded(final_pattern(directory)), invasion_percolation(n, s_, True)
-        jaccard.append((s_, (model & ref).sum() / (model | ref).sum()))
+    lowest = cells.get((0, LOG_CA[0]))
+    jaccard = sorted(zip(lowest["seeds"], lowest["jac"])) if lowest else []
     counts = {r: sum(v == r for v in regime.values()) for r in ("CF", "VF", "SD", "x")}
-    lines += [
+    lines = [
         "",
         "Regimes: **CF** capillary fingering where the invaded set is that of invasion percolation with "
         "trapping on the same network (mean Jaccard index >= 0.5, found, not assumed); elsewhere viscosity has "
@@ -339,18 +451,26 @@ def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_di
         "",
         "### References on the same lattices",
         "",
-        "| reference | saturation at breakthrough | D box counting | D mass-radius | literature (asymptotic) |",
-        "|---|---|---|---|---|",
-        f"| invasion percolation with trapping | {tp[0]:.3f} | {tp[1]:.3f} | {tp[2]:.3f} | 1.82-1.85 |",
-        f"| invasion percolation without trapping | {ntp[0]:.3f} | {ntp[1]:.3f} | {ntp[2]:.3f} | 1.89 (91/48) |",
-        "| viscous fingering (DLA-like) | | | | 1.6-1.7 |",
-        "| stable displacement | | | | 2 |",
+        *markdown_table(["reference", "saturation at breakthrough", "D box counting", "D mass-radius",
+                         "literature (asymptotic)"],
+                        [["invasion percolation with trapping", f"{tp[0]:.3f}", f"{tp[1]:.3f}", f"{tp[2]:.3f}",
+                          "1.82-1.85"],
+                         ["invasion percolation without trapping", f"{ntp[0]:.3f}", f"{ntp[1]:.3f}", f"{ntp[2]:.3f}",
+                          "1.89 (91/48)"],
+                         ["viscous fingering (DLA-like)", None, None, None, "1.6-1.7"],
+                         ["stable displacement", None, None, None, "2"]]),
         "",
     ]
     if jaccard:
         lines += [f"The capillary limit, pore for pore: at log10 Ca = {LOG_CA[0]}, M = 1 the invaded set of the model "
                   "and that of invasion percolation with trapping on the same network have the Jaccard index "
                   + ", ".join(f"{j:.3f} (seed {s_})" for s_, j in jaccard) + ".", ""]
+    return lines + regime_lines(n, cells, tp, regime)
+
+
+def regime_lines(n: int, cells: dict, tp, regime: dict) -> list[str]:
+    """What the cells of each regime give against invasion percolation and the literature."""
+    lines = []
     cf = [k for k, v in regime.items() if v == "CF"]
     if cf:
         dcf = np.mean([np.mean(cells[k]["d"]) for k in cf])
@@ -373,79 +493,57 @@ def document(work, n, seeds, n_def, doc, rigid_rows, rigid_dir, def_rows, def_di
         lines += [f"Stable displacement: the most compact cells reach D = {dsd:.3f} (-> 2), saturation "
                   f"{max(np.mean(cells[k]['sat']) for k in sd_):.3f} at breakthrough (a compact front that "
                   "touches the outlet ring on its sides first).", ""]
-    lines += [
+    return lines
+
+
+def deformable_section(m: dict, rel) -> list[str]:
+    """Section 2: the deformable map's table, its figure and what opened and what failed."""
+    d = m["deformable"]
+    rigid_late = {seed: late for seed, late in d["rigid_late"]}
+    lines = [
         "## 2. The deformable medium: fingering against fracturing",
         "",
-        f"Reference fluids (M = 10, sigma = 45 mN/m, q = 1e-6 m^3/s), N = {n_def}, seeds {', '.join(map(str, seeds))}, "
+        f"Reference fluids (M = 10, sigma = 45 mN/m, q = 1e-6 m^3/s), N = {m['n_deformable']}, seeds "
+        f"{', '.join(map(str, m['seeds']))}, "
         "over the confining stress sigma0 and the contact modulus E*. The ratio that orders them is "
-        f"P_c / sigma0 with P_c = 4 sigma / a = {4 * SIGMA / A:.0f} Pa, the entry pressure of a throat of the "
+        f"P_c / sigma0 with P_c = 4 sigma / a = {P_C:.0f} Pa, the entry pressure of a throat of the "
         "mean radius a/2: when the capillary pressure at the front exceeds the confining stress, the fluid "
         "pushes the grains apart and contacts open (the onset of fluid-driven fracturing, Holtzman and "
         "Juanes, PRE 2010). 'Extent' is the largest distance of an open contact from the inlet, as a "
         "fraction of the half-width N a; the P_in drop is the mean P_in over the second half of the "
         "injection against the rigid lattice of the same seed.",
         "",
-        "| sigma0 [Pa] | E* [Pa] | P_c / sigma0 | status | saturation | open contacts at the end (max) | extent of open contacts | P_in drop vs rigid |",
-        "|---|---|---|---|---|---|---|---|",
     ]
-    for e in sorted(rows_def, key=lambda r: (r["E"], -r["sigma0"], r["seed"])):
+    rows = []
+    for e in sorted(d["runs"], key=lambda r: (r["E"], -r["sigma0"], r["seed"])):
         if "sat" in e:
             drop = 1 - e["late"] / rigid_late[e["seed"]] if e["seed"] in rigid_late else float("nan")
-            lines.append(f"| {e['sigma0']:.0f} | {e['E']:.0e} | {4 * SIGMA / A / e['sigma0']:.2f} | finished | "
-                         f"{e['sat']:.3f} | {e['open']} ({e['max_open']}) | {e['extent']:.2f} | {100 * drop:.1f} % |")
+            rows.append([f"{e['sigma0']:.0f}", f"{e['E']:.0e}", f"{P_C / e['sigma0']:.2f}", "finished",
+                         f"{e['sat']:.3f}", f"{e['open']} ({e['max_open']})", f"{e['extent']:.2f}", f"{100 * drop:.1f} %"])
         else:
-            lines.append(f"| {e['sigma0']:.0f} | {e['E']:.0e} | {4 * SIGMA / A / e['sigma0']:.2f} | {e['status']} "
-                         "| - | - | - | - |")
-    ok = [e for e in rows_def if "sat" in e]
+            rows.append([f"{e['sigma0']:.0f}", f"{e['E']:.0e}", f"{P_C / e['sigma0']:.2f}", e["status"],
+                         "-", "-", "-", "-"])
+    lines += markdown_table(["sigma0 [Pa]", "E* [Pa]", "P_c / sigma0", "status", "saturation",
+                             "open contacts at the end (max)", "extent of open contacts", "P_in drop vs rigid"], rows)
+    ok = [e for e in d["runs"] if "sat" in e]
     if ok:
-        fig, axes = plt.subplots(1, len(SIGMA0), figsize=(3 * len(SIGMA0), 3.0), layout="constrained")
-        for ax, s0 in zip(axes, sorted(SIGMA0)):
-            pick = [e for e in ok if e["sigma0"] == s0 and e["E"] == MODULI[0]]
-            if pick:
-                ax.imshow(final_pattern(pick[0]["dir"]), origin="lower", cmap="Blues", vmin=0, vmax=1)
-            ax.set_title(f"sigma0 = {s0:.0f} Pa (Pc/sigma0 = {4 * SIGMA / A / s0:.2f})", fontsize=8)
-            ax.set_xticks([])
-            ax.set_yticks([])
-        png = os.path.join(figdir, "phase_fracturing.png")
-        fig.savefig(png, dpi=110)
-        plt.close(fig)
-        lines += ["", f"![patterns over sigma0, E* = {MODULI[0]:.0e} Pa]({rel(png)})", ""]
+        lines += ["", f"![patterns over sigma0, E* = {MODULI[0]:.0e} Pa]({rel('phase_fracturing.png')})", ""]
         many = [e for e in ok if e["max_open"] > 0]
         if many:
-            lo = min(4 * SIGMA / A / e["sigma0"] for e in many)
+            lo = min(P_C / e["sigma0"] for e in many)
             lines += [f"Contacts open only from P_c / sigma0 = {lo:.2f} on; below it the medium deforms elastically "
                       "and the pattern is the fingering pattern of the rigid lattice.", ""]
-    failed = [e for e in rows_def if "sat" not in e]
+    failed = [e for e in d["runs"] if "sat" not in e]
     if failed:
-        import json
         reasons = {}
-        for row in def_rows:
-            if row["status"] == "failed":
-                with open(os.path.join(def_dir, row["directory"], "status.json")) as fh:
-                    message = json.load(fh).get("message", "")
-                kind = ("a floating chain segment (grains cut loose by open contacts: the fracture outgrows the "
-                        "small-displacement model)" if "floating chain segment" in message else
-                        "Newton not converging (many contacts at the kink between Hertz and the open-contact floor)"
-                        if "DIVERGED" in message else message[:80])
-                step = message.split(" at step ")[1].split(":")[0] if " at step " in message else "?"
-                reasons.setdefault(kind, []).append(f"sigma0 = {float(row['mechanics.confining_stress']):.0f} Pa, "
-                                                    f"E* = {float(row['mechanics.modulus']):.0e} Pa, seed "
-                                                    f"{row['lattice.seed']}, step {step}")
-        lowest = min(4 * SIGMA / A / e["sigma0"] for e in failed)
+        for kind, where in d["failures"]:
+            reasons.setdefault(kind, []).append(where)
+        lowest = min(P_C / e["sigma0"] for e in failed)
         lines += [f"{len(failed)} run(s) ended in a solver error, all at P_c / sigma0 >= {lowest:.2f}, where fracturing "
                   "takes over (their messages are in status.json and run.log):"]
         lines += [f"- {len(v)} by {k}: {'; '.join(v)}." for k, v in reasons.items()]
         lines += [""]
-    with open(doc, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-    log(f"wrote {doc}")
-
-
-def deformable_rigid_body(n: int, seeds) -> str:
-    return (f'# written by scripts/phase_diagram.py: the rigid counterpart of the deformable map\n'
-            f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"\nranks_per_case = 1\n'
-            f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
-            f'"mechanics.enabled" = false\n')
+    return lines
 
 
 def main():
@@ -458,18 +556,23 @@ def main():
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "phase-diagram.md"))
     ap.add_argument("--fresh", action="store_true", help="start the sweeps again")
     ap.add_argument("--doc-only", action="store_true")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="write the document from saved measurements (WORK/phase_diagram.json): no runs, no figures")
     args = ap.parse_args()
-    rigid_dir, rigid_rows = sweep("rigid_map", rigid_body(args.n, args.seeds), args.work, args.np_,
-                                  args.fresh and not args.doc_only)
-    def_dir, def_rows = sweep("deformable_map", deformable_body(args.n_deformable, args.seeds), args.work, args.np_,
-                              args.fresh and not args.doc_only)
-    rigid_of_def = sweep("deformable_rigid", deformable_rigid_body(args.n_deformable, args.seeds), args.work,
-                         args.np_, args.fresh and not args.doc_only)
-    import json
-    with open(os.path.join(args.work, "times.json")) as fh:
-        wall = sum(json.load(fh).values())
-    document(args.work, args.n, args.seeds, args.n_deformable, args.doc, rigid_rows, rigid_dir, def_rows, def_dir,
-             rigid_of_def, wall)
+    if args.from_json:
+        write_doc(args.doc, document(load_json(args.from_json), args.doc))
+        return
+    fresh = args.fresh and not args.doc_only
+    sweeps = {"rigid_map": sweep("rigid_map", rigid_body(args.n, args.seeds), args.work, args.np_, fresh),
+              "deformable_map": sweep("deformable_map", deformable_body(args.n_deformable, args.seeds), args.work,
+                                      args.np_, fresh),
+              "deformable_rigid": sweep("deformable_rigid", deformable_rigid_body(args.n_deformable, args.seeds),
+                                        args.work, args.np_, fresh)}
+    wall = sum(load_json(os.path.join(args.work, "times.json")).values())
+    m = measure(args, sweeps, wall)
+    save_json(os.path.join(args.work, "phase_diagram.json"), m)
+    figures(m, os.path.join(os.path.dirname(args.doc), "figures"))
+    write_doc(args.doc, document(m, args.doc))
 
 
 if __name__ == "__main__":
