@@ -76,9 +76,9 @@ after the file is read. The value is TOML (`--set lattice.n=200`, `--set fluids.
 string"), or use `hmpnm run --walltime 01:30:00`. A sweep's `[set]` and `[vary]` tables take the
 same dotted keys (docs/running.md, "Sweeps").
 
-**Units** are SI throughout: m, s, Pa, Pa s, N/m, m^3, m^3/s. The unit column gives the unit a
-key's comment in config.py states; `-` is a count, a flag, a string or a ratio (its meaning says
-of what, e.g. "as a fraction of a").
+**Units** are SI throughout: m, s, Pa, Pa s, N/m, m^3, m^3/s. The unit column is the `[unit]`
+that a key's comment in config.py states (`s` where it counts seconds); `-` is a count, a flag, a
+string or a ratio (its meaning says of what, e.g. "as a fraction of a").
 
 **What is stored.** The resolved configuration (every key, defaults filled in, derived defaults
 resolved, e.g. `lattice.thickness = 0` stored as 2a) is written as TOML text into every `run.h5`
