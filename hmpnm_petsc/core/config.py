@@ -54,6 +54,8 @@ class MechanicsConfig:
     max_aperture_step: float = 0.01  #: while contacts are open, |dr| <= this * r per step; 0 = no limit
     warn_displacement: float = 0.5  #: warn (once) when a grain has moved by more than this many spacings l
     warn_contraction: float = 0.5   #: warn (once) when a contact overlaps by more than this fraction of a
+    shear_ratio: float = 0.0        #: kappa: tangential contact stiffness k_t = kappa K(h0); 0 = axial springs only
+    warn_gap: float = 0.5           #: warn (once) when an open contact gapes by more than this many spacings l
 
 
 @dataclass(frozen=True)
@@ -332,6 +334,8 @@ def _validate(cfg: Config) -> None:
     need(cfg.output.precision in ("double", "single"), "output.precision", "must be 'double' or 'single'")
     need(cfg.mechanics.warn_displacement > 0, "mechanics.warn_displacement", "must be > 0")
     need(cfg.mechanics.warn_contraction > 0, "mechanics.warn_contraction", "must be > 0")
+    need(cfg.mechanics.shear_ratio >= 0, "mechanics.shear_ratio", "must be >= 0")
+    need(cfg.mechanics.warn_gap > 0, "mechanics.warn_gap", "must be > 0")
     need(cfg.output.progress_seconds >= 0, "output.progress_seconds", "must be >= 0")
 
 

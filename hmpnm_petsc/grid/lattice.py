@@ -140,8 +140,19 @@ class Lattice(Reductions):
         """Free the PETSc objects (a process that runs many cases, e.g. a sweep, must)."""
         for vec in self._lvec.values():
             vec.destroy()
+        for da in self.__dict__.get("_node_das", {}).values():
+            da.destroy()
         for da in (self.da_node, self.da_throat, self.da_pore):
             da.destroy()
+
+    def node_da(self, dof: int) -> PETSc.DMDA:
+        """A DMDA of the node layout with ``dof`` values per node (contact data kept by the node
+        each contact leaves along +d), made once; :meth:`padded` works on it."""
+        das = self.__dict__.setdefault("_node_das", {})
+        if dof not in das:
+            das[dof] = self.da_node.duplicate(dof=dof)
+            self._lvec[id(das[dof])] = das[dof].createLocalVec()
+        return das[dof]
 
     # ---------------------------------------------------------------- index helpers
     @staticmethod

@@ -69,6 +69,17 @@ def _state_blocks(sim) -> dict:
     for d, name in enumerate(initial):
         out[name] = pore(r0[..., d])
     out["displacement"] = ((lat.n + 1,) * lat.dim, lat.node_ranges, lat.nodes(st.u).copy())
+    out.update(_shear_blocks(lat, st))
+    return out
+
+
+def _shear_blocks(lat, st) -> dict:
+    """The bonds and tangential references (with shear: docs/model.md 14), node by node."""
+    out = {}
+    for name, vec in (("bond", st.bond), ("shear_ref", st.shear_ref)):
+        if vec is not None:
+            dof = vec.getLocalSize() // max(int(np.prod(lat.node_shape)), 1)
+            out[name] = ((lat.n + 1,) * lat.dim, lat.node_ranges, vec.getArray().reshape(lat.node_shape + (dof,)).copy())
     return out
 
 
@@ -263,6 +274,11 @@ def load_state(path: str, lat, state) -> dict:
         r[..., d] = blocks[now[d]]
         r0[..., d] = blocks[initial[d]]
     state.u.getArray()[:] = disp.ravel()
+    for name in ("bond", "shear_ref"):
+        vec = getattr(state, name)
+        if vec is not None:
+            vec.getArray()[:] = read_blocks(path, "state", {name: lat.node_ranges})[name].ravel()
+            vec.assemble()
     for v in (state.s, state.trapped, state.p, state.r, state.r0, state.u):
         v.assemble()
     with h5py.File(path, "r", locking=False) as h5:

@@ -26,6 +26,10 @@ def field_blocks(sim) -> dict:
         shape = tuple(n if ax == dim - 1 - d else n + 1 for ax in range(dim))
         h = springs[d] if springs is not None else np.zeros(tuple(e - s for s, e in rng))
         out["contraction_" + "xyz"[d]] = (shape, rng, h)
+    for name, vec in (("bond", st.bond), ("shear_ref", st.shear_ref)):
+        if vec is not None:           # with shear (docs/model.md 14): per node, the contacts leaving it
+            dof = vec.getLocalSize() // max(int(np.prod(lat.node_shape)), 1)
+            out[name] = (nodes, lat.node_ranges, vec.getArray().reshape(lat.node_shape + (dof,)).copy())
     return out
 
 

@@ -6,7 +6,6 @@ import os
 import h5py
 
 from ..core.config import FORMAT_VERSION
-from .series import SERIES
 
 
 def check_run_file(path: str) -> str | None:
@@ -21,8 +20,8 @@ def check_run_file(path: str) -> str | None:
             version = h5.attrs.get("format_version")
             if version is None or int(version) != FORMAT_VERSION:
                 return f"it has format version {version}, this program writes {FORMAT_VERSION}"
-            missing = [name for name in [f"series/{s}" for s in SERIES] + ["mesh", "fields/initial"]
-                       if name not in h5]
+            # A series added since the file was written is added by the restart (io/writer.py).
+            missing = [name for name in ["series/step", "mesh", "fields/initial"] if name not in h5]
             if missing:
                 return f"it lacks {', '.join(missing)}"
 

@@ -2,10 +2,11 @@
 (``/series/<name>``), in checkpoints and in ``hmpnm info`` (docs/file-format.md, "Series")."""
 
 INT_SERIES = ("step", "n_full", "n_trapped", "flow_iterations", "active_set_iterations", "flow_pc_setups",
-              "n_open_contacts", "mech_iterations", "mech_ksp_iterations")
+              "n_open_contacts", "mech_iterations", "mech_ksp_iterations", "n_wide_open", "n_unbonded")
 FLOAT_SERIES = ("time", "p_in", "invaded_volume", "produced_volume", "saturation", "front_radius",
                 "flux_rescale",
-                "max_displacement", "max_contraction", "mean_aperture_change", "max_aperture_change", "wall_time")
+                "max_displacement", "max_contraction", "mean_aperture_change", "max_aperture_change", "wall_time",
+                "max_gap")
 SERIES = INT_SERIES + FLOAT_SERIES
 
 

@@ -63,6 +63,7 @@ class Writer:
                                           dtype=dtype)
                 write_blocks(h5, self.comm, self.gather, "mesh", mesh_blocks(lat))
             else:
+                self._add_missing_series(h5)
                 self._truncate(h5, resume_step)
                 self._attrs(h5, n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml())
 
@@ -82,6 +83,15 @@ class Writer:
         if h5 is not None:
             for k, v in attrs.items():
                 h5.attrs[k] = v
+
+    @staticmethod
+    def _add_missing_series(h5) -> None:
+        """A series added since the file was written (collective in mpio mode, where every rank sees
+        the same file); restore_series then fills it from the checkpoint's history."""
+        for name in SERIES:
+            if h5 is not None and f"series/{name}" not in h5:
+                h5.create_dataset(f"series/{name}", shape=(0,), maxshape=(None,), chunks=(1024,),
+                                  dtype=np.int64 if name in INT_SERIES else np.float64)
 
     def _truncate(self, h5, step: int) -> None:
         names = self.comm.bcast(sorted(h5["fields"]) if h5 is not None and "fields" in h5 else [], root=0)

@@ -80,3 +80,26 @@ def pore_forces(p_pad: np.ndarray, node_shape: tuple, coefficient: float):
 def pore_force_coefficient(dim: int, a: float, t: float) -> float:
     """The c of :func:`pore_forces` [m^2]: a t (2D), pi a^2 / 4 (3D)."""
     return a * t if dim == 2 else math.pi * a * a / 4.0
+
+
+def contact_energy(h, modulus: float, a: float, k_floor: float):
+    """Phi(h) [J], the energy of a contact whose derivative is :func:`contact_force`:
+    (8/15) E* sqrt(a/2) h^(5/2) for h > 0, (1/2) k_floor h^2 for open contacts (docs/model.md 14)."""
+    hp = np.maximum(h, 0.0)
+    return np.where(h > 0, (8.0 / 15.0) * modulus * math.sqrt(a / 2.0) * hp * hp * np.sqrt(hp),
+                    0.5 * k_floor * h * h)
+
+
+def contact_energy_change(h, h_start, dh, modulus: float, a: float, k_floor: float):
+    """Phi(h) - Phi(h_start) [J] without the cancellation of two large terms: ``dh`` = h - h_start,
+    computed by the caller from the displacement change.  Closed at both ends,
+    h^(5/2) - h'^(5/2) = dh (s^4 + s^3 t + s^2 t^2 + s t^3 + t^4) / (s + t) with s = sqrt(h),
+    t = sqrt(h'); open at both, (1/2) k_floor dh (h + h'); across the kink, the plain difference."""
+    s, t = np.sqrt(np.maximum(h, 0.0)), np.sqrt(np.maximum(h_start, 0.0))
+    closed, opened = (h > 0) & (h_start > 0), (h <= 0) & (h_start <= 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = (s ** 4 + s ** 3 * t + s * s * t * t + s * t ** 3 + t ** 4) / (s + t)
+    c5 = (8.0 / 15.0) * modulus * math.sqrt(a / 2.0)
+    plain = contact_energy(h, modulus, a, k_floor) - contact_energy(h_start, modulus, a, k_floor)
+    return np.where(closed, c5 * dh * np.where(closed, ratio, 0.0),
+                    np.where(opened, 0.5 * k_floor * dh * (h + h_start), plain))

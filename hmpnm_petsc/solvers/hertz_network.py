@@ -17,6 +17,15 @@ pressure), so that the Jacobian is the SPD tangent stiffness [N/m].  Fixed nodes
 Contact loss: a contact with ``h <= 0`` is open.  It carries the force ``k_floor h`` (a tension
 spring of stiffness ``k_floor = mechanics.k_min * K(h0)``), so the problem stays well posed; closed
 contacts follow pure Hertz (the floor acts on open contacts only).
+
+Shear (``mechanics.shear_ratio`` kappa > 0, docs/model.md 14): every contact along d also carries,
+for each other axis c, a linear tangential spring ``k_t = kappa K(h0)`` on ``delta_c = u_c(G + e_d) -
+u_c(G)`` while it is bonded (``b = 1``), relative to its reference ``delta_ref``.  Bonds and
+references are fixed within a step and updated after it (:meth:`HertzNetwork.update_bonds`): a
+contact is bonded exactly when it was closed at the end of the previous step, and one that closes
+again starts from ``delta_ref = delta``.  Each component u_c is then one 2D (3D) problem instead of
+a set of chains.  The potential energy W (:meth:`HertzNetwork.formObjective`) is what SNES
+minimises; its gradient is the residual and its Hessian the Jacobian.
 """
 from __future__ import annotations
 
@@ -27,12 +36,19 @@ from petsc4py import PETSc
 from ..core.config import Config
 from ..core.errors import SolverError
 from ..grid.lattice import X, Y, Lattice
-from ..physics.contact import (aperture, contact_force, contact_stiffness, hertz_force, hertz_stiffness,
-                               initial_contraction, pore_force_coefficient, pore_forces, window_aperture)
+from ..physics.contact import (aperture, contact_energy_change, contact_force, contact_stiffness, hertz_force,
+                               hertz_stiffness, initial_contraction, pore_force_coefficient, pore_forces,
+                               window_aperture)
 from .fixed_pattern import FixedPattern
 
 _EV_RES = PETSc.Log.Event("hmpnm.mech.residual")
 _EV_JAC = PETSc.Log.Event("hmpnm.mech.jacobian")
+_EV_OBJ = PETSc.Log.Event("hmpnm.mech.energy")
+
+
+def tangential_pairs(dim: int) -> list[tuple[int, int]]:
+    """(contact axis d, displacement component c) of every tangential spring of a contact, c != d."""
+    return [(d, c) for d in range(dim) for c in range(dim) if c != d]
 
 
 class HertzNetwork:
@@ -60,28 +76,38 @@ class HertzNetwork:
         self.k_floor = m.k_min * self.k0
         self.r_lo, self.r_hi = m.r_min * cfg.a, m.r_max * cfg.a
         self.f0 = float(hertz_force(self.h0, self.E, self.a))
+        self.kappa = m.shear_ratio
+        self.k_t = self.kappa * self.k0           #: tangential stiffness [N/m]
+        self.shear = self.kappa > 0
+        self.pairs = tangential_pairs(lat.dim)
+        self.warn_gap = m.warn_gap * lat.l        #: an open contact gaping more is "wide" [m]
 
         dim = lat.dim
         idx = lat.node_petsc_index
         fixed = lat.owned(lat.node_fixed)
-        # CSR pattern: u_d couples along axis d (lower neighbour, centre, upper neighbour); fixed rows:
-        # diagonal only.  Rows are (node, dof) interleaved, as in the node DMDA.
+        # CSR pattern, rows (node, dof) interleaved as in the node DMDA; fixed rows: diagonal only.
+        # Axial springs: u_c couples along axis c (lower neighbour, centre, upper neighbour).  With
+        # shear, along every axis d (centre, then the lower and upper neighbour along each d).
+        axes_of = (lambda c: [c]) if not self.shear else (lambda c: list(range(dim)))
         per_dof = []
-        for d in range(dim):
-            lo, hi = idx[lat.nb_lo(d, nodes=True)], idx[lat.nb_hi(d, nodes=True)]
-            c = np.stack([lo, lat.owned(idx), hi], axis=-1) * dim + d
-            c[lo < 0, 0] = -1
-            c[hi < 0, 2] = -1
-            c[fixed, 0] = -1
-            c[fixed, 2] = -1
-            per_dof.append(c)
-        cols = np.stack(per_dof, axis=dim).reshape(-1, 3).astype(PETSc.IntType)
+        for c in range(dim):
+            parts = [] if not self.shear else [lat.owned(idx) * dim + c]
+            for d in axes_of(c):
+                lo, hi = idx[lat.nb_lo(d, nodes=True)], idx[lat.nb_hi(d, nodes=True)]
+                lo_c = np.where((lo < 0) | fixed, -1, lo * dim + c)
+                hi_c = np.where((hi < 0) | fixed, -1, hi * dim + c)
+                parts += [lo_c, lat.owned(idx) * dim + c, hi_c] if not self.shear else [lo_c, hi_c]
+            per_dof.append(np.stack(parts, axis=-1))
+        width = 3 if not self.shear else 1 + 2 * dim
+        cols = np.stack(per_dof, axis=dim).reshape(-1, width).astype(PETSc.IntType)
         self.n_unknowns = dim * (lat.n + 1) ** dim
         self.pattern = FixedPattern(lat.comm, cols, self.n_unknowns)
         self.J = self.pattern.mat
         self.slots = None
         self._p_pad = None
         self._forces_of = self._forces = None
+        self._bond = self._ref = None             # padded, per contact axis / per tangential pair
+        self._u_start = None                      # padded displacement at the start of the solve
 
     def destroy(self) -> None:
         self.J.destroy()
@@ -90,6 +116,21 @@ class HertzNetwork:
     def set_pressure(self, p: PETSc.Vec) -> None:
         """The pore pressure [Pa] (pore Vec) of the coming solve."""
         self._p_pad = self.lat.padded(self.lat.da_pore, p)
+
+    def set_bonds(self, bond: PETSc.Vec | None, ref: PETSc.Vec | None) -> None:
+        """The bonds (node Vec, dof d: the contact leaving the node along +d) and tangential
+        references [m] (dof: :func:`tangential_pairs`) of the coming solve; None without shear."""
+        if not self.shear:
+            return
+        lat = self.lat
+        B = lat.padded(lat.node_da(self.dim), bond)
+        R = lat.padded(lat.node_da(len(self.pairs)), ref)
+        self._bond = [B[..., d][self._spring_lo(d)] for d in range(self.dim)]
+        self._ref = {pair: R[..., k][self._spring_lo(pair[0])] for k, pair in enumerate(self.pairs)}
+
+    def set_start(self, u: PETSc.Vec) -> None:
+        """The displacement the solve starts from: the energy is measured from it."""
+        self._u_start = self.padded(u)
 
     def _pore_forces(self):
         """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
@@ -103,19 +144,32 @@ class HertzNetwork:
         """The displacement [m] of the owned nodes with a one-node halo."""
         return self.lat.padded(self.lat.da_node, X)
 
+    def _spring_lo(self, d: int) -> tuple:
+        """Padded nodes -> the lower node of every contact along d touching the owned nodes."""
+        lat = self.lat
+        return lat.cached(("spring_lo", d), lambda: lat.along(d, slice(0, -1), slice(1, -1)))
+
+    def _spring_hi(self, d: int) -> tuple:
+        """Padded nodes -> the upper node of those contacts."""
+        lat = self.lat
+        return lat.cached(("spring_hi", d), lambda: lat.along(d, slice(1, None), slice(1, -1)))
+
     def springs(self, U):
         """Contractions [m] of the springs touching the owned nodes, each spring once, from the padded
         displacement: per axis d, an array with one entry more than the owned nodes along d (entry m
         joins padded nodes m and m + 1 along d) and the owned nodes across (2D: x springs
         (nny, nnx + 1), y springs (nny + 1, nnx))."""
-        lat = self.lat
         out = []
         for d in range(self.dim):
             ud = U[..., d]
-            hi = lat.cached(("spring_hi", d), lambda: lat.along(d, slice(1, None), slice(1, -1)))
-            lo = lat.cached(("spring_lo", d), lambda: lat.along(d, slice(0, -1), slice(1, -1)))
-            out.append(self.h0 - (ud[hi] - ud[lo]))
+            out.append(self.h0 - (ud[self._spring_hi(d)] - ud[self._spring_lo(d)]))
         return tuple(out)
+
+    def _shear_tension(self, U, d: int, c: int):
+        """Tangential force k_t b (delta_c - delta_ref) [N] of the contacts along d (shaped as springs())."""
+        uc = U[..., c]
+        delta = uc[self._spring_hi(d)] - uc[self._spring_lo(d)]
+        return self.k_t * self._bond[d] * (delta - self._ref[(d, c)])
 
     # ------------------------------------------------------------ what SNES calls
     def formFunction(self, snes, X, F):
@@ -131,9 +185,45 @@ class HertzNetwork:
         for d in range(self.dim):
             Fd = contact_force(h[d], E, a, kf)                         # each spring once
             r = Fd[lat.lower(d)] - Fd[lat.upper(d)] + f[d]
+            if self.shear:
+                for e in range(self.dim):
+                    if e != d:                  # the tangential springs of the contacts along e, on u_d
+                        T = self._shear_tension(U, e, d)
+                        r = r + (T[lat.upper(e)] - T[lat.lower(e)])
             out[..., d] = np.where(fixed, self.k0 * own_u[..., d], -r)
         F.assemble()
         _EV_RES.end()
+
+    def formObjective(self, snes, X) -> float:
+        """W(X) - W(start) [J]: the potential energy (docs/model.md 14) measured from the solve's
+        start, contact by contact from the displacement change, so that it keeps its digits near
+        convergence where W itself is a sum of large terms.  Its gradient is :meth:`formFunction`."""
+        _EV_OBJ.begin()
+        lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
+        U, U0 = self.padded(X), self._u_start
+        V = U - U0
+        total = 0.0
+        for d in range(self.dim):
+            hi, lo = self._spring_hi(d), self._spring_lo(d)
+            dh = -(V[..., d][hi] - V[..., d][lo])
+            h0 = self.h0 - (U0[..., d][hi] - U0[..., d][lo])
+            # Each contact once: the one leaving each owned node along +d.
+            total += contact_energy_change(h0 + dh, h0, dh, E, a, kf)[lat.upper(d)].sum()
+            if self.shear:
+                for c in range(self.dim):
+                    if c != d:
+                        step = V[..., c][hi] - V[..., c][lo]
+                        before = U0[..., c][hi] - U0[..., c][lo] - self._ref[(d, c)]
+                        de = 0.5 * self.k_t * self._bond[d] * step * (2.0 * before + step)
+                        total += de[lat.upper(d)].sum()
+        fixed = lat.owned(lat.node_fixed)
+        f = self._pore_forces()
+        v, u, u0 = lat.owned(V), lat.owned(U), lat.owned(U0)
+        for d in range(self.dim):
+            total -= np.where(fixed, 0.0, f[d] * v[..., d]).sum()
+            total += np.where(fixed, 0.5 * self.k0 * v[..., d] * (u[..., d] + u0[..., d]), 0.0).sum()
+        _EV_OBJ.end()
+        return lat.sum(total)
 
     def formJacobian(self, snes, X, J, P):
         """The tangent stiffness [N/m] at X into P (and J)."""
@@ -143,14 +233,17 @@ class HertzNetwork:
         h = self.springs(U)
         fixed = lat.owned(lat.node_fixed)
         nfix = lat.node_fixed
-        # Slots lower, centre, upper of the pattern (see __init__), rows (node, dof) interleaved.
-        slots = [np.empty(lat.node_shape + (self.dim,)) for _ in range(3)]
-        for d in range(self.dim):
-            K = contact_stiffness(h[d], E, a, kf)                      # each spring once
-            k_lo, k_hi = K[lat.lower(d)], K[lat.upper(d)]
-            slots[0][..., d] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -k_lo)
-            slots[1][..., d] = np.where(fixed, self.k0, k_lo + k_hi)
-            slots[2][..., d] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -k_hi)
+        if self.shear:
+            slots = self._shear_slots(h, fixed, nfix)
+        else:
+            # Slots lower, centre, upper of the pattern (see __init__), rows (node, dof) interleaved.
+            slots = [np.empty(lat.node_shape + (self.dim,)) for _ in range(3)]
+            for d in range(self.dim):
+                K = contact_stiffness(h[d], E, a, kf)                      # each spring once
+                k_lo, k_hi = K[lat.lower(d)], K[lat.upper(d)]
+                slots[0][..., d] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -k_lo)
+                slots[1][..., d] = np.where(fixed, self.k0, k_lo + k_hi)
+                slots[2][..., d] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -k_hi)
         self.pattern.fill(slots, P)
         self.slots = slots
         if J != P:
@@ -158,33 +251,81 @@ class HertzNetwork:
         _EV_JAC.end()
         return True
 
+    def _shear_slots(self, h, fixed, nfix):
+        """Jacobian slots with shear: centre, then lower and upper neighbour along each axis d; in
+        the row of u_c the stiffness along c is Hertz's, along d != c the bonded k_t."""
+        lat, dim = self.lat, self.dim
+        slots = [np.empty(lat.node_shape + (dim,)) for _ in range(1 + 2 * dim)]
+        K = [contact_stiffness(h[d], self.E, self.a, self.k_floor) for d in range(dim)]   # each spring once
+        for c in range(dim):
+            diag = 0.0
+            for d in range(dim):
+                S = K[d] if d == c else self.k_t * self._bond[d]
+                s_lo, s_hi = S[lat.lower(d)], S[lat.upper(d)]
+                slots[1 + 2 * d][..., c] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -s_lo)
+                slots[2 + 2 * d][..., c] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -s_hi)
+                diag = diag + s_lo + s_hi
+            slots[0][..., c] = np.where(fixed, self.k0, diag)
+        return slots
+
+    # ------------------------------------------------------------ between steps
+    def update_bonds(self, u: PETSc.Vec, bond: PETSc.Vec, ref: PETSc.Vec) -> int:
+        """After a step: a contact is bonded exactly when it is closed at ``u`` (a bonded one that
+        opened loses its bond; an unbonded one that closed is bonded again, its reference set to its
+        present tangential displacement).  Writes ``bond`` and ``ref``; returns the unbonded contacts."""
+        lat, dim = self.lat, self.dim
+        U = self.padded(u)
+        h = self.spring_fields(u)
+        B = bond.getArray().reshape(lat.node_shape + (dim,))
+        R = ref.getArray().reshape(lat.node_shape + (len(self.pairs),))
+        unbonded = 0
+        for d in range(dim):
+            region = self._owned_region(d)
+            closed = h[d] > 0
+            was = B[..., d][region] > 0.5
+            B[..., d][region] = closed
+            for k, (e, c) in enumerate(self.pairs):
+                if e == d:
+                    delta = self._owned_contacts(U[..., c][self._spring_hi(d)] - U[..., c][self._spring_lo(d)], d)
+                    R[..., k][region] = np.where(closed & ~was, delta, R[..., k][region])
+            unbonded += int((~closed).sum())
+        bond.assemble()
+        ref.assemble()
+        return lat.isum(unbonded)
+
     # ------------------------------------------------------------ derived fields
-    def contact_state(self, u: PETSc.Vec) -> tuple[int, float, float]:
-        """(open contacts, widest gap [m], largest contraction [m]) over the whole lattice at ``u``,
-        in one pair of reductions.  The gap is inf where a contraction is not finite."""
+    def _owned_region(self, d: int) -> tuple:
+        """Owned nodes -> those with a contact leaving them along +d (node index < N along d)."""
+        lat = self.lat
+        keep = min(lat.node_ends[d], lat.n) - lat.node_starts[d]
+        return lat.along(d, slice(0, keep), slice(None))
+
+    def _owned_contacts(self, per_spring, d: int):
+        """An array shaped as springs()[d] -> the contacts leaving the owned nodes along +d."""
+        return per_spring[self.lat.upper(d)][self._owned_region(d)]
+
+    def contact_state(self, u: PETSc.Vec) -> tuple[int, int, float, float]:
+        """(open contacts, open contacts gaping wider than ``mechanics.warn_gap`` l, widest gap [m]
+        (negative: the least contracted when none is open), largest contraction [m]) over the whole
+        lattice at ``u``, in one pair of reductions.  The gap is inf where a contraction is not finite."""
         fields = self.spring_fields(u)
         mins = [h.min() for h in fields if h.size]
         maxs = [h.max() for h in fields if h.size]
         local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
-        packed = np.array([sum(int((h <= 0).sum()) for h in fields), local if np.isfinite(local) else np.inf,
-                           max(maxs) if maxs else 0.0])
-        total = np.empty(3)
-        self.lat.mpi.Allreduce(packed[:1].copy(), total[:1])
-        self.lat.mpi.Allreduce(packed[1:].copy(), total[1:], op=MPI.MAX)
-        return int(total[0]), total[1], float(total[2])
+        packed = np.array([sum(int((h <= 0).sum()) for h in fields),
+                           sum(int((-h > self.warn_gap).sum()) for h in fields),
+                           local if np.isfinite(local) else np.inf, max(maxs) if maxs else 0.0])
+        total = np.empty(4)
+        self.lat.mpi.Allreduce(packed[:2].copy(), total[:2])
+        self.lat.mpi.Allreduce(packed[2:].copy(), total[2:], op=MPI.MAX)
+        return int(total[0]), int(total[1]), total[2], float(total[3])
 
     def spring_fields(self, u: PETSc.Vec):
         """Owned blocks of the contractions per axis: the spring along d from each owned node, where
         one exists (node index < N along d); 2D: contraction_x (springs G(i,j)-G(i+1,j), i < N) and
         contraction_y (j < N)."""
-        lat = self.lat
         h = self.springs(self.padded(u))
-        out = []
-        for d in range(self.dim):
-            up = h[d][lat.upper(d)]                      # the spring above each owned node along d
-            keep = min(lat.node_ends[d], lat.n) - lat.node_starts[d]
-            out.append(up[lat.along(d, slice(0, keep), slice(None))])
-        return tuple(out)
+        return tuple(self._owned_contacts(h[d], d) for d in range(self.dim))
 
     def throat_apertures(self, u: PETSc.Vec, r0: np.ndarray):
         """New radii [m] of the owned throats (one array per axis) at displacement ``u``, clipped to

@@ -1,9 +1,10 @@
 """The mechanics solver: one SNES (options prefix ``mech_``) and its preconditioner for the
 equilibrium of the Hertz network (hertz_network.py) under each step's pore pressure
-(docs/model.md section 10; the cubic lattice in section 13).
+(docs/model.md section 10; the cubic lattice in section 13; shear, section 14).
 
-A chain segment cut loose by two open contacts, with a net load on it, moves by ``load / k_floor``:
-that is reported as an error.
+SNES minimises the network's potential energy: it is the objective of the line search, so every
+Newton step lowers it.  An open contact that gapes wide is the opening itself, not a failure: it is
+recorded (``max_gap``, ``n_wide_open``) and warned about once (``mechanics.warn_gap``).
 """
 from __future__ import annotations
 
@@ -67,6 +68,7 @@ class MechanicsSolver:
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
         self.snes.setFunction(self.network.formFunction, self.F)
         self.snes.setJacobian(self._jacobian, self.J)
+        self.snes.setObjective(self.network.formObjective)
         # Residuals are forces [N]: converged when their rms is below solver.mech_atol of F(h0), a
         # tolerance that does not tighten with the lattice size (docs/performance-notes.md).
         self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(self.n_unknowns),
@@ -80,7 +82,20 @@ class MechanicsSolver:
         pc = ksp.getPC()
         self._chains = self.chain_solver = None
         defaults = {}
-        if lat.comm.getSize() == 1:
+        if net.shear:
+            # With tangential springs each component is a 2D (3D) problem, not chains: ML multigrid,
+            # its prolongator damped by a matrix norm so that a restart repeats the run (as for the
+            # pressure).  GAMG hung in its coarsening (MatCoarsenApply) on this matrix with PETSc
+            # 3.18; without ML, block Jacobi + ILU(0) (docs/performance-notes.md, "Solver defaults").
+            if PETSc.Sys.hasExternalPackage("ml"):
+                pc.setType("ml")
+                defaults = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
+                            "mg_levels_ksp_max_it": "1", "pc_ml_SpectralNormScheme_Anorm": "1",
+                            "pc_ml_maxCoarseSize": str(max(50, min(20000, self.n_unknowns // 8)))}
+            else:
+                pc.setType(PETSc.PC.Type.BJACOBI)
+                defaults = {"sub_pc_type": "ilu"}
+        elif lat.comm.getSize() == 1:
             pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
             defaults = {"sub_pc_type": "ilu"}
         elif cfg.solver.mech_pc == "chains":
@@ -104,6 +119,9 @@ class MechanicsSolver:
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
+        self.max_gap = 0.0                 #: widest gap of an open contact of the last solve [m]
+        self.n_wide_open = 0               #: open contacts gaping by more than mechanics.warn_gap l
+        self.n_unbonded = 0                #: contacts without their tangential bond (after update_bonds)
 
     def destroy(self) -> None:
         if self.chain_solver is not None:
@@ -120,15 +138,18 @@ class MechanicsSolver:
         return True
 
     # ------------------------------------------------------------ one step
-    def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec) -> None:
+    def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec, bond=None, ref=None) -> None:
         """Equilibrium under the pore pressure ``p`` (pore Vec) [Pa]; ``u`` (node Vec) [m] is the
-        warm start and receives the solution."""
+        warm start and receives the solution; ``bond`` and ``ref`` the state's bonds and tangential
+        references (with shear)."""
         self.step = step
         if self.chain_solver is not None:
             self.chain_solver.step = step
         self.u = u
         lat = self.lat
         self.network.set_pressure(p)
+        self.network.set_bonds(bond, ref)
+        self.network.set_start(u)
         with self.options.inserted(), _EV_SNES:
             try:
                 self.snes.solve(None, self.u)
@@ -141,13 +162,15 @@ class MechanicsSolver:
         if reason < 0:
             raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
-        # Judged on the gap of the contacts, not on |u|: on a long chain the displacements of closed
-        # contacts add up, so |u| > l/2 is legitimate at large N (docs/model.md 10).
-        self._n_open, gap, self.max_contraction = self.network.contact_state(self.u)
-        if not np.isfinite(gap) or gap > 0.5 * self.l:
-            raise SolverError("mechanics SNES", step, "floating chain segment",
-                              f"an open contact gapes by {gap:.3e} m > l/2: a segment between two open "
-                              f"contacts carries a net load (k_floor = {self.k_floor:.3e} N/m)")
+        self._n_open, self.n_wide_open, gap, self.max_contraction = self.network.contact_state(self.u)
+        if not np.isfinite(gap):
+            raise SolverError("mechanics SNES", step, "contraction not finite",
+                              f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
+        self.max_gap = max(gap, 0.0)
+
+    def update_bonds(self, bond: PETSc.Vec, ref: PETSc.Vec) -> None:
+        """After the step: the bonds and references of the next one (HertzNetwork.update_bonds)."""
+        self.n_unbonded = self.network.update_bonds(self.u, bond, ref)
 
     # ------------------------------------------------------------ derived fields
     def spring_fields(self, u: PETSc.Vec | None = None):

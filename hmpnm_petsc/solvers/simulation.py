@@ -30,6 +30,10 @@ class State:
     r: PETSc.Vec            #: throat radii [m] (dof: the throat on the upper face along x, y[, z])
     r0: PETSc.Vec           #: initial throat radii [m]
     u: PETSc.Vec            #: grain displacements [m] (node DMDA, dof u_x, u_y[, u_z])
+    #: with shear (mechanics.shear_ratio > 0): 1.0 where the contact leaving the node along +d is
+    #: bonded (dof d), and the tangential references [m] (dof: hertz_network.tangential_pairs)
+    bond: PETSc.Vec | None = None
+    shear_ref: PETSc.Vec | None = None
     step: int = 0
     time: float = 0.0
     p_in: float = 0.0
@@ -37,8 +41,9 @@ class State:
     produced_volume: float = 0.0   #: invading fluid that left through full outlet pores [m^3]
 
     def destroy(self) -> None:
-        for vec in (self.s, self.trapped, self.p, self.r, self.r0, self.u):
-            vec.destroy()
+        for vec in (self.s, self.trapped, self.p, self.r, self.r0, self.u, self.bond, self.shear_ref):
+            if vec is not None:
+                vec.destroy()
 
     @classmethod
     def initial(cls, lat: Lattice) -> "State":
@@ -46,8 +51,15 @@ class State:
         radii = lat.initial_apertures()
         u = lat.da_node.createGlobalVec()
         u.set(0.0)
+        bond = ref = None
+        m = lat.cfg.mechanics
+        if m.enabled and m.shear_ratio > 0:       # every contact starts bonded, without tangential force
+            bond = lat.node_da(lat.dim).createGlobalVec()
+            bond.set(1.0)
+            ref = lat.node_da(lat.dim * (lat.dim - 1)).createGlobalVec()
+            ref.set(0.0)
         return cls(s=s, trapped=lat.pore_vec(), p=lat.pore_vec(), r=lat.throat_vec(*radii),
-                   r0=lat.throat_vec(*radii), u=u)
+                   r0=lat.throat_vec(*radii), u=u, bond=bond, shear_ref=ref)
 
 
 class Simulation:
@@ -127,7 +139,9 @@ class Simulation:
     def _deform(self, k: int) -> None:
         """Mechanics with this step's pressure, then the apertures the next step will see."""
         lat, st, mech = self.lat, self.state, self.mechanics
-        mech.solve(k, st.p, st.u)
+        mech.solve(k, st.p, st.u, st.bond, st.shear_ref)
+        if st.bond is not None:
+            mech.update_bonds(st.bond, st.shear_ref)
         target = np.stack(mech.throat_apertures(lat.throats(st.r0)), axis=-1)
         self.n_open = mech.n_open()
         limit = self.cfg.mechanics.max_aperture_step
@@ -229,7 +243,10 @@ class Simulation:
                     mech_iterations=self.mechanics.iterations if self.mechanics else 0,
                     mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
                     **self.deformation_measures(),
-                    max_contraction=self.mechanics.max_contraction if self.mechanics else 0.0)
+                    max_contraction=self.mechanics.max_contraction if self.mechanics else 0.0,
+                    max_gap=self.mechanics.max_gap if self.mechanics else 0.0,
+                    n_wide_open=self.mechanics.n_wide_open if self.mechanics else 0,
+                    n_unbonded=self.mechanics.n_unbonded if self.mechanics else 0)
 
     def flags(self) -> dict:
         """What, besides the state and the series, decides how the run goes on (a checkpoint keeps it):
@@ -253,11 +270,13 @@ class Simulation:
         checks = (("displacement", row["max_displacement"], m.warn_displacement * self.lat.l,
                    f"{m.warn_displacement:g} grain spacings", self.lat.l, "l"),
                   ("contraction", row["max_contraction"], m.warn_contraction * self.lat.a,
-                   f"{m.warn_contraction:g} a", self.lat.a, "a"))
+                   f"{m.warn_contraction:g} a", self.lat.a, "a"),
+                  ("gap", row["max_gap"], m.warn_gap * self.lat.l, f"{m.warn_gap:g} grain spacings", self.lat.l, "l"))
         for name, value, limit, text, unit, label in checks:
             if name not in warned and value > limit:
                 warned.add(name)
-                what = "a grain has moved by" if name == "displacement" else "a contact overlaps by"
+                what = {"displacement": "a grain has moved by", "contraction": "a contact overlaps by",
+                        "gap": "an open contact gapes by"}[name]
                 out.append(f"hmpnm: warning: at step {row['step']} {what} {value:.3g} m = "
                                 f"{value / unit:.2f} {label}, more than {text} (mechanics.warn_{name}): the "
                                 f"lattice stays topologically fixed and contacts stay Hertzian, so the model's "
