@@ -21,7 +21,7 @@ contacts follow pure Hertz (the floor acts on open contacts only).
 Shear (``mechanics.shear_ratio`` kappa > 0, docs/model.md 14): every contact along d also carries,
 for each other axis c, a linear tangential spring ``k_t = kappa K(h0)`` on ``delta_c = u_c(G + e_d) -
 u_c(G)`` while it is bonded (``b = 1``), relative to its reference ``delta_ref``.  Bonds and
-references are fixed within a step and updated after it (:meth:`HertzNetwork.update_bonds`): a
+references are fixed within a step and updated between steps (:meth:`HertzNetwork.update_bonds`): a
 contact is bonded exactly when it was closed at the end of the previous step, and one that closes
 again starts from ``delta_ref = delta``.  Each component u_c is then one 2D (3D) problem instead of
 a set of chains.  The potential energy W (:meth:`HertzNetwork.formObjective`) is what SNES
@@ -270,7 +270,7 @@ class HertzNetwork:
 
     # ------------------------------------------------------------ between steps
     def update_bonds(self, u: PETSc.Vec, bond: PETSc.Vec, ref: PETSc.Vec) -> int:
-        """After a step: a contact is bonded exactly when it is closed at ``u`` (a bonded one that
+        """Between steps: a contact is bonded exactly when it is closed at ``u`` (a bonded one that
         opened loses its bond; an unbonded one that closed is bonded again, its reference set to its
         present tangential displacement).  Writes ``bond`` and ``ref``; returns the unbonded contacts."""
         lat, dim = self.lat, self.dim

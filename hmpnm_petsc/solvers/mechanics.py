@@ -168,9 +168,10 @@ class MechanicsSolver:
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
         self.max_gap = max(gap, 0.0)
 
-    def update_bonds(self, bond: PETSc.Vec, ref: PETSc.Vec) -> None:
-        """After the step: the bonds and references of the next one (HertzNetwork.update_bonds)."""
-        self.n_unbonded = self.network.update_bonds(self.u, bond, ref)
+    def update_bonds(self, u: PETSc.Vec, bond: PETSc.Vec, ref: PETSc.Vec) -> None:
+        """Before a solve: the bonds and references from the contacts at ``u``, the last step's
+        solution (HertzNetwork.update_bonds)."""
+        self.n_unbonded = self.network.update_bonds(u, bond, ref)
 
     # ------------------------------------------------------------ derived fields
     def spring_fields(self, u: PETSc.Vec | None = None):

@@ -139,9 +139,12 @@ class Simulation:
     def _deform(self, k: int) -> None:
         """Mechanics with this step's pressure, then the apertures the next step will see."""
         lat, st, mech = self.lat, self.state, self.mechanics
-        mech.solve(k, st.p, st.u, st.bond, st.shear_ref)
         if st.bond is not None:
-            mech.update_bonds(st.bond, st.shear_ref)
+            # The bonds of this step, from the contacts as the last step left them (docs/model.md 14):
+            # updated here rather than after the solve, so that a saved state holds the bonds its
+            # displacement is in equilibrium with.
+            mech.update_bonds(st.u, st.bond, st.shear_ref)
+        mech.solve(k, st.p, st.u, st.bond, st.shear_ref)
         target = np.stack(mech.throat_apertures(lat.throats(st.r0)), axis=-1)
         self.n_open = mech.n_open()
         limit = self.cfg.mechanics.max_aperture_step
