@@ -148,15 +148,17 @@ def test_long_chains_may_move_more_than_half_a_spacing():
     assert np.abs(u).max() > 0.5 * lat.l
 
 
-def test_floating_segment_is_a_solver_error():
-    """Two open contacts around a loaded segment: it would move by load / k_floor."""
-    from hmpnm_petsc.core.errors import SolverError
+def test_a_segment_cut_loose_is_the_opening_not_an_error():
+    """Two open contacts around a loaded segment: it moves by load / k_floor, far beyond l/2.  That
+    was a "floating chain segment" error; it is the opening itself (docs/model.md 14): the solve
+    converges, on the energy, and the gap is recorded as wide."""
     n = 10
     _, lat, mech = make(n, ["mechanics.confining_stress=100"])
     p = np.zeros((n, n))
     p[4, 3:7] = 1e3 * np.array([1.0, 2.0, 3.0, 1.0])
-    with pytest.raises(SolverError, match="floating chain segment.*gapes by"):
-        _solve_with(mech, lat, p)
+    _solve_with(mech, lat, p)
+    assert mech.snes.getConvergedReason() > 0
+    assert mech.max_gap > 0.5 * lat.l and mech.n_wide_open >= 2 and mech.n_open() >= 2
 
 
 def test_large_deformation_warns_once(tmp_path):
