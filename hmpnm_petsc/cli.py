@@ -117,7 +117,7 @@ def _parser():
                    "run directory, or from one checkpoint file")
     r.add_argument("--walltime", metavar="HH:MM:SS", default="",
                    help="checkpoint and exit with code 4 before this wall-clock time")
-    w = sub.add_parser("sweep", help="run a study of many cases in one mpirun (see hmpnm_petsc/sweep.py)",
+    w = sub.add_parser("sweep", help="run a study of many cases in one mpirun (docs/running.md, Sweeps)",
                        add_help=False,
                        epilog="Under mpirun -n P the ranks form P / ranks_per_case groups; each takes the "
                               "next case.  Calling the same command again continues the sweep.  Options "

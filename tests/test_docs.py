@@ -65,13 +65,9 @@ def test_every_key_has_a_meaning():
     for section, cls in config_doc.sections():
         comments = config_doc.field_comments(cls)
         for f in dataclasses.fields(cls):
-            if not comments.get(f.name) and (section, f.name) not in config_doc.FALLBACK:
+            if not comments.get(f.name):
                 undocumented.append(f"{section}.{f.name}")
     assert not undocumented, f"give these fields a #: comment in config.py: {undocumented}"
-    for section, name in config_doc.FALLBACK:
-        comments = config_doc.field_comments(dict(config_doc.sections())[section])
-        assert not comments.get(name), (f"{section}.{name} now has a #: comment: remove its entry from "
-                                        "config_doc.FALLBACK")
 
 
 def test_comments_and_checks_are_read_from_the_source():

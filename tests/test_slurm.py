@@ -1,4 +1,4 @@
-"""scripts/slurm_job.sh, the batch script the README shows, driven by stand-ins for srun, squeue
+"""scripts/slurm_job.sh, the batch script docs/running.md shows, driven by stand-ins for srun, squeue
 and sbatch (no SLURM here): a part that finishes, and one stopped by its time limit that checkpoints
 and submits the next part, which then continues the run to its end."""
 import os

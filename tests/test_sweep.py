@@ -131,7 +131,7 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     proc.wait(timeout=300)
     log.close()
     text = (tmp_path / "cut.log").read_text()
-    # mpirun forwards both; it returns the ranks' 4 after SIGUSR1, its own 1 after SIGTERM (README).
+    # mpirun forwards both; it returns the ranks' 4 after SIGUSR1, its own 1 after SIGTERM (docs/running.md).
     assert proc.returncode == (4 if signum == signal.SIGUSR1 else 1), text
     assert "sweep stopped before its end" in text or signum == signal.SIGTERM, text
     states = [r["status"] for r in _summary(tmp_path / "cut")]

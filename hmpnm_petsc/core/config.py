@@ -63,7 +63,7 @@ class RunConfig:
     max_steps: int = 0              #: stop after this many steps; 0 = no limit
     end_time: float = 0.0           #: stop when t reaches this [s]; 0 = no limit
     end_volume: float = 0.0         #: stop when the injected volume q t reaches this [m^3]; 0 = no limit
-    stop_at_percolation: bool = True
+    stop_at_percolation: bool = True    #: stop when the invading fluid reaches the outlet (docs/model.md section 6); false: inject on after breakthrough
     step_rule: str = "event"        #: "event": one pore fills per step; "batched": many (docs/model.md section 4)
     batch_fraction: float = 0.1     #: batched step: dt = fill time of the pore at this rank among the filling
     walltime: str = ""              #: "HH:MM:SS": checkpoint and exit (code 4) before this wall time
@@ -80,7 +80,7 @@ class SolverConfig:
     flow_pc_rebuild: float = 1.2    #: rebuild the pressure preconditioner (at the next step's first full-tolerance solve)
                                     #: when a step's first full-tolerance solve needs this factor more CG iterations
                                     #: (and 3 more) than the fewest since the last rebuild; 0 = every solve
-    max_active_set_iterations: int = 100
+    max_active_set_iterations: int = 100  #: most pressure solves of the active-set search in one step; beyond that the step fails (docs/model.md section 3)
     mech_atol: float = 1.0e-8       #: Newton stops when the rms force residual per unknown is below this fraction of F(h0)
     mech_pc: str = "chains"         #: mechanics preconditioner on > 1 rank: "chains" (parallel exact chain solve, traffic
                                     #: of the subdomain boundary) or "asm" (whole chains copied to one rank each); 1 rank: exact ILU(0)

@@ -34,15 +34,6 @@ PAGE = os.path.join("docs", "configuration.md")
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-#: Meanings of keys whose dataclass field has no ``#:`` comment yet.  Used only while the comment is
-#: missing: tests/test_docs.py fails once config.py documents the key, so the entry gets removed.
-FALLBACK = {
-    ("run", "stop_at_percolation"): "stop when the invading fluid reaches the outlet (a full outlet pore, "
-                                    "docs/model.md section 6); false: inject on after breakthrough",
-    ("solver", "max_active_set_iterations"): "most linear solves of the active-set iteration in one step; "
-                                             "beyond that the run fails (docs/model.md section 3)",
-}
-
 _TYPE_NAMES = {"int": "integer", "float": "float", "bool": "boolean", "str": "string"}
 
 _UNIT = re.compile(r"\[([A-Za-z][A-Za-z0-9^/ ]*)\]")
@@ -239,7 +230,7 @@ def rows() -> list[dict]:
     for section, cls in sections():
         comments = field_comments(cls)
         for f in dataclasses.fields(cls):
-            meaning = comments.get(f.name) or FALLBACK.get((section, f.name), "")
+            meaning = comments.get(f.name, "")
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
             out.append({"section": section, "key": f.name, "type": _TYPE_NAMES.get(f.type, str(f.type)),
                         "default": default, "unit": unit_of(meaning), "meaning": meaning,

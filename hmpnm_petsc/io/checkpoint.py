@@ -1,4 +1,4 @@
-"""Checkpoint and restart (docs/file-format.md, "Checkpoints"; README, "Long runs").
+"""Checkpoint and restart (docs/file-format.md, "Checkpoints"; docs/running.md, "Long runs and batch jobs").
 
 A checkpoint is ``DIR/checkpoints/ckpt_<step>.h5`` plus ``ckpt_<step>.h5.sha256``.  It holds the
 complete state in natural (global) order, so a run restarts on any number of ranks: saturation,
