@@ -196,19 +196,11 @@ def checks() -> dict[str, list[str]]:
 
 def toml_value(value) -> str:
     """``value`` as TOML, the way a user would type it (``1e-6`` rather than ``1e-06``)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        text = repr(value)
-        if "e" in text:
-            mantissa, exponent = text.split("e")
-            text = f"{mantissa}e{int(exponent)}"
-        return text
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    raise TypeError(f"no TOML form for {value!r}")
+    text = config._toml_value(value)
+    if isinstance(value, float) and "e" in text:
+        mantissa, exponent = text.split("e")
+        text = f"{mantissa}e{int(exponent)}"
+    return text
 
 
 def unit_of(comment: str) -> str:
