@@ -44,9 +44,10 @@ p = lat.pores(sim.state.p)
 frozen_ok = lat.isum((p[trapped] != frozen).sum()) == 0
 inflow_total = lat.sum(sim.last_flow.inflow.sum())
 finite = lat.isum((~np.isfinite(p)).sum()) == 0
+trapped_series = int(sim.measures()["n_trapped"])      # collective: on every rank
 if PETSc.COMM_WORLD.getRank() == 0:
     print(json.dumps(dict(n_trapped=n_trapped, wrong=wrong, frozen_ok=bool(frozen_ok), finite=bool(finite),
                           p_in=sim.state.p_in, inflow_total=inflow_total, q=cfg.injection.rate,
                           flux_rescale=sim.last_flow.flux_rescale,
-                          trapped_series=int(sim.measures()["n_trapped"]))))
+                          trapped_series=trapped_series)))
 sys.stdout.flush()
