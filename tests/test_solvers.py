@@ -56,7 +56,7 @@ def _spd_known(mat):
 def test_symmetry_and_spd_survive_every_assembly():
     """The flow matrix and the mechanics Jacobian stay known symmetric and SPD after many refills
     along a coupled run: PETSc drops both flags at an assembly unless they are eternal."""
-    sim, _ = _run([], 30)
+    sim = _run([], 30)[0].sim
     for mat in (sim.flow.mat, sim.mechanics.J):
         assert mat.isAssembled()
         assert mat.isSymmetricKnown() == (True, True)

@@ -13,8 +13,8 @@ fail_step = int(sys.argv[1])
 
 
 def failing(solve):
-    def wrapped(self, step, p, u):
-        solve(self, step, p, u)
+    def wrapped(self, step, *args):
+        solve(self, step, *args)
         if step == fail_step:
             raise SolverError("mechanics SNES", step, "DIVERGED_INJECTED_BY_TEST")
     return wrapped
