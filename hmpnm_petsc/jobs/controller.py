@@ -13,7 +13,6 @@ writer and a checkpoint directory it only steps, records and prints.
 """
 from __future__ import annotations
 
-import math
 import os
 import time
 
@@ -45,7 +44,8 @@ class Controller:
         self.series = empty_series(series)
         now = time.perf_counter()
         self._t0 = now - wall_offset
-        radius = self.series["front_radius"][-1] if self.series["front_radius"] else 0.0
+        # The front the progress line measures from: the inlet block's, or a restarted run's last.
+        radius = self.series["front_radius"][-1] if self.series["front_radius"] else sim.front_radius()
         self._last_print = (now, sim.state.step, radius)
         self.checkpoint_dir = os.path.join(directory, "checkpoints") if directory is not None else None
         self.limit = parse_walltime(walltime or self.cfg.run.walltime)
@@ -146,8 +146,12 @@ class Controller:
         rate = (st.step - step_last) / max(now - t_last, 1e-12)
         r_perc = (lat.n - 1) * lat.a
         speed = (radius - r_last) / max(now - t_last, 1e-12)
-        eta = (r_perc - radius) / speed if speed > 0 else math.inf
+        # An ETA only from a front that has moved by a pore spacing since the last line: from less,
+        # the extrapolation is noise (it read 7.8e14 s at step 3 of a run), and none once percolated.
+        eta = "        -"
+        if not st.percolated and speed > 0 and radius - r_last >= lat.l:
+            eta = f"{(r_perc - radius) / speed:7.0f} s"
         self.say(f"step {st.step:7d}  t {st.time:10.4e} s  P_in {st.p_in:10.4e} Pa  "
                  f"S {self.series['saturation'][-1]:6.4f}  front {radius / lat.a:6.1f} a  "
-                 f"{rate:7.1f} steps/s  ETA {eta:7.0f} s" + ("  percolated" if st.percolated else ""))
+                 f"{rate:7.1f} steps/s  ETA {eta}" + ("  percolated" if st.percolated else ""))
         self._last_print = (now, st.step, radius)
