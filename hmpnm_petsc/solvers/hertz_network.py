@@ -275,7 +275,7 @@ class HertzNetwork:
         present tangential displacement).  Writes ``bond`` and ``ref``; returns the unbonded contacts."""
         lat, dim = self.lat, self.dim
         U = self.padded(u)
-        h = self.spring_fields(u)
+        h = [self._owned_contacts(hd, d) for d, hd in enumerate(self.springs(U))]   # one ghost exchange
         B = bond.getArray().reshape(lat.node_shape + (dim,))
         R = ref.getArray().reshape(lat.node_shape + (len(self.pairs),))
         unbonded = 0
