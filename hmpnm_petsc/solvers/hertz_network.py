@@ -225,6 +225,39 @@ class HertzNetwork:
         _EV_OBJ.end()
         return lat.sum(total)
 
+    # ------------------------------------------------------------ step lengths per segment
+    def segment_derivatives(self, U: np.ndarray, V: np.ndarray, segments, S: np.ndarray):
+        """Without shear, per node and component d: its share of the first and second derivative of
+        the energy W(u - S Y) [J] with respect to the step length of the chain segment it belongs to,
+        the other segments held (segment_search.py sums them per segment): ``-G . y`` and ``y . H y``
+        at the trial displacement.  ``U``, ``V`` are the padded displacement and direction, ``S`` the
+        padded step length per node and component (its halo from the neighbouring ranks);
+        ``segments[d].whole_above`` (``whole_below``) says whether the contact above (below) a node is
+        held whole by its segment, both ends moving."""
+        lat, E, a, kf, dim = self.lat, self.E, self.a, self.k_floor, self.dim
+        T = U - S * V
+        h = self.springs(T)
+        fixed = lat.owned(lat.node_fixed)
+        f = self._pore_forces()
+        y, t = lat.owned(V), lat.owned(T)
+        first, second = [], []
+        for d in range(dim):
+            F = contact_force(h[d], E, a, kf)
+            K = contact_stiffness(h[d], E, a, kf)
+            grad = np.where(fixed, self.k0 * t[..., d], -(F[lat.lower(d)] - F[lat.upper(d)] + f[d]))
+            yd = y[..., d]
+            hi, lo = self._spring_hi(d), self._spring_lo(d)
+            step = (V[..., d][hi] - V[..., d][lo])[lat.upper(d)]     # y(next) - y across the contact above
+            seg = segments[d]
+            # A contact inside the segment counts once (at its lower node) with both ends moving; one
+            # at its end, with the segment's end moving alone.
+            curvature = (np.where(seg.whole_above, K[lat.upper(d)] * step * step, K[lat.upper(d)] * yd * yd)
+                         + np.where(seg.whole_below, 0.0, K[lat.lower(d)] * yd * yd)
+                         + np.where(fixed, self.k0 * yd * yd, 0.0))
+            first.append(-grad * yd)
+            second.append(curvature)
+        return first, second
+
     def formJacobian(self, snes, X, J, P):
         """The tangent stiffness [N/m] at X into P (and J)."""
         _EV_JAC.begin()

@@ -18,6 +18,7 @@ from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solv
 from ..grid.lattice import Lattice
 from .chain_solver import ChainSolver
 from .hertz_network import HertzNetwork
+from .segment_search import SegmentSearch
 from .solver_options import SolverOptions
 
 _EV_SNES = PETSc.Log.Event("hmpnm.mech.snes")
@@ -69,6 +70,10 @@ class MechanicsSolver:
         self.snes.setFunction(self.network.formFunction, self.F)
         self.snes.setJacobian(self._jacobian, self.J)
         self.snes.setObjective(self.network.formObjective)
+        # Without shear, a step length per chain segment (segment_search.py): the kink cure.
+        self.segment_search = None if net.shear else SegmentSearch(lat, net, self.F)
+        if self.segment_search is not None:
+            self.snes.setLineSearchPreCheck(self.segment_search)
         # Residuals are forces [N]: converged when their rms is below solver.mech_atol of F(h0), a
         # tolerance that does not tighten with the lattice size (docs/performance-notes.md).
         self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(self.n_unknowns),
@@ -127,6 +132,8 @@ class MechanicsSolver:
         if self.chain_solver is not None:
             self.chain_solver.free()
         self.network.destroy()
+        if self.segment_search is not None:
+            self.segment_search.destroy()
         for obj in (self.snes, self.F) + ((self._chains,) if self._chains is not None else ()):
             obj.destroy()
 

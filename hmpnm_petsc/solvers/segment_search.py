@@ -1,0 +1,191 @@
+"""A step length per chain segment for the mechanics' Newton steps without shear (docs/model.md
+section 14.4, "the kink").
+
+Without tangential springs the grains are independent chains (the u_d of one line of nodes along
+axis d), which one SNES solves together.  A chain falls apart at its open contacts into segments:
+runs of nodes joined by closed contacts.  A segment held only by open contacts has the stiffness
+``k_floor`` of their floor, so its Newton step is its load over k_floor, hundreds of h0 where it
+should move by a fraction of h0 until a contact closes.  With one step length for the whole lattice
+the energy line search cuts every chain to 1e-2 to 1e-4 of its Newton step because of that one
+segment, and the solve crawls: 100 Newton iterations without converging at N = 64, sigma0 = 100 Pa,
+E* = 50 kPa, where a step length per segment converges in 5 (mean over 100 steps; max 8).
+
+:class:`SegmentSearch` is the line search's pre-check.  Where the full Newton step already lowers
+the energy enough (Armijo, the test the bt line search makes) it leaves the direction as it is, so
+that a run which never needs it is unchanged bit for bit.  Otherwise every segment finds its own
+step length s in [0, 1] along the direction: the minimum of the energy in s with the other segments
+held, by safeguarded Newton in a bracket, started from the full step, where the force of a Hertz
+contact that the step closes too far is convex and Newton descends without overshoot.  The direction
+is scaled segment by segment, and the line search then tries it (and backtracks it as a whole if it
+must).
+
+A segment may cross ranks.  Each rank labels its own nodes, cutting segments at its edges too; the
+pieces that meet across a rank edge through a closed contact are summed along the process line (in
+rank order, the same on every rank), so that they share one step length exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from ..grid.lattice import Lattice
+from .hertz_network import HertzNetwork
+
+ARMIJO = 1e-4                  #: sufficient decrease of the energy per step, as PETSc's bt line search
+WOLFE = 0.1                    #: a segment's step is found when its energy slope is 1/10 of the start's
+MAX_ITERATIONS = 60            #: iterations of the search before the line search takes over
+
+
+def _shifted_down(a: np.ndarray, ax: int, fill) -> np.ndarray:
+    """``a`` moved one place up along ``ax`` (entry m holds a[m - 1]), ``fill`` at the start."""
+    first = np.full_like(np.take(a, [0], axis=ax), fill)
+    return np.concatenate([first, np.take(a, range(a.shape[ax] - 1), axis=ax)], axis=ax)
+
+
+class _Segments:
+    """The segments of the chains of u_d at one displacement: labels per owned node, and how the
+    pieces at this rank's edges continue on the neighbouring ranks of the process line along d."""
+
+    def __init__(self, lat: Lattice, d: int, h: np.ndarray, line):
+        ax = lat.np_axis(d)
+        length = lat.node_shape[ax]
+        m = np.arange(length).reshape([-1 if q == ax else 1 for q in range(lat.dim)])
+        closed_above = h[lat.upper(d)] > 0.0
+        has_lo, has_hi = lat.proc_coords[d] > 0, lat.proc_coords[d] < lat.procs[d] - 1
+        joined = closed_above & (m < length - 1)        # in one segment with the next node along d
+        run = np.cumsum(~_shifted_down(joined, ax, False), axis=ax) - 1
+        # The contacts that a segment holds whole, both ends moving (the energy's curvature): those
+        # inside it, and those that continue it across a rank edge (counted at the lower node).
+        self.whole_above = closed_above & ((m < length - 1) | has_hi)
+        self.whole_below = _shifted_down(self.whole_above, ax, False)
+        across = tuple(k for q, k in enumerate(lat.node_shape) if q != ax)
+        chains = int(np.prod(across))
+        chain = np.expand_dims(np.arange(chains).reshape(across), ax)
+        self.label = chain * length + run
+        self.count = chains * length
+        self.flat = self.label.ravel()
+        self.line = line
+        if has_lo:
+            np.put_along_axis(self.whole_below, np.zeros_like(np.take(run, [0], axis=ax)),
+                              np.take(h[lat.lower(d)], [0], axis=ax) > 0.0, axis=ax)
+        if line is None:
+            return
+        # The pieces at the edges: the first and last segment of every chain on this rank.
+        self.first = np.take(self.label, 0, axis=ax).ravel()
+        self.last = np.take(self.label, length - 1, axis=ax).ravel()
+        below = np.take(h[lat.lower(d)], 0, axis=ax).ravel() > 0.0          # the contact below the first node
+        flags = np.stack([below & has_lo, self.first == self.last]).astype(np.int8)
+        gathered = np.empty((line.Get_size(),) + flags.shape, dtype=np.int8)
+        line.Allgather(flags, gathered)
+        self.below, self.single = gathered[:, 0].astype(bool), gathered[:, 1].astype(bool)
+        self.rank = line.Get_rank()
+
+    def sums(self, weights: np.ndarray) -> np.ndarray:
+        return np.bincount(self.flat, weights=weights.ravel(), minlength=self.count)
+
+    def merge(self, arrays: list[np.ndarray]) -> list[np.ndarray]:
+        """Per-segment sums of this rank -> the sums over whole segments, pieces on other ranks of
+        the process line included; every rank adds a segment's pieces in the same (rank) order."""
+        if self.line is None:
+            return arrays
+        k = len(arrays)
+        local = np.stack([a[self.first] for a in arrays] + [a[self.last] for a in arrays])
+        gathered = np.empty((self.line.Get_size(),) + local.shape)
+        self.line.Allgather(local, gathered)
+        first, last = gathered[:, :k], gathered[:, k:]
+        P = gathered.shape[0]
+        # run_*[q]: the segment through q's first (last) piece summed from its lowest piece up to it.
+        run_first, run_last = np.empty_like(first), np.empty_like(last)
+        for q in range(P):
+            run_first[q] = np.where(self.below[q], run_last[q - 1] + first[q], first[q]) if q else first[q]
+            run_last[q] = np.where(self.single[q], run_first[q], last[q])
+        # tot_*[q]: the whole segment, carried down from the piece where it ends.
+        tot_first, tot_last = np.empty_like(first), np.empty_like(last)
+        for q in reversed(range(P)):
+            tot_last[q] = np.where(self.below[q + 1], tot_first[q + 1], run_last[q]) if q + 1 < P else run_last[q]
+            tot_first[q] = np.where(self.single[q], tot_last[q], run_first[q])
+        out = []
+        for i, a in enumerate(arrays):
+            b = a.copy()
+            b[self.first] = tot_first[self.rank, i]
+            b[self.last] = tot_last[self.rank, i]
+            out.append(b)
+        return out
+
+
+class SegmentSearch:
+    """The pre-check of the mechanics' line search (``SNESLineSearchSetPreCheck``) without shear."""
+
+    def __init__(self, lat: Lattice, network: HertzNetwork, gradient: PETSc.Vec):
+        self.lat, self.net, self.gradient = lat, network, gradient
+        self.scale = lat.da_node.createGlobalVec()      # step length per node, for its halo
+        self.trial = lat.da_node.createGlobalVec()
+        self.lines = []
+        for d in range(lat.dim):
+            if lat.procs[d] == 1:
+                self.lines.append(None)
+                continue
+            others = [c for e, c in enumerate(lat.proc_coords) if e != d]
+            sizes = [p for e, p in enumerate(lat.procs) if e != d]
+            color = int(np.ravel_multi_index(others, sizes)) if others else 0
+            self.lines.append(lat.mpi.Split(color, lat.proc_coords[d]))
+        self.searches = 0          #: directions scaled by segment so far (a count for the record)
+
+    def destroy(self) -> None:
+        for vec in (self.scale, self.trial):
+            vec.destroy()
+        for line in self.lines:
+            if line is not None:
+                line.Free()
+        self.lines = []
+
+    def __call__(self, X: PETSc.Vec, Y: PETSc.Vec, *args) -> bool:
+        """Scale the Newton direction ``Y`` (the step is X - lambda Y) segment by segment; returns
+        whether it changed.  Collective."""
+        net, lat, dim = self.net, self.lat, self.lat.dim
+        slope = Y.dot(self.gradient)                   # -dW/dlambda at lambda = 0 [J]
+        self.trial.waxpy(-1.0, Y, X)
+        if net.formObjective(None, self.trial) - net.formObjective(None, X) <= -ARMIJO * slope:
+            return False
+        self.searches += 1
+        U, V = net.padded(X), net.padded(Y)
+        h = net.springs(U)
+        segs = [_Segments(lat, d, h[d], self.lines[d]) for d in range(dim)]
+        g, y = lat.nodes(self.gradient), lat.nodes(Y)
+        initial = [segs[d].merge([segs[d].sums(g[..., d] * y[..., d])])[0] for d in range(dim)]
+        D, D2 = self._derivatives(U, V, segs, np.ones(U.shape))
+        # The full step where it does not overshoot; no step where the direction does not descend.
+        s = [np.where((D[d] > 0.0) & (initial[d] <= 0.0), 0.0, 1.0) for d in range(dim)]
+        lo = [np.zeros_like(x) for x in s]
+        hi = [np.ones_like(x) for x in s]
+        done = [(D[d] <= WOLFE * initial[d]) | (initial[d] <= 0.0) for d in range(dim)]
+        for _ in range(MAX_ITERATIONS):
+            if lat.mpi.allreduce(int(all(k.all() for k in done)), op=MPI.MIN):
+                break
+            for d in range(dim):
+                busy = ~done[d]
+                hi[d] = np.where(busy & (D[d] > 0.0), s[d], hi[d])
+                lo[d] = np.where(busy & (D[d] <= 0.0), s[d], lo[d])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    newton = s[d] - D[d] / D2[d]
+                inside = (newton > lo[d]) & (newton < hi[d])
+                s[d] = np.where(busy, np.where(inside, newton, 0.5 * (lo[d] + hi[d])), s[d])
+            nodal = lat.nodes(self.scale)
+            for d in range(dim):
+                nodal[..., d] = s[d][segs[d].label]
+            D, D2 = self._derivatives(U, V, segs, lat.padded(lat.da_node, self.scale, fill=1.0))
+            done = [done[d] | (np.abs(D[d]) <= WOLFE * initial[d]) | (hi[d] - lo[d] <= 1e-9 * hi[d])
+                    for d in range(dim)]
+        for d in range(dim):
+            y[..., d] *= s[d][segs[d].label]
+        return True
+
+    def _derivatives(self, U, V, segs, S):
+        first, second = self.net.segment_derivatives(U, V, segs, S)
+        out1, out2 = [], []
+        for d, seg in enumerate(segs):
+            a, b = seg.merge([seg.sums(first[d]), seg.sums(second[d])])
+            out1.append(a)
+            out2.append(b)
+        return out1, out2
