@@ -44,11 +44,22 @@ from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_r
 
 LOG_CA = (-10, -9, -8, -7, -6)      # at N = 128: capillary (-10) to viscous dominated (-6)
 LOG_M = (-2, -1, 0, 1, 2)
-SIGMA0 = (100.0, 200.0, 400.0, 1000.0, 3000.0)     # Pa
-MODULI = (5.0e4, 5.0e5)                             # Pa
+SIGMA0 = (50.0, 100.0, 200.0, 400.0, 1000.0, 3000.0)   # Pa
+MODULI = (5.0e4, 5.0e5)                                 # Pa
+KAPPAS = (0.0, 1.0)                                     # mechanics.shear_ratio: chains, the isotropic plane
+CORNER_N, CORNER_SIGMA0 = 128, (50.0, 100.0)            # the fracturing corner again on a larger lattice
+STIFF_MODULUS = 5.0e6                                   # Pa: the stiff medium of the seed's Fig. 2b
 A, SIGMA, MU_DEF, LAMBDA = 1.0e-3, 0.045, 1.0e-3, 0.3
 P_C = 4 * SIGMA / A     # entry pressure of a throat of the mean radius a/2 [Pa]
 RIGID = os.path.join(ROOT, "runs", "rigid.toml")
+
+
+def _definition(text: str) -> list[str]:
+    """A sweep file's lines with the base run file named by its file name only: the same sweep
+    written by two checkouts of the repository (a frozen copy running it, the one writing the
+    document) is one sweep."""
+    return [f"base = {os.path.basename(line.split('=', 1)[1].strip().strip(chr(34)))}"
+            if line.startswith("base =") else line for line in text.splitlines()]
 
 
 def sweep(name: str, body: str, work: str, np_: int, fresh: bool) -> tuple[str, list[dict]]:
@@ -58,8 +69,10 @@ def sweep(name: str, body: str, work: str, np_: int, fresh: bool) -> tuple[str, 
         shutil.rmtree(out, ignore_errors=True)
     os.makedirs(work, exist_ok=True)
     path = os.path.join(work, f"{name}.toml")
-    if not os.path.exists(os.path.join(out, "sweep.toml")) or open(os.path.join(out, "sweep.toml")).read() != body:
-        shutil.rmtree(out, ignore_errors=True)
+    kept = os.path.join(out, "sweep.toml")
+    if os.path.exists(kept) and _definition(open(kept).read()) != _definition(body):
+        sys.exit(f"{out} holds another sweep than the one this script defines now: move it away, or "
+                 f"give --fresh to start it again")
     with open(path, "w") as fh:
         fh.write(body)
     t = time.perf_counter()
@@ -163,12 +176,33 @@ def invasion_percolation(n: int, seed: int, trapping: bool) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ 3. the deformable map
+def _deformable_sweep(comment: str, n: int, seeds, vary: dict, fixed: dict | None = None) -> str:
+    """A sweep file over mechanics keys at the reference fluids (one rank per case)."""
+    lines = [f"# written by scripts/phase_diagram.py: {comment}",
+             f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"', "ranks_per_case = 1",
+             f"seeds = [{', '.join(map(str, seeds))}]", "[set]", f'"lattice.n" = {n}',
+             '"output.progress_seconds" = 0', '"output.every" = 0']
+    lines += [f'"{k}" = {v}' for k, v in (fixed or {}).items()]
+    lines += ["[vary]"] + [f'"{k}" = [{", ".join(repr(v) for v in values)}]' for k, values in vary.items()]
+    return "\n".join(lines) + "\n"
+
+
 def deformable_body(n: int, seeds) -> str:
-    return (f'# written by scripts/phase_diagram.py: sigma0 x E* at the reference fluids\n'
-            f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"\nranks_per_case = 1\n'
-            f'seeds = [{", ".join(map(str, seeds))}]\n[set]\n"lattice.n" = {n}\n"output.progress_seconds" = 0\n'
-            f'"output.every" = 0\n[vary]\n"mechanics.confining_stress" = [{", ".join(repr(s) for s in SIGMA0)}]\n'
-            f'"mechanics.modulus" = [{", ".join(repr(e) for e in MODULI)}]\n')
+    return _deformable_sweep("sigma0 x E* x kappa at the reference fluids", n, seeds,
+                             {"mechanics.confining_stress": SIGMA0, "mechanics.modulus": MODULI,
+                              "mechanics.shear_ratio": KAPPAS})
+
+
+def corner_body(seeds) -> str:
+    return _deformable_sweep("the fracturing corner on a larger lattice", CORNER_N, seeds,
+                             {"mechanics.confining_stress": CORNER_SIGMA0, "mechanics.shear_ratio": KAPPAS},
+                             {"mechanics.modulus": MODULI[0]})
+
+
+def stiff_body(n: int, seeds) -> str:
+    return _deformable_sweep("the same invader into a stiff medium (the seed's Fig. 2b)", n, seeds,
+                             {"mechanics.confining_stress": CORNER_SIGMA0, "mechanics.shear_ratio": KAPPAS},
+                             {"mechanics.modulus": STIFF_MODULUS})
 
 
 def deformable_rigid_body(n: int, seeds) -> str:
@@ -546,6 +580,20 @@ def deformable_section(m: dict, rel) -> list[str]:
     return lines
 
 
+def run_sweeps(args, fresh: bool) -> dict:
+    """The sweeps of the parts asked for, in the order their results are needed (each continues
+    where it stopped): name -> (directory, rows)."""
+    todo = []
+    if args.part in ("all", "rigid"):
+        todo.append(("rigid_map", rigid_body(args.n, args.seeds)))
+    if args.part in ("all", "deformable"):
+        todo += [("deformable_map", deformable_body(args.n_deformable, args.seeds)),
+                 ("deformable_rigid", deformable_rigid_body(args.n_deformable, args.seeds)),
+                 ("stiff_medium", stiff_body(args.n_deformable, args.seeds)),
+                 ("fracturing_corner", corner_body(args.seeds[:1]))]
+    return {name: sweep(name, body, args.work, args.np_, fresh) for name, body in todo}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=128, help="pores a side of the rigid map (>= 64 for D)")
@@ -556,6 +604,9 @@ def main():
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "phase-diagram.md"))
     ap.add_argument("--fresh", action="store_true", help="start the sweeps again")
     ap.add_argument("--doc-only", action="store_true")
+    ap.add_argument("--part", choices=("all", "rigid", "deformable"), default="all",
+                    help="the sweeps of one section only (the other section of the document is kept as it is)")
+    ap.add_argument("--sweeps-only", action="store_true", help="run (or continue) the sweeps, measure nothing")
     ap.add_argument("--from-json", metavar="FILE",
                     help="write the document from saved measurements (WORK/phase_diagram.json): no runs, no figures")
     args = ap.parse_args()
@@ -563,11 +614,9 @@ def main():
         write_doc(args.doc, document(load_json(args.from_json), args.doc))
         return
     fresh = args.fresh and not args.doc_only
-    sweeps = {"rigid_map": sweep("rigid_map", rigid_body(args.n, args.seeds), args.work, args.np_, fresh),
-              "deformable_map": sweep("deformable_map", deformable_body(args.n_deformable, args.seeds), args.work,
-                                      args.np_, fresh),
-              "deformable_rigid": sweep("deformable_rigid", deformable_rigid_body(args.n_deformable, args.seeds),
-                                        args.work, args.np_, fresh)}
+    sweeps = run_sweeps(args, fresh)
+    if args.sweeps_only:
+        return
     wall = sum(load_json(os.path.join(args.work, "times.json")).values())
     m = measure(args, sweeps, wall)
     save_json(os.path.join(args.work, "phase_diagram.json"), m)
