@@ -11,7 +11,7 @@ import argparse
 import os
 import sys
 
-from .core.errors import EXIT_INPUT, EXIT_OK
+from .core.errors import EXIT_INPUT, EXIT_OK, EXIT_WRITE
 
 
 class _Parser(argparse.ArgumentParser):
@@ -173,6 +173,12 @@ def main(argv=None) -> int:
         if petsc_args:
             parser.error(f"unrecognized arguments: {' '.join(petsc_args)}")
         return _info(args) if args.command == "info" else _plot(args)
+    # Signals first, and the guard process before MPI starts (jobs/guard.py): a rank stuck inside
+    # MPI still ends on a second SIGTERM, and the watchdog ends a stalled job.
+    from .jobs import guard
+    from .jobs.signals import Signals
+    Signals.install()
+    guard.start()
     import petsc4py
     # PETSc's signal handler would abort on SIGTERM before the job can checkpoint (jobs/signals.py).
     petsc4py.init([sys.argv[0]] + petsc_args + ["-no_signal_handler"])
@@ -180,7 +186,7 @@ def main(argv=None) -> int:
     comm = MPI.COMM_WORLD
     _abort_on_uncaught(comm)
     if args.command == "run":
-        return _run(args, comm)
+        return _leave_after_write_failure(_run(args, comm), comm)
     if args.command == "sweep":
         from petsc4py import PETSc
         if PETSc.Options().hasName("help"):
@@ -189,8 +195,22 @@ def main(argv=None) -> int:
                       "'hmpnm run CASE.toml -help'; nothing was run", flush=True)
             return EXIT_OK
         from .jobs import sweep
-        return sweep.run(args.sweep_file, args.output, args.walltime, comm)
+        return _leave_after_write_failure(sweep.run(args.sweep_file, args.output, args.walltime, comm), comm)
     return EXIT_INPUT  # pragma: no cover
+
+
+def _leave_after_write_failure(code: int, comm) -> int:
+    """After a failed write (exit code 5, agreed by every rank) HDF5's state may be broken: its own
+    clean-up at exit would try to write the failed file again and crash (a segmentation fault in
+    H5F__close_cb on one rank).  So the process ends here, after MPI, without HDF5's exit handlers."""
+    if code != EXIT_WRITE:
+        return code
+    from mpi4py import MPI
+    sys.stdout.flush()
+    sys.stderr.flush()
+    comm.Barrier()
+    MPI.Finalize()
+    os._exit(code)
 
 
 def _abort_on_uncaught(comm) -> None:

@@ -67,6 +67,8 @@ class RunConfig:
     step_rule: str = "event"        #: "event": one pore fills per step; "batched": many (docs/model.md section 4)
     batch_fraction: float = 0.1     #: batched step: dt = fill time of the pore at this rank among the filling
     walltime: str = ""              #: "HH:MM:SS": checkpoint and exit (code 4) before this wall time
+    watchdog_seconds: float = 600.0  #: end a job stalled this long in one phase of a step (and watchdog_factor x its longest so far); 0 = no watchdog
+    watchdog_factor: float = 20.0   #: a phase (a step, an output write, a checkpoint) may last this many times its longest so far
     ds_max: float = 1.0             #: cap on the saturation change of any pore in one step
     dt_max: float = 0.0             #: cap on the time step [s]; 0 = no cap
 
@@ -316,6 +318,8 @@ def _validate(cfg: Config) -> None:
         parse_walltime(cfg.run.walltime)
     except ConfigError as exc:
         raise ConfigError(f"run.{exc}") from None
+    need(cfg.run.watchdog_seconds >= 0, "run.watchdog_seconds", "must be >= 0 (0: no watchdog)")
+    need(cfg.run.watchdog_factor >= 1, "run.watchdog_factor", "must be >= 1")
     need(cfg.checkpoint.every_steps >= 0, "checkpoint.every_steps", "must be >= 0")
     need(cfg.checkpoint.every_seconds >= 0, "checkpoint.every_seconds", "must be >= 0")
     need(cfg.checkpoint.keep >= 1, "checkpoint.keep", "must be >= 1")

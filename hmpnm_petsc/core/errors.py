@@ -11,8 +11,9 @@ import sys
 import time
 
 # The exit codes of a run (cli.py, job.py): finished, bad input, a solver failed, checkpointed and
-# stopped before the end (signal or wall-time limit).
-EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED = 0, 2, 3, 4
+# stopped before the end (signal or wall-time limit), the output could not be written (disk full,
+# quota, read-only or failing file system) with the newest checkpoint kept.
+EXIT_OK, EXIT_INPUT, EXIT_SOLVER, EXIT_STOPPED, EXIT_WRITE = 0, 2, 3, 4, 5
 
 
 class InputError(Exception):
@@ -25,6 +26,22 @@ class ConfigError(InputError, ValueError):
 
 class OutputError(InputError, OSError):
     """The output directory or file cannot be made or written."""
+
+
+class WriteError(RuntimeError):
+    """Writing run.h5, run.xdmf or a checkpoint failed (no space, quota, a read-only or failing file
+    system), agreed by every rank before any of them leaves the write.  ``path`` is the file,
+    ``errno`` the system's error number (0 when the free-space check refused the write before it
+    began), ``free`` the bytes left on its file system.  Exit code 5."""
+
+    def __init__(self, path: str, errno: int, free: int, detail: str = ""):
+        import errno as errnos
+        import os
+        self.path, self.errno, self.free = path, errno, free
+        name = errnos.errorcode.get(errno, str(errno)) if errno else "no room"
+        what = os.strerror(errno) if errno else "not enough free space for the write"
+        super().__init__(f"cannot write {path}: {name} ({what}{'; ' + detail if detail else ''}); "
+                         f"{free / 2**20:.1f} MiB free on its file system")
 
 
 class SolverError(RuntimeError):

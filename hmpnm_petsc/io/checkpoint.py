@@ -31,8 +31,8 @@ import numpy as np
 from petsc4py import PETSc
 
 from ..core.config import Config
-from ..core.errors import InputError
-from .h5 import make_directory, open_h5, read_blocks, write_blocks
+from ..core.errors import InputError, WriteError
+from .h5 import DATASET_OVERHEAD, agreed, close_h5, blocks_bytes, check_room, make_directory, open_h5, read_blocks, write_blocks
 from .series import INT_SERIES, SERIES
 
 CHECKPOINT_VERSION = 3          #: 2 added /solver (the pressure solver's memory); 3 named the radii aperture_x, ...
@@ -123,6 +123,24 @@ def _solver_blocks(sim) -> tuple[dict, dict, np.ndarray | None]:
     return blocks, attrs, long_values
 
 
+def _write_attrs_and_series(h5, sim, series, wall_time, solver_attrs, long_values, rank) -> None:
+    st, comm = sim.state, sim.lat.mpi
+    h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
+                         step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
+                         produced_volume=st.produced_volume, wall_time=wall_time,
+                         n_ranks=np.int64(comm.Get_size()), steady=sim.flags()["steady"],
+                         warned=",".join(sim.flags()["warned"]), **solver_attrs))
+    if long_values is not None:
+        ds = h5.create_dataset("solver/flow_pc_long", shape=long_values.shape, dtype=np.float64)
+        if rank == 0:
+            ds[:] = long_values
+    for name, values in series.items():
+        ds = h5.create_dataset(f"series/{name}", shape=(len(values),),
+                               dtype=np.int64 if name in INT_SERIES else np.float64)
+        if rank == 0 and values:
+            ds[:] = np.asarray(values)
+
+
 def write_checkpoint(sim, series: dict, wall_time: float, directory: str, keep: int) -> str:
     """Write a checkpoint of ``sim`` with its ``series`` and ``wall_time`` [s] into ``directory``
     (collective); keep the newest ``keep``.  It only reads the simulation: the run goes on exactly
@@ -133,43 +151,53 @@ def write_checkpoint(sim, series: dict, wall_time: float, directory: str, keep: 
         st = sim.state
         final = os.path.join(directory, f"ckpt_{st.step:09d}.h5")
         tmp = final + ".tmp"
-        make_directory(directory, comm)
+        make_directory(directory, comm, running=True)
         solver_blocks, solver_attrs, long_values = _solver_blocks(sim)
-        h5, gather = open_h5(tmp, "w", comm)
-        write_blocks(h5, comm, gather, "state", _state_blocks(sim))
-        write_blocks(h5, comm, gather, "solver", solver_blocks)
-        if h5 is not None:
-            h5.attrs.update(dict(checkpoint_version=np.int64(CHECKPOINT_VERSION), config=sim.cfg.to_toml(),
-                                 step=np.int64(st.step), time=st.time, p_in=st.p_in, percolated=st.percolated,
-                                 produced_volume=st.produced_volume, wall_time=wall_time,
-                                 n_ranks=np.int64(comm.Get_size()), steady=sim.flags()["steady"],
-                                 warned=",".join(sim.flags()["warned"]), **solver_attrs))
-            if long_values is not None:
-                ds = h5.create_dataset("solver/flow_pc_long", shape=long_values.shape, dtype=np.float64)
+        state_blocks = _state_blocks(sim)
+        history = sum(len(values) for values in series.values()) * 8 + len(series) * DATASET_OVERHEAD
+        check_room(tmp, blocks_bytes(state_blocks) + blocks_bytes(solver_blocks) + history, comm)
+        try:
+            with agreed(tmp, comm):
+                h5, gather = open_h5(tmp, "w", comm)
+                try:
+                    write_blocks(h5, comm, gather, "state", state_blocks)
+                    write_blocks(h5, comm, gather, "solver", solver_blocks)
+                    if h5 is not None:
+                        _write_attrs_and_series(h5, sim, series, wall_time, solver_attrs, long_values, rank)
+                finally:
+                    close_h5(h5)
+            # Rank 0 makes it the newest checkpoint: renamed only once complete and synced, its
+            # digest beside it, and only then are the oldest removed.
+            with agreed(final, comm):
                 if rank == 0:
-                    ds[:] = long_values
-            for name, values in series.items():
-                ds = h5.create_dataset(f"series/{name}", shape=(len(values),),
-                                       dtype=np.int64 if name in INT_SERIES else np.float64)
-                if rank == 0 and values:
-                    ds[:] = np.asarray(values)
-            h5.close()
-        comm.Barrier()
-        if rank == 0:
-            _fsync(tmp)
-            os.replace(tmp, final)
-            with open(final + ".sha256.tmp", "w") as fh:
-                fh.write(_sha256(final) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(final + ".sha256.tmp", final + ".sha256")
-            _fsync(directory)
-            for old in sorted(glob.glob(os.path.join(directory, "ckpt_*.h5")))[:-keep]:
-                for f in (old, old + ".sha256"):
+                    _fsync(tmp)
+                    os.replace(tmp, final)
+                    with open(final + ".sha256.tmp", "w") as fh:
+                        fh.write(_sha256(final) + "\n")
+                        fh.flush()
+                        os.fsync(fh.fileno())
+                    os.replace(final + ".sha256.tmp", final + ".sha256")
+                    _fsync(directory)
+                    for old in sorted(glob.glob(os.path.join(directory, "ckpt_*.h5")))[:-keep]:
+                        for f in (old, old + ".sha256"):
+                            if os.path.exists(f):
+                                os.remove(f)
+        except WriteError:
+            # The half-written file goes (it holds the space a user needs back); the checkpoints
+            # before it are untouched, and one without its digest is never restarted from.
+            if rank == 0:
+                for f in (tmp, final + ".sha256.tmp"):
                     if os.path.exists(f):
                         os.remove(f)
+            raise
         comm.Barrier()
     return final
+
+
+def newest_complete(directory: str) -> str | None:
+    """The newest checkpoint of ``directory`` that has its digest (not verified: a message's hint)."""
+    done = [p for p in glob.glob(os.path.join(directory, "ckpt_*.h5")) if os.path.isfile(p + ".sha256")]
+    return max(done, key=lambda p: _step_of(p) or -1) if done else None
 
 
 def _step_of(path: str) -> int | None:

@@ -1,32 +1,185 @@
 """HDF5 primitives shared by run.h5 and the checkpoints: collective open (mpio, or rank 0
-with a gather fallback), owned blocks written and read as hyperslabs in natural order, and the
-output directory made collectively."""
+with a gather fallback), owned blocks written and read as hyperslabs in natural order, the output
+directory made collectively, and writes whose failure every rank agrees on (docs/running.md,
+"When the disk fills").
+
+A write that fails on one rank while the others go on leaves the ranks in different collectives
+(HDF5's close is one): with the disk full on 2 ranks, one rank waited in HDF5's MPI_Barrier and the
+other in its MPI_Bcast for ever.  So every batch of writes is checked first, collectively, against
+the free space of its file system (:func:`check_room`), and runs inside :func:`agreed`, which
+catches a failure on any rank and makes every rank raise the same :class:`WriteError` before any of
+them starts another collective.
+"""
 from __future__ import annotations
 
+import errno
 import os
+import re
+import sys
+import time
+from contextlib import contextmanager
 
 import h5py
 import numpy as np
+from mpi4py import MPI
 
-from ..core.errors import OutputError  # noqa: F401  (raised here; importable from here)
+from ..core.errors import EXIT_WRITE, OutputError, WriteError  # noqa: F401  (OutputError: importable from here)
+
+RESERVE = 1 << 18           #: bytes a write must leave free on its file system beyond its estimate
+DATASET_OVERHEAD = 4096     #: bytes of HDF5 metadata counted per dataset a write creates
+AGREE_WAIT = 60.0           #: seconds a rank waits for the others to agree on a write's outcome
 
 
+def free_space(path: str) -> tuple[int, bool]:
+    """(bytes free to an unprivileged writer, read-only) of the file system holding ``path``."""
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize, bool(st.f_flag & os.ST_RDONLY)
 
 
-def make_directory(path: str, comm) -> None:
+def _existing(path: str) -> str:
+    while path and not os.path.exists(path):
+        path = os.path.dirname(path)
+    return path or "."
+
+
+def check_room(path: str, nbytes: int, comm) -> None:
+    """Collective: raise WriteError on every rank when the file system of ``path`` is read-only or
+    has less than ``nbytes`` plus :data:`RESERVE` free (rank 0 measures, everyone hears)."""
+    verdict = None
+    if comm.Get_rank() == 0:
+        try:
+            free, readonly = free_space(_existing(os.path.dirname(os.path.abspath(path))))
+            if readonly:
+                verdict = (errno.EROFS, free, "")
+            elif free < nbytes + RESERVE:
+                verdict = (errno.ENOSPC, free, f"the write needs about {(nbytes + RESERVE) / 2**20:.1f} MiB "
+                                               f"with its reserve")
+        except OSError as exc:
+            verdict = (exc.errno or errno.EIO, 0, "")
+    verdict = comm.bcast(verdict, root=0)
+    if verdict is not None:
+        raise WriteError(path, *verdict)
+
+
+def blocks_bytes(blocks: dict) -> int:
+    """Bytes a :func:`write_blocks` of ``blocks`` adds to a file, metadata included (an estimate)."""
+    total = 0
+    for shape, ranges, data in blocks.values():
+        total += int(np.prod(tuple(shape) + data.shape[len(ranges):])) * data.dtype.itemsize + DATASET_OVERHEAD
+    return total
+
+
+_BROKEN = []       # files whose close failed: never released (see close_h5)
+
+
+def close_h5(h5) -> None:
+    """Close ``h5`` (None: nothing).  A file whose close fails (no space for HDF5's metadata) is kept
+    referenced for the rest of the process: releasing it would make HDF5 flush it again, which ended
+    in a segmentation fault (H5F__close_cb); the process then ends without HDF5's exit handlers
+    (cli.py), its data already lost."""
+    if h5 is None:
+        return
+    try:
+        h5.close()
+    except BaseException:
+        _BROKEN.append(h5)
+        raise
+
+
+def _errno_of(exc: BaseException) -> int:
+    """The system error number of a failed write: OSError's own, or the one HDF5 names in its message."""
+    if isinstance(exc, OSError) and exc.errno:
+        return exc.errno
+    found = re.search(r"errno = (\d+)", str(exc))
+    return int(found.group(1)) if found else errno.EIO
+
+
+@contextmanager
+def agreed(path: str, comm, wait: float = AGREE_WAIT):
+    """Run a batch of writes of ``path`` on every rank of ``comm``; if it fails on any rank (an
+    OSError or HDF5's RuntimeError), every rank raises the same WriteError.
+
+    The outcome is agreed in a non-blocking reduction on ``comm`` (not HDF5's own duplicate of it,
+    so no message of HDF5's can match it).  A rank still inside the write after ``wait`` seconds is
+    stuck in one of HDF5's collectives that a failed rank left: the ranks that arrived then say so
+    on one line and abort the job (exit code 5), and the newest checkpoint stays on disk."""
+    failure = 0
+    # A failed HDF5 close leaves h5py objects whose release fails too; h5py reports those through
+    # sys.unraisablehook ("Exception ignored in ... file write failed"), a traceback per object.
+    # During the write they are collected here instead, and count as the write's failure.
+    # Cython prints their tracebacks on the process's stderr itself: that goes to a memory file for
+    # the write's duration, and back to stderr only if the write succeeded.
+    ignored = []
+    previous_hook = sys.unraisablehook
+    sys.unraisablehook = ignored.append
+    sys.stderr.flush()
+    captured, saved = os.memfd_create("hmpnm-write-stderr"), os.dup(2)
+    os.dup2(captured, 2)
+    try:
+        yield
+    except (OSError, RuntimeError) as exc:
+        if isinstance(exc, WriteError):
+            raise
+        failure = _errno_of(exc)
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+        sys.unraisablehook = previous_hook
+        if not failure and not ignored:
+            os.lseek(captured, 0, os.SEEK_SET)
+            text = os.read(captured, 1 << 20)
+            if text:
+                os.write(2, text)
+        os.close(captured)
+    if not failure and ignored:
+        failure = _errno_of(ignored[0].exc_value)
+    mine = np.array([failure], dtype=np.int64)
+    worst = np.zeros(1, dtype=np.int64)
+    request = comm.Iallreduce(mine, worst, op=MPI.MAX)
+    deadline = time.monotonic() + wait
+    while not request.Test():
+        if time.monotonic() > deadline:
+            sys.stderr.write(f"hmpnm: error: cannot write {path}: {errno.errorcode.get(failure, failure)} on rank "
+                             f"{comm.Get_rank()}, and the other ranks did not finish the write within {wait:.0f} s; "
+                             f"the job is aborted; the newest checkpoint is kept\n")
+            sys.stderr.flush()
+            comm.Abort(EXIT_WRITE)
+        time.sleep(0.005)
+    if worst[0]:
+        free = 0
+        try:
+            free = free_space(_existing(os.path.dirname(os.path.abspath(path))))[0]
+        except OSError:
+            pass
+        raise WriteError(path, int(worst[0]), comm.bcast(free, root=0))
+
+
+def make_directory(path: str, comm, running: bool = False) -> None:
     """Create ``path`` on rank 0 and tell every rank whether it worked (collective: no rank is left
-    waiting in a barrier when rank 0 fails)."""
+    waiting in a barrier when rank 0 fails).  Before a run that is bad input (OutputError); with
+    ``running`` (a checkpoint directory mid-run) a WriteError."""
     err = None
     if comm.Get_rank() == 0:
         try:
             os.makedirs(path, exist_ok=True)
             if not os.access(path, os.W_OK):
-                err = f"output directory {path} is not writable"
+                readonly = free_space(path)[1]
+                err = (f"output directory {path} is not writable", errno.EROFS if readonly else errno.EACCES)
         except OSError as exc:
-            err = f"cannot create output directory {path}: {exc.strerror or exc}"
+            err = (f"cannot create output directory {path}: {exc.strerror or exc}", exc.errno or errno.EIO)
     err = comm.bcast(err, root=0)
     if err:
-        raise OutputError(err)
+        if running:
+            raise WriteError(path, err[1], comm.bcast(_free_or_zero(path) if comm.Get_rank() == 0 else 0, root=0))
+        raise OutputError(err[0])
+
+
+def _free_or_zero(path: str) -> int:
+    try:
+        return free_space(_existing(path))[0]
+    except OSError:
+        return 0
 
 
 def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):

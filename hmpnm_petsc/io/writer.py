@@ -17,7 +17,7 @@ from petsc4py import PETSc
 
 from ..core.config import FORMAT_VERSION
 from .fields import aperture_blocks, field_blocks, mesh_blocks
-from .h5 import make_directory, open_h5, write_blocks
+from .h5 import DATASET_OVERHEAD, agreed, close_h5, blocks_bytes, check_room, make_directory, open_h5, write_blocks
 from .series import INT_SERIES, SERIES
 from .xdmf import xdmf_text
 
@@ -30,7 +30,11 @@ class Writer:
     The file is opened for each batch of writes (series rows, a snapshot) and closed right after,
     so that between batches it is complete and consistent on disk: a job killed at a random moment
     (SIGKILL, a node failure) leaves a readable run.h5 unless the kill falls inside a write, and
-    ``hmpnm info`` or ParaView can read it while the job runs."""
+    ``hmpnm info`` or ParaView can read it while the job runs.
+
+    Every batch is first checked against the free space (h5.check_room) and runs inside h5.agreed,
+    so that a full disk, a quota or a read-only file system raises the same WriteError on every
+    rank, before or right after the batch, never a hang in a collective."""
 
     SERIES_BATCH = 256          #: series rows buffered between writes
 
@@ -50,7 +54,8 @@ class Writer:
         # Snapshot fields in float32 halve the output (output.precision); checkpoints stay float64.
         self.float_type = np.float32 if sim_cfg.output.precision == "single" else np.float64
         self.gather = False
-        with self._file("w" if self.created else "a") as h5:
+        setup = blocks_bytes(mesh_blocks(lat)) + len(SERIES) * DATASET_OVERHEAD if self.created else 0
+        with self._file("w" if self.created else "a", setup) as h5:
             if self.gather and self.rank == 0:
                 print("note: h5py without MPI; fields are gathered to rank 0 for output", flush=True)
             if self.created:
@@ -69,14 +74,20 @@ class Writer:
 
     # ------------------------------------------------------------ primitives
     @contextmanager
-    def _file(self, mode: str = "a"):
+    def _file(self, mode: str = "a", nbytes: int = 0):
+        """run.h5 open for one batch of writes of about ``nbytes`` (collective)."""
         with _EV_OUTPUT:
-            h5, self.gather = open_h5(self.path, mode, self.comm, reuse_freed_space=True)
-            try:
-                yield h5
-            finally:
-                if h5 is not None:
-                    h5.close()
+            check_room(self.path, nbytes + self._series_bytes(), self.comm)
+            with agreed(self.path, self.comm):
+                h5, self.gather = open_h5(self.path, mode, self.comm, reuse_freed_space=True)
+                try:
+                    yield h5
+                finally:
+                    close_h5(h5)
+
+    def _series_bytes(self) -> int:
+        """What the buffered series rows add, a new chunk of every series included."""
+        return len(SERIES) * (8 * len(self._pending) + 8 * 1024) if self._pending else 0
 
     @staticmethod
     def _attrs(h5, **attrs):
@@ -126,15 +137,15 @@ class Writer:
                 for name, (shape, ranges, data) in blocks.items()}
 
     def initial(self, sim) -> None:
-        with self._file() as h5:
-            write_blocks(h5, self.comm, self.gather, "fields/initial",
-                         self._cast(aperture_blocks(sim.lat, sim.state.r0)))
+        blocks = self._cast(aperture_blocks(sim.lat, sim.state.r0))
+        with self._file(nbytes=blocks_bytes(blocks)) as h5:
+            write_blocks(h5, self.comm, self.gather, "fields/initial", blocks)
 
     def snapshot(self, group: str, sim) -> None:
         blocks = field_blocks(sim)
         blocks.update(aperture_blocks(sim.lat, sim.state.r))
         blocks = self._cast(blocks)
-        with self._file() as h5:
+        with self._file(nbytes=blocks_bytes(blocks)) as h5:
             write_blocks(h5, self.comm, self.gather, f"fields/{group}", blocks)
             self._write_rows(h5)
         if group.startswith("step_"):
@@ -145,15 +156,23 @@ class Writer:
     def _write_xdmf(self, final_time: float | None) -> None:
         """``run.xdmf`` beside ``run.h5``, rewritten atomically (see :func:`xdmf_text`), with the
         final fields (at ``final_time``) when they differ from the last snapshot."""
-        if self.rank != 0:
-            return
         snaps = list(self._snaps)
         if final_time is not None and not (snaps and snaps[-1][1] == final_time):
             snaps.append(("final", final_time, np.dtype(self.float_type).itemsize))
-        tmp = os.path.join(self.directory, "run.xdmf.tmp")
-        with open(tmp, "w") as fh:
-            fh.write(xdmf_text(self.lat.n, os.path.basename(self.path), snaps, self.lat.dim))
-        os.replace(tmp, os.path.join(self.directory, "run.xdmf"))
+        path = os.path.join(self.directory, "run.xdmf")
+        text = xdmf_text(self.lat.n, os.path.basename(self.path), snaps, self.lat.dim)
+        check_room(path, len(text), self.comm)
+        with agreed(path, self.comm):
+            if self.rank == 0:
+                tmp = path + ".tmp"
+                try:
+                    with open(tmp, "w") as fh:
+                        fh.write(text)
+                    os.replace(tmp, path)
+                except OSError:
+                    if os.path.exists(tmp):
+                        os.remove(tmp)          # the previous run.xdmf stays as it was
+                    raise
 
     def append_series(self, row: dict) -> None:
         self._pending.append(row)

@@ -21,7 +21,7 @@ from petsc4py import PETSc
 from ..core.config import parse_walltime
 from ..io.checkpoint import write_checkpoint
 from ..io.series import SERIES, empty_series
-from . import heap
+from . import guard, heap
 from .signals import Signals
 
 
@@ -32,7 +32,9 @@ class Controller:
     ``checkpoints/`` receives the checkpoints (None: no checkpoints, signals not handled).
     ``walltime`` ("HH:MM:SS", default ``run.walltime``) counts from ``start`` (``time.perf_counter``;
     default now; a sweep passes its own start).  ``tick()`` is called after every step (a sweep's
-    progress line).  ``say(text)`` prints (default: rank 0 of the lattice's communicator).
+    progress line); when it returns True on any rank, the run stops at that step as for a signal,
+    after a checkpoint (a sweep whose disk filled: :attr:`tick_reason` says why).  ``say(text)``
+    prints (default: rank 0 of the lattice's communicator).
     ``series`` and ``wall_offset`` [s] continue a restarted run's history and clock.
     """
 
@@ -53,6 +55,7 @@ class Controller:
         self._case_start = self._last_ckpt = now
         self._steps = 0
         self.tick = tick
+        self.tick_reason = getattr(tick, "reason", "request")
         self.stop_reason = ""           #: "signal" or "wall-time limit" once stopped early
         self.last_path = None           #: the newest checkpoint written
         if self.checkpoint_dir is not None:
@@ -70,10 +73,12 @@ class Controller:
             if steps is not None and taken >= steps:
                 return False
             taken += 1
+            guard.beat("step", sim.state.step + 1)
             sim.step()
             self.record()
             heap.after_step(sim.state.step)
             if self.writer is not None and every and sim.state.step % every == 0:
+                guard.beat("output", sim.state.step)
                 self.writer.snapshot(f"step_{sim.state.step}", sim)
             self.progress()
             if self._stop_or_checkpoint():
@@ -101,6 +106,7 @@ class Controller:
     # ------------------------------------------------------------ checkpoints, signals, wall time
     def checkpoint(self) -> str:
         """Write a checkpoint of the run as it stands (collective); returns its path."""
+        guard.beat("checkpoint", self.sim.state.step)
         self.last_path = write_checkpoint(self.sim, self.series, self.wall_time(), self.checkpoint_dir,
                                           self.cfg.checkpoint.keep)
         self._last_ckpt = time.perf_counter()
@@ -108,8 +114,7 @@ class Controller:
 
     def _stop_or_checkpoint(self) -> bool:
         """After a step: True to stop the run (a checkpoint written); periodic checkpoints."""
-        if self.tick is not None:
-            self.tick()
+        asked = bool(self.tick()) if self.tick is not None else False
         if self.checkpoint_dir is None:
             return False
         self._steps += 1
@@ -117,11 +122,12 @@ class Controller:
         now = time.perf_counter()
         elapsed = now - self.start
         signalled = lat.any(Signals.name is not None)
+        asked = lat.any(asked) if self.tick is not None else False
         # elapsed + 2 x mean step time would cross the limit: stop while there is time to write.
         mean_step = (now - self._case_start) / self._steps
         late = self.limit > 0 and lat.any(elapsed + 2.0 * mean_step > self.limit)
-        if signalled or late:
-            self.stop_reason = "signal" if signalled else "wall-time limit"
+        if signalled or late or asked:
+            self.stop_reason = "signal" if signalled else "wall-time limit" if late else self.tick_reason
             self.checkpoint()
             return True
         c = self.cfg.checkpoint

@@ -16,7 +16,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 
-from ..core.errors import EXIT_INPUT, EXIT_OK, EXIT_SOLVER, EXIT_STOPPED
+from ..core.errors import EXIT_INPUT, EXIT_OK, EXIT_SOLVER, EXIT_STOPPED, EXIT_WRITE, WriteError
 
 
 class Console:
@@ -32,10 +32,13 @@ class Console:
         if self.rank != 0:
             return
         if self.log is not None:
-            with open(self.log, "a") as fh:
-                fh.write(text + "\n")
-        else:
-            print(text, file=stream, flush=True)
+            try:
+                with open(self.log, "a") as fh:
+                    fh.write(text + "\n")
+                return
+            except OSError:                 # a full disk: the terminal then, so nothing is lost
+                pass
+        print(text, file=stream, flush=True)
 
     def say(self, text: str) -> None:
         self._write(text, sys.stdout)
@@ -224,6 +227,9 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
         except InputError as exc:     # the same on all ranks
             console.error(str(exc))
             code = EXIT_INPUT
+        except WriteError as exc:     # while setting up: run.h5 or the first checkpoint (all ranks)
+            console.error(f"{exc}; {_kept(plan.outdir)}")
+            code = EXIT_WRITE
         lat.destroy()
     except BaseException:
         if lock is not None:                    # a bug: the job ends; no barrier that could hang
@@ -253,8 +259,18 @@ def _peak_memory(comm) -> int:
 
 def simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None, tick=None) -> int:
     """Run (or continue) the simulation of ``plan`` on ``lat``; returns the exit code."""
+    from . import guard
     from .signals import Signals
     Signals.install()                 # before the set-up: a SIGTERM during it stops at step 1
+    guard.limits(plan.cfg.run.watchdog_seconds, plan.cfg.run.watchdog_factor)
+    guard.beat("setup", 0)
+    try:
+        return _simulate(plan, lat, walltime, console, start, tick)
+    finally:
+        guard.beat("idle", 0)         # between jobs (a sweep's next claim, its last barrier): unwatched
+
+
+def _simulate(plan: Plan, lat, walltime: str, console: Console, start: float | None = None, tick=None) -> int:
     controller = None
     try:
         if plan.ckpt is None:
@@ -362,9 +378,9 @@ def _complete_finished(plan: Plan, sim, restored: dict, console: Console) -> Non
 
 
 def _run_to_end(plan: Plan, controller, console: Console) -> int:
-    """The step loop and its three endings: finished (0), stopped by a signal or the wall time
-    after a checkpoint (4), a solver failure with the last good state checkpointed (3)."""
-    from ..core.errors import SolverError
+    """The step loop and its four endings: finished (0), stopped by a signal or the wall time
+    after a checkpoint (4), a solver failure with the last good state checkpointed (3), a write
+    that failed (5)."""
     sim, writer, cfg, say = controller.sim, controller.writer, plan.cfg, console.say
     lat, comm = sim.lat, sim.lat.mpi
     grid = f" (process grid {' x '.join(map(str, lat.procs))})" if comm.Get_size() > 1 else ""
@@ -372,6 +388,42 @@ def _run_to_end(plan: Plan, controller, console: Console) -> int:
         f"M = {cfg.fluids.mu_in / cfg.fluids.mu_def:g}, Ca = {cfg.capillary_number:.3e}, "
         f"mechanics {'on' if cfg.mechanics.enabled else 'off'}, pressure PC {sim.flow.pc_type}; "
         f"output {writer.path}")
+    try:
+        return _run_and_close(plan, controller, console)
+    except WriteError as exc:
+        return _write_failed(plan, controller, console, exc)
+
+
+def _kept(outdir: str) -> str:
+    """What a user is told about the checkpoints after a failed write."""
+    from ..io.checkpoint import newest_complete
+    newest = newest_complete(os.path.join(outdir, "checkpoints"))
+    if newest is None:
+        return "no checkpoint was written; free some space, then run again with --overwrite"
+    return f"the newest checkpoint, {newest}, is kept; free some space, then continue with: hmpnm run --restart {outdir}"
+
+
+def _write_failed(plan: Plan, controller, console: Console, exc) -> int:
+    """run.h5, run.xdmf or a checkpoint could not be written, and every rank knows it (io/h5.py):
+    nothing more goes to run.h5, whose last batch may be missing; the state of the last completed
+    step is checkpointed if the failure was not a checkpoint's own and there is room for one; one
+    line; exit code 5."""
+    sim = controller.sim
+    note = ""
+    if not exc.path.startswith(controller.checkpoint_dir + os.sep) and sim.state.step > 0:
+        try:
+            path = controller.checkpoint()
+            note = f"; the state of step {sim.state.step} is checkpointed in {path}"
+        except WriteError:
+            pass
+    console.error(f"{exc}{note}; {_kept(plan.outdir)}")
+    return EXIT_WRITE
+
+
+def _run_and_close(plan: Plan, controller, console: Console) -> int:
+    from ..core.errors import SolverError
+    sim, writer, cfg, say = controller.sim, controller.writer, plan.cfg, console.say
+    comm = sim.lat.mpi
     try:
         finished = controller.run()
     except SolverError as exc:

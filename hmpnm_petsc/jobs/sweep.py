@@ -9,8 +9,11 @@ same numbers bit for bit.  A case's messages go to its ``run.log``; its outcome 
 (finished, failed with the message, or stopped); ``DIR/summary.csv`` is rebuilt from the case
 directories after every case.  Calling the same command again continues: finished and failed cases
 are kept, stopped ones restart from their checkpoints, pending ones run.  SIGTERM, SIGUSR1 and
-``--walltime`` make every group checkpoint its case; the sweep then exits with 4.  Exit codes: 0
-all finished, 3 some case failed, 4 stopped before the end, 2 bad input.
+``--walltime`` make every group checkpoint its case; the sweep then exits with 4.  A case that
+cannot write its output (a full disk, exit code 5) is recorded as failed with its message, and every
+group stops (they share the disk) at its next step, after a checkpoint where there is room; called
+again, the sweep takes such a case up again.  Exit codes: 0 all finished, 3 some case failed, 4
+stopped before the end, 5 a case could not write, 2 bad input.
 """
 from __future__ import annotations
 
@@ -21,7 +24,10 @@ import time
 from ..core.config import parse_walltime
 from ..core.errors import InputError
 from .sweep_file import Case, Sweep, SweepError, load
-from .sweep_store import Claim, case_dir, case_state, read_status, write_status, write_summary
+from .sweep_store import (Claim, case_dir, case_state, has_checkpoint, read_status, write_failed, write_status,
+                          write_summary)
+
+STOP_MARK = ".write_failed"     #: in DIR: a case could not write; every group stops (they share the disk)
 
 
 def _prepare(path: str, out: str, walltime: str, world_size: int) -> Sweep:
@@ -43,6 +49,8 @@ def _prepare(path: str, out: str, walltime: str, world_size: int) -> Sweep:
         with open(kept + ".tmp", "w") as fh:
             fh.write(sweep.text)
         os.replace(kept + ".tmp", kept)
+    if os.path.exists(os.path.join(out, STOP_MARK)):
+        os.rmdir(os.path.join(out, STOP_MARK))         # the last call's full disk: freed, we assume
     probe = Claim(out, Case(-1, ".probe", (), 0, sweep.bases[0]))
     try:
         probe.take()                      # groups claim cases by file locks: they must work here
@@ -80,19 +88,20 @@ def run(path: str, out: str, walltime: str, comm) -> int:
     order = sorted(sweep.cases, key=lambda c: (-c.n, c.index))
     progress = _Progress(comm, out, sweep, ngroups, start)
     progress.say(force=True)
+    tick = _Tick(progress, out)
     while True:
         # The group's rank 0 picks the next case; the group follows.
         pick, claim = None, None
         if group.Get_rank() == 0:
             # No new case in the last 5 % of the time: it would only set up, checkpoint and stop.
             late = limit > 0 and time.perf_counter() - start > 0.95 * limit
-            if Signals.name is None and not late:
+            if Signals.name is None and not late and not tick.asked():
                 for case in order:
-                    if case_state(out, case) in ("finished", "failed"):
+                    if _done(out, case):
                         continue
                     claim = Claim(out, case)
                     if claim.take():
-                        if case_state(out, case) in ("finished", "failed"):   # finished meanwhile
+                        if _done(out, case):                      # finished meanwhile
                             claim.release()
                             continue
                         pick = case.index
@@ -106,19 +115,23 @@ def run(path: str, out: str, walltime: str, comm) -> int:
         if group.Get_rank() == 0:
             os.makedirs(directory, exist_ok=True)
             write_status(out, case, {"status": "running", "host": socket.gethostname(), "pid": os.getpid()})
-        restartable = group.bcast(case_state(out, case) == "stopped" if group.Get_rank() == 0 else None, root=0)
+        restartable = group.bcast(has_checkpoint(out, case) and case_state(out, case) in ("stopped", "failed")
+                                  if group.Get_rank() == 0 else None, root=0)
         req = job.Request(config=None if restartable else case.base,
                           overrides=[] if restartable else sweep.overrides(case), output=directory,
                           restart=directory if restartable else None, walltime=walltime,
                           overwrite=not restartable)     # a pending case's partial output is the sweep's own
         log = job.Console(group, log=os.path.join(directory, "run.log"))
-        code = job.run(req, group, console=log, start=start, tick=progress.say)
+        code = job.run(req, group, console=log, start=start, tick=tick)
         if group.Get_rank() == 0:
             outcome = {job.EXIT_OK: "finished", job.EXIT_STOPPED: "stopped"}.get(code, "failed")
             write_status(out, case, {"status": outcome, "exit": code, "message": log.last_error or ""})
+            if code == job.EXIT_WRITE:
+                tick.stop_all()
             claim.release()
-            write_summary(out, sweep)
-        if code == job.EXIT_STOPPED:
+            if not write_summary(out, sweep):
+                print(f"hmpnm: warning: {out}/summary.csv could not be written; it holds the last one", flush=True)
+        if code in (job.EXIT_STOPPED, job.EXIT_WRITE):
             break
     group.Free()
     comm.Barrier()
@@ -126,19 +139,59 @@ def run(path: str, out: str, walltime: str, comm) -> int:
     if comm.Get_rank() == 0:
         write_summary(out, sweep)
         states = [case_state(out, c) for c in sweep.cases]
-        if any(s in ("stopped", "pending") for s in states):
+        if any(write_failed(out, c) for c in sweep.cases):
+            code = job.EXIT_WRITE
+        elif any(s in ("stopped", "pending") for s in states):
             code = job.EXIT_STOPPED
         elif "failed" in states:
             code = job.EXIT_SOLVER
     code = comm.bcast(code, root=0)
     progress.say(force=True)
-    if code == job.EXIT_STOPPED:
+    if code == job.EXIT_WRITE:
+        console.say(f"hmpnm: sweep stopped: a case could not write its output (its message is in its run.log "
+                    f"and status.json); free some space, then continue with the same command "
+                    f"(hmpnm sweep {path} --output {out})")
+    elif code == job.EXIT_STOPPED:
         console.say(f"hmpnm: sweep stopped before its end; continue it with the same command "
                     f"(hmpnm sweep {path} --output {out})")
     elif code == job.EXIT_SOLVER:
         console.say(f"hmpnm: sweep ended; some cases failed (their messages are in {out}/summary.csv "
                     f"and their run.log)")
     return code
+
+
+def _done(out: str, case: Case) -> bool:
+    """Finished, or failed for a reason of its own (a write failure is not: the case runs again)."""
+    return case_state(out, case) in ("finished", "failed") and not write_failed(out, case)
+
+
+class _Tick:
+    """What a case's controller calls after every step: the sweep's progress line, and whether the
+    sweep must stop because some case could not write (DIR/.write_failed; looked for at most once
+    a second)."""
+    reason = "the sweep's stop: another case could not write its output"
+
+    def __init__(self, progress, out: str):
+        self.progress, self.mark = progress, os.path.join(out, STOP_MARK)
+        self._seen, self._last = False, 0.0
+
+    def __call__(self) -> bool:
+        self.progress.say()
+        return self.asked()
+
+    def asked(self) -> bool:
+        now = time.perf_counter()
+        if not self._seen and now - self._last >= 1.0:
+            self._last = now
+            self._seen = os.path.exists(self.mark)
+        return self._seen
+
+    def stop_all(self) -> None:
+        self._seen = True
+        try:
+            os.mkdir(self.mark)            # a directory: it needs no data block on a full disk
+        except OSError:
+            pass
 
 
 class _Progress:

@@ -18,7 +18,12 @@ STATUSES = ("finished", "failed", "stopped", "pending")
 
 
 def case_dir(out: str, case: Case) -> str:
-    return os.path.join(out, "cases", case.name)
+    path = os.path.join(out, "cases", case.name)
+    if case.former is not None and not os.path.exists(path):
+        before = os.path.join(out, "cases", case.former)
+        if os.path.exists(before):
+            return before                  # a sweep begun before case names were shortened goes on there
+    return path
 
 
 def read_status(out: str, case: Case) -> dict:
@@ -30,12 +35,44 @@ def read_status(out: str, case: Case) -> dict:
         return {"status": "pending"}
 
 
-def write_status(out: str, case: Case, status: dict) -> None:
+def _replace(path: str, text: str) -> bool:
+    """Write ``path`` atomically; on a failure (a full disk) the file stays as it was: False."""
+    try:
+        with open(path + ".tmp", "w") as fh:
+            fh.write(text)
+        os.replace(path + ".tmp", path)
+        return True
+    except OSError:
+        try:
+            os.remove(path + ".tmp")
+        except OSError:
+            pass
+        return False
+
+
+def write_status(out: str, case: Case, status: dict) -> bool:
+    """The case's ``status.json``; False when it could not be written (it then keeps its last one)."""
     path = os.path.join(case_dir(out, case), "status.json")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path + ".tmp", "w") as fh:
-        json.dump(status, fh)
-    os.replace(path + ".tmp", path)
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    except OSError:
+        return False
+    return _replace(path, json.dumps(status))
+
+
+def write_failed(out: str, case: Case) -> bool:
+    """Whether the case ended because its output could not be written (exit code 5): not a result of
+    the case, so a sweep run again takes it up again, from its checkpoint if it has one."""
+    from ..core.errors import EXIT_WRITE
+    status = read_status(out, case)
+    return status.get("status") == "failed" and status.get("exit") == EXIT_WRITE
+
+
+def has_checkpoint(out: str, case: Case) -> bool:
+    import glob
+    # A checkpoint counts only with its digest (a kill can fall between the two).
+    return any(os.path.exists(p + ".sha256")
+               for p in glob.glob(os.path.join(case_dir(out, case), "checkpoints", "ckpt_*.h5")))
 
 
 def case_state(out: str, case: Case, running_as: str | None = None) -> str:
@@ -47,11 +84,7 @@ def case_state(out: str, case: Case, running_as: str | None = None) -> str:
         return status
     if status == "running" and running_as is not None:
         return running_as
-    import glob
-    # A checkpoint counts only with its digest (a kill can fall between the two).
-    done = [p for p in glob.glob(os.path.join(case_dir(out, case), "checkpoints", "ckpt_*.h5"))
-            if os.path.exists(p + ".sha256")]
-    return "stopped" if done else "pending"
+    return "stopped" if has_checkpoint(out, case) else "pending"
 
 
 class Claim:
@@ -59,7 +92,7 @@ class Claim:
     own lock file, which the job takes; POSIX record locks are per process)."""
 
     def __init__(self, out: str, case: Case):
-        self.path = os.path.join(out, ".claims", case.name)
+        self.path = os.path.join(out, ".claims", os.path.basename(case_dir(out, case)))
         self.fd = None
 
     def take(self) -> bool:
@@ -93,7 +126,7 @@ def summary_rows(out: str, sweep: Sweep) -> list[dict]:
     rows = []
     for case in sweep.cases:
         directory = case_dir(out, case)
-        row = {"case": case.name, "directory": os.path.relpath(directory, out)}
+        row = {"case": os.path.basename(directory), "directory": os.path.relpath(directory, out)}
         if case.stem is not None:
             row["base"] = case.stem
         row.update({k: v for k, v in case.values})
@@ -116,9 +149,10 @@ def summary_rows(out: str, sweep: Sweep) -> list[dict]:
     return rows
 
 
-def write_summary(out: str, sweep: Sweep) -> None:
-    """``DIR/summary.csv``, rebuilt from the case directories and replaced atomically; a lock on
-    ``DIR/.summary.lock`` keeps two groups from writing it at once."""
+def write_summary(out: str, sweep: Sweep) -> bool:
+    """``DIR/summary.csv``, rebuilt from the case directories and replaced atomically (False, and
+    the last one kept, when it cannot be written); a lock on ``DIR/.summary.lock`` keeps two groups
+    from writing it at once."""
     import fcntl
     columns = ["case", "directory", *sweep.varied, "status", *SUMMARY_COLUMNS]
     fd = os.open(os.path.join(out, ".summary.lock"), os.O_RDWR | os.O_CREAT, 0o644)
@@ -130,10 +164,7 @@ def write_summary(out: str, sweep: Sweep) -> None:
         for row in summary_rows(out, sweep):
             writer.writerow({k: ("" if row.get(k) is None else repr(row[k]) if isinstance(row[k], float)
                                  else row[k]) for k in columns})
-        path = os.path.join(out, "summary.csv")
-        with open(path + ".tmp", "w") as fh:
-            fh.write(buf.getvalue())
-        os.replace(path + ".tmp", path)
+        return _replace(os.path.join(out, "summary.csv"), buf.getvalue())
     finally:
         os.close(fd)
 
