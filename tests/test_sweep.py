@@ -229,3 +229,23 @@ def test_3d_sweep_cases_equal_lone_runs(tmp_path):
         assert read_run(lone)[1]["final"]["saturation"].shape == (8, 8, 8)
     info = run_cli(["info", str(tmp_path / "out")])
     assert info.returncode == 0 and "mechanics.modulus" in info.stdout
+
+
+def test_case_names_are_short_and_old_sweeps_go_on(tmp_path):
+    """Floats in case names: the fewest digits that tell a key's values apart, not repr; a sweep
+    whose case directories have the former (repr) names keeps using them."""
+    path = tmp_path / "names.toml"
+    path.write_text(f'base = "{os.path.join(ROOT, "runs", "reference.toml")}"\n[vary]\n'
+                    '"injection.rate" = [2.9491199999999997e-08, 2.9491199999999997e-07, 1e-06]\n'
+                    '"mechanics.confining_stress" = [50.0, 55.5]\n')
+    sweep = sweep_file.load(str(path))
+    names = [c.name for c in sweep.cases]
+    assert names[0] == "000_rate=2.95e-08_confining_stress=50"
+    assert names[1] == "001_rate=2.95e-08_confining_stress=55.5"
+    assert names[4] == "004_rate=1e-06_confining_stress=50" and len(set(names)) == 6
+    former = sweep.cases[0].former
+    assert former == "000_rate=2.9491199999999997e-08_confining_stress=50.0"
+    out = str(tmp_path / "out")
+    assert sweep_store.case_dir(out, sweep.cases[0]).endswith(names[0])
+    os.makedirs(os.path.join(out, "cases", former))
+    assert sweep_store.case_dir(out, sweep.cases[0]) == os.path.join(out, "cases", former)

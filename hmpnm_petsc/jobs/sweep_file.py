@@ -37,6 +37,7 @@ class Case:
     n: int                  #: number of pores (N^dim), for largest-first order
     base: str               #: the run file it starts from
     stem: str | None = None  #: the run file's name when the sweep varies over several
+    former: str | None = None  #: the name this program gave it before names were shortened (floats as repr)
 
     @property
     def overrides(self) -> list[str]:
@@ -56,9 +57,32 @@ class Sweep:
         return [f"{k}={_toml_value(v)}" for k, v in self.fixed] + case.overrides
 
 
-def _label(value) -> str:
-    text = repr(value) if isinstance(value, float) else str(value).lower() if isinstance(value, bool) else str(value)
+def _label(value, digits: int | None = None) -> str:
+    """A value in a case's name: floats with ``digits`` significant digits (repr without)."""
+    if isinstance(value, float):
+        if digits is None:
+            text = repr(value)
+        else:
+            short = f"{value:.{digits}g}"                      # 5e+01
+            plain = repr(float(short))                         # 50.0
+            plain = plain[:-2] if plain.endswith(".0") else plain
+            text = plain if len(plain) <= len(short) else short
+    else:
+        text = str(value).lower() if isinstance(value, bool) else str(value)
     return "".join(c if c.isalnum() or c in ".-+" else "-" for c in text)
+
+
+def _digits(values) -> int | None:
+    """The significant digits of a key's floats in case names (None: no floats): the fewest that
+    give every value to 1 part in 1000 and still tell the values apart."""
+    floats = sorted({v for v in values if isinstance(v, float)})
+    if not floats:
+        return None
+    close = lambda v, d: abs(float(f"{v:.{d}g}") - v) <= 1e-3 * abs(v)
+    for digits in range(1, 18):
+        if all(close(v, digits) for v in floats) and len({_label(v, digits) for v in floats}) == len(floats):
+            return digits
+    return None
 
 
 def load(path: str) -> Sweep:
@@ -129,28 +153,33 @@ def load(path: str) -> Sweep:
     fixed_items = tuple(fixed.items())
     cases = []
     index = 0
+    # Names: the shortest form of each value that tells it from the key's other values
+    # (rate=2.95e-08, not repr's 2.9491199999999997e-08), the index first keeping them unique.
+    digits = {key: _digits([c[i] for c in combos]) for i, key in enumerate(keys)}
     for base, stem in zip(bases, stems):
         for combo in combos:
             values = tuple(zip(keys, combo))
-            name = f"{index:03d}" + (f"_{stem}" if len(bases) > 1 else "") + \
-                "".join(f"_{key.split('.')[1]}={_label(v)}" for key, v in values)
+            head = f"{index:03d}" + (f"_{stem}" if len(bases) > 1 else "")
+            name = head + "".join(f"_{key.split('.')[1]}={_label(v, digits[key])}" for key, v in values)
+            former = head + "".join(f"_{key.split('.')[1]}={_label(v)}" for key, v in values)
             try:
                 overrides = [f"{key}={_toml_value(v)}" for key, v in fixed_items + values]
             except TypeError:
                 bad = next(f"{key} = {v!r}" for key, v in fixed_items + values
                            if not isinstance(v, (bool, int, float, str)))
                 raise SweepError(f"{path}: {bad} is no number, boolean or string") from None
-            cases.append(_case(path, index, name, base, stem if len(bases) > 1 else None, values, overrides))
+            cases.append(_case(path, index, name, base, stem if len(bases) > 1 else None, values, overrides,
+                               former if former != name else None))
             index += 1
     varied = (("base",) if len(bases) > 1 else ()) + tuple(keys)
     return Sweep(tuple(bases), k, fixed_items, varied, tuple(cases), text)
 
 
-def _case(path, index, name, base, stem, values, overrides) -> Case:
+def _case(path, index, name, base, stem, values, overrides, former=None) -> Case:
     try:
         cfg = Config.load(base, overrides)
     except ConfigError as exc:
         raise SweepError(f"{path}: case {name}: {exc}") from None
     except TypeError as exc:
         raise SweepError(f"{path}: case {name}: a value that is no TOML scalar ({exc})") from None
-    return Case(index, name, values, cfg.lattice.n ** cfg.lattice.dim, base, stem)
+    return Case(index, name, values, cfg.lattice.n ** cfg.lattice.dim, base, stem, former)
