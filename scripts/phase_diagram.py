@@ -37,8 +37,9 @@ import time
 
 import numpy as np
 
-from _common import (ROOT, late_mean_p_in, load_json, log, markdown_table, pyplot, read_run, run_sweep, save_json,
+from _common import (ROOT, load_json, log, markdown_table, pyplot, read_run, run_sweep, save_json,
                      sweep_rows, write_doc)                      # (puts the repository root on sys.path)
+import _fracturing_map as fracturing_map
 from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices
 from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension
 
@@ -212,24 +213,6 @@ def deformable_rigid_body(n: int, seeds) -> str:
             f'"mechanics.enabled" = false\n')
 
 
-def opened_contacts(directory: str, n: int) -> tuple[int, float]:
-    """Open contacts (h <= 0) of the final state and the largest distance of one from the lattice
-    centre, in units of the half-width N a (0 when none is open)."""
-    final = read_run(directory, series=False, fields=("final",))["final"]
-    hx, hy = final["contraction_x"], final["contraction_y"]
-    jx, ix = np.nonzero(hx <= 0)          # spring G(i,j)-G(i+1,j): midpoint ((i + 1/2) l, j l)
-    jy, iy = np.nonzero(hy <= 0)
-    x = np.concatenate([ix + 0.5, iy]) * 2 * A - n * A
-    y = np.concatenate([jx, jy + 0.5]) * 2 * A - n * A
-    count = len(x)
-    return count, float(np.hypot(x, y).max() / (n * A)) if count else 0.0
-
-
-def late_p_in(directory: str) -> float:
-    """Mean P_in over the second half of the injection of a run [Pa] (late_mean_p_in)."""
-    return late_mean_p_in(read_run(directory)["series"])
-
-
 # ------------------------------------------------------------------ measuring
 def measure_references(n: int, seeds) -> tuple[dict, dict]:
     """Invasion percolation with and without trapping on each seed's network: (saturation, D box
@@ -273,49 +256,17 @@ def measure_rigid(n: int, rows: list[dict], rigid_dir: str, ip_masks: dict) -> l
     return list(cells.values())
 
 
-def measure_deformable(n_def: int, def_rows: list[dict], def_dir: str, rigid_of_def) -> dict:
-    """The deformable map: one entry per run (sigma0 [Pa], E* [Pa], seed, status; finished: the
-    saturation, open contacts at the end and at most, their extent, the late mean P_in [Pa], the
-    directory), the rigid counterpart's late mean P_in per seed, and why the failed runs failed."""
-    entries = []
-    for row in def_rows:
-        directory = os.path.join(def_dir, row["directory"])
-        s0, e = float(row["mechanics.confining_stress"]), float(row["mechanics.modulus"])
-        entry = {"sigma0": s0, "E": e, "seed": int(row["lattice.seed"]), "status": row["status"]}
-        if row["status"] == "finished" and os.path.exists(os.path.join(directory, "run.h5")):
-            count, extent = opened_contacts(directory, n_def)
-            entry.update(sat=float(row["saturation_at_percolation"] or "nan"), open=count, extent=extent,
-                         max_open=int(row["max_open_contacts"] or 0), late=late_p_in(directory), dir=directory)
-        entries.append(entry)
-    rig_out, rig_rows = rigid_of_def
-    rigid_late = [[int(row["lattice.seed"]), late_p_in(os.path.join(rig_out, row["directory"]))] for row in rig_rows]
-    return {"runs": entries, "rigid_late": rigid_late, "failures": failure_reasons(def_rows, def_dir)}
-
-
-def failure_reasons(def_rows: list[dict], def_dir: str) -> list[list[str]]:
-    """[kind, where] of every failed run of the deformable map, from its status.json."""
-    out = []
-    for row in def_rows:
-        if row["status"] == "failed":
-            message = load_json(os.path.join(def_dir, row["directory"], "status.json")).get("message", "")
-            kind = ("a floating chain segment (grains cut loose by open contacts: the fracture outgrows the "
-                    "small-displacement model)" if "floating chain segment" in message else
-                    "Newton not converging (many contacts at the kink between Hertz and the open-contact floor)"
-                    if "DIVERGED" in message else message[:80])
-            step = message.split(" at step ")[1].split(":")[0] if " at step " in message else "?"
-            out.append([kind, f"sigma0 = {float(row['mechanics.confining_stress']):.0f} Pa, "
-                              f"E* = {float(row['mechanics.modulus']):.0e} Pa, seed {row['lattice.seed']}, step {step}"])
-    return out
-
-
 def measure(args, sweeps: dict, wall: float) -> dict:
-    """Every number of the document, from the three sweeps (``sweeps``: name -> (directory, rows))."""
-    ip, masks = measure_references(args.n, args.seeds)
-    rigid_dir, rigid_rows = sweeps["rigid_map"]
-    def_dir, def_rows = sweeps["deformable_map"]
-    return {"n": args.n, "n_deformable": args.n_deformable, "seeds": list(args.seeds), "wall": wall,
-            "date": time.strftime("%Y-%m-%d"), "ip": ip, "cells": measure_rigid(args.n, rigid_rows, rigid_dir, masks),
-            "deformable": measure_deformable(args.n_deformable, def_rows, def_dir, sweeps["deformable_rigid"])}
+    """Every number of the document's parts that ran, from their sweeps (name -> (directory, rows))."""
+    m = {"n": args.n, "n_deformable": args.n_deformable, "seeds": list(args.seeds), "wall": wall,
+         "date": time.strftime("%Y-%m-%d"), "part": args.part}
+    if "rigid_map" in sweeps:
+        ip, masks = measure_references(args.n, args.seeds)
+        rigid_dir, rigid_rows = sweeps["rigid_map"]
+        m.update(ip=ip, cells=measure_rigid(args.n, rigid_rows, rigid_dir, masks))
+    if "deformable_map" in sweeps:
+        m["deformable"] = fracturing_map.measure(sweeps)
+    return m
 
 
 # ------------------------------------------------------------------ checking
@@ -347,15 +298,15 @@ def rigid_map(m: dict) -> tuple[dict, dict, dict]:
 
 # ------------------------------------------------------------------ figures (from the runs)
 def figures(m: dict, figdir: str) -> None:
-    """phase_map.png, phase_corners.png and phase_fracturing.png (when a deformable run finished)
-    in ``figdir``, from the measurements and the runs they name."""
+    """phase_map.png and phase_corners.png (the rigid map), and section 2's figures
+    (fracturing_map.py), in ``figdir``, from the measurements and the runs they name."""
     os.makedirs(figdir, exist_ok=True)
-    cells, _, regime = rigid_map(m)
-    map_figure(m, cells, regime, os.path.join(figdir, "phase_map.png"))
-    corner_figure(m, cells, os.path.join(figdir, "phase_corners.png"))
-    ok = [e for e in m["deformable"]["runs"] if "sat" in e]
-    if ok:
-        fracturing_figure(ok, os.path.join(figdir, "phase_fracturing.png"))
+    if "cells" in m:
+        cells, _, regime = rigid_map(m)
+        map_figure(m, cells, regime, os.path.join(figdir, "phase_map.png"))
+        corner_figure(m, cells, os.path.join(figdir, "phase_corners.png"))
+    if "deformable" in m:
+        fracturing_map.figures(m["deformable"], figdir)
 
 
 def map_figure(m: dict, cells: dict, regime: dict, path: str) -> None:
@@ -402,21 +353,6 @@ def corner_figure(m: dict, cells: dict, path: str) -> None:
     plt.close(fig)
 
 
-def fracturing_figure(ok: list[dict], path: str) -> None:
-    """The deformable map's patterns over sigma0 at the softer modulus (first finished seed)."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(SIGMA0), figsize=(3 * len(SIGMA0), 3.0), layout="constrained")
-    for ax, s0 in zip(axes, sorted(SIGMA0)):
-        pick = [e for e in ok if e["sigma0"] == s0 and e["E"] == MODULI[0]]
-        if pick:
-            ax.imshow(final_pattern(pick[0]["dir"]), origin="lower", cmap="Blues", vmin=0, vmax=1)
-        ax.set_title(f"sigma0 = {s0:.0f} Pa (Pc/sigma0 = {P_C / s0:.2f})", fontsize=8)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 # ------------------------------------------------------------------ the document (from the measurements)
 def document(m: dict, doc: str) -> list[str]:
     """docs/phase-diagram.md from the measurements alone (the figures are referenced beside ``doc``)."""
@@ -446,8 +382,18 @@ def document(m: dict, doc: str) -> list[str]:
     cells, ip_mean, regime = rigid_map(m)
     lines += rigid_table(cells, regime)
     lines += rigid_discussion(n, cells, ip_mean, regime)
-    lines += deformable_section(m, rel)
+    lines += fracturing_map.section(m["deformable"], rel, m["n_deformable"], m["seeds"])
     return lines
+
+
+def splice_section_2(m: dict, doc: str) -> list[str]:
+    """The document as it stands with its section 2 written again (``--part deformable``)."""
+    rel = lambda name: os.path.relpath(os.path.join(os.path.dirname(doc), "figures", name), os.path.dirname(doc))
+    with open(doc) as fh:
+        old = fh.read().splitlines()
+    start = next(i for i, line in enumerate(old) if line.startswith("## 2."))
+    end = next((i for i, line in enumerate(old) if i > start and line.startswith("## ")), len(old))
+    return old[:start] + fracturing_map.section(m["deformable"], rel, m["n_deformable"], m["seeds"]) + old[end:]
 
 
 def rigid_table(cells: dict, regime: dict) -> list[str]:
@@ -530,67 +476,20 @@ def regime_lines(n: int, cells: dict, tp, regime: dict) -> list[str]:
     return lines
 
 
-def deformable_section(m: dict, rel) -> list[str]:
-    """Section 2: the deformable map's table, its figure and what opened and what failed."""
-    d = m["deformable"]
-    rigid_late = {seed: late for seed, late in d["rigid_late"]}
-    lines = [
-        "## 2. The deformable medium: fingering against fracturing",
-        "",
-        f"Reference fluids (M = 10, sigma = 45 mN/m, q = 1e-6 m^3/s), N = {m['n_deformable']}, seeds "
-        f"{', '.join(map(str, m['seeds']))}, "
-        "over the confining stress sigma0 and the contact modulus E*. The ratio that orders them is "
-        f"P_c / sigma0 with P_c = 4 sigma / a = {P_C:.0f} Pa, the entry pressure of a throat of the "
-        "mean radius a/2: when the capillary pressure at the front exceeds the confining stress, the fluid "
-        "pushes the grains apart and contacts open (the onset of fluid-driven fracturing, Holtzman and "
-        "Juanes, PRE 2010). 'Extent' is the largest distance of an open contact from the inlet, as a "
-        "fraction of the half-width N a; the P_in drop is the mean P_in over the second half of the "
-        "injection against the rigid lattice of the same seed.",
-        "",
-    ]
-    rows = []
-    for e in sorted(d["runs"], key=lambda r: (r["E"], -r["sigma0"], r["seed"])):
-        if "sat" in e:
-            drop = 1 - e["late"] / rigid_late[e["seed"]] if e["seed"] in rigid_late else float("nan")
-            rows.append([f"{e['sigma0']:.0f}", f"{e['E']:.0e}", f"{P_C / e['sigma0']:.2f}", "finished",
-                         f"{e['sat']:.3f}", f"{e['open']} ({e['max_open']})", f"{e['extent']:.2f}", f"{100 * drop:.1f} %"])
-        else:
-            rows.append([f"{e['sigma0']:.0f}", f"{e['E']:.0e}", f"{P_C / e['sigma0']:.2f}", e["status"],
-                         "-", "-", "-", "-"])
-    lines += markdown_table(["sigma0 [Pa]", "E* [Pa]", "P_c / sigma0", "status", "saturation",
-                             "open contacts at the end (max)", "extent of open contacts", "P_in drop vs rigid"], rows)
-    ok = [e for e in d["runs"] if "sat" in e]
-    if ok:
-        lines += ["", f"![patterns over sigma0, E* = {MODULI[0]:.0e} Pa]({rel('phase_fracturing.png')})", ""]
-        many = [e for e in ok if e["max_open"] > 0]
-        if many:
-            lo = min(P_C / e["sigma0"] for e in many)
-            lines += [f"Contacts open only from P_c / sigma0 = {lo:.2f} on; below it the medium deforms elastically "
-                      "and the pattern is the fingering pattern of the rigid lattice.", ""]
-    failed = [e for e in d["runs"] if "sat" not in e]
-    if failed:
-        reasons = {}
-        for kind, where in d["failures"]:
-            reasons.setdefault(kind, []).append(where)
-        lowest = min(P_C / e["sigma0"] for e in failed)
-        lines += [f"{len(failed)} run(s) ended in a solver error, all at P_c / sigma0 >= {lowest:.2f}, where fracturing "
-                  "takes over (their messages are in status.json and run.log):"]
-        lines += [f"- {len(v)} by {k}: {'; '.join(v)}." for k, v in reasons.items()]
-        lines += [""]
-    return lines
-
-
 def run_sweeps(args, fresh: bool) -> dict:
     """The sweeps of the parts asked for, in the order their results are needed (each continues
     where it stopped): name -> (directory, rows)."""
     todo = []
-    if args.part in ("all", "rigid"):
+    if args.part == "all":
         todo.append(("rigid_map", rigid_body(args.n, args.seeds)))
     if args.part in ("all", "deformable"):
         todo += [("deformable_map", deformable_body(args.n_deformable, args.seeds)),
                  ("deformable_rigid", deformable_rigid_body(args.n_deformable, args.seeds)),
                  ("stiff_medium", stiff_body(args.n_deformable, args.seeds)),
                  ("fracturing_corner", corner_body(args.seeds[:1]))]
+    if args.doc_only:
+        return {name: (os.path.join(args.work, name), sweep_rows(os.path.join(args.work, name))) for name, _ in todo
+                if os.path.exists(os.path.join(args.work, name, "summary.csv"))}
     return {name: sweep(name, body, args.work, args.np_, fresh) for name, body in todo}
 
 
@@ -603,25 +502,29 @@ def main():
     ap.add_argument("--work", default=os.path.join(ROOT, "output", "phase"))
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "phase-diagram.md"))
     ap.add_argument("--fresh", action="store_true", help="start the sweeps again")
-    ap.add_argument("--doc-only", action="store_true")
-    ap.add_argument("--part", choices=("all", "rigid", "deformable"), default="all",
-                    help="the sweeps of one section only (the other section of the document is kept as it is)")
+    ap.add_argument("--doc-only", action="store_true",
+                    help="measure and write from the sweeps as they stand (none is run or continued)")
+    ap.add_argument("--part", choices=("all", "deformable"), default="all",
+                    help="deformable: section 2 only (its sweeps, measures and figures; section 1 of the document "
+                         "is kept as it is)")
     ap.add_argument("--sweeps-only", action="store_true", help="run (or continue) the sweeps, measure nothing")
     ap.add_argument("--from-json", metavar="FILE",
                     help="write the document from saved measurements (WORK/phase_diagram.json): no runs, no figures")
     args = ap.parse_args()
     if args.from_json:
-        write_doc(args.doc, document(load_json(args.from_json), args.doc))
+        m = load_json(args.from_json)
+        write_doc(args.doc, document(m, args.doc) if m.get("part", "all") == "all" else splice_section_2(m, args.doc))
         return
     fresh = args.fresh and not args.doc_only
     sweeps = run_sweeps(args, fresh)
     if args.sweeps_only:
         return
-    wall = sum(load_json(os.path.join(args.work, "times.json")).values())
+    times = os.path.join(args.work, "times.json")
+    wall = sum(load_json(times).values()) if os.path.exists(times) else 0.0
     m = measure(args, sweeps, wall)
     save_json(os.path.join(args.work, "phase_diagram.json"), m)
     figures(m, os.path.join(os.path.dirname(args.doc), "figures"))
-    write_doc(args.doc, document(m, args.doc))
+    write_doc(args.doc, document(m, args.doc) if args.part == "all" else splice_section_2(m, args.doc))
 
 
 if __name__ == "__main__":

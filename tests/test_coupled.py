@@ -45,16 +45,20 @@ def test_pore_opening_effect_reference_case(reference_pair):
     assert soft["max_displacement"][-1] > 10 * stiff["max_displacement"][-1]
 
 
-@pytest.fixture(scope="module")
-def open_contacts(tmp_path_factory):
+@pytest.fixture(scope="module", params=[0.0, 1.0], ids=["kappa0", "kappa1"])
+def open_contacts(tmp_path_factory, request):
+    """Through the fracturing regime (sigma0 = 100 Pa, E* = 50 kPa: P_c / sigma0 = 1.8), with the
+    floor k_min and with k_min / 10, for chains and for the shear-coupled plane."""
     tmp = tmp_path_factory.mktemp("open")
-    base = ["lattice.n=24", "mechanics.confining_stress=200"]
+    base = ["lattice.n=24", "mechanics.confining_stress=100", "mechanics.modulus=50000",
+            f"mechanics.shear_ratio={request.param}"]
     return (small_case(tmp, "k1", base), small_case(tmp, "k10", base + ["mechanics.k_min=1e-7"]))
 
 
 def test_open_contacts_run_is_well_posed_and_converges_in_k_min(open_contacts):
+    """k_min / 10 changes the saturation at percolation and the final P_in by less than 1 %."""
     (a, fa, _), (b, fb, _) = open_contacts
-    assert a["n_open_contacts"].max() > 0
+    assert a["n_open_contacts"].max() >= 20
     for series, fields in ((a, fa), (b, fb)):
         assert all(np.isfinite(v).all() for v in series.values())
         assert all(np.isfinite(v).all() for g in fields.values() for v in g.values())

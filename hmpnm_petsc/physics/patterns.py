@@ -65,3 +65,77 @@ def mass_radius_dimension(mask) -> float | None:
         return None
     slope = np.polyfit(np.log(radii), np.log(mass), 1)[0]
     return float(slope)
+
+
+# ---------------------------------------------------------------- the opened contacts (docs/model.md 14)
+def _union_find_labels(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Connected components of n items joined pairwise by (a[k], b[k]): a label per item (numpy
+    only; pointer jumping until every item points at its component's smallest member)."""
+    parent = np.arange(n)
+    if len(a) == 0:
+        return parent
+    while True:
+        pa, pb = parent[a], parent[b]
+        low = np.minimum(pa, pb)
+        changed = False
+        for src in (pa, pb):
+            better = low < parent[src]
+            if better.any():
+                np.minimum.at(parent, src, low)
+                changed = True
+        jumped = parent[parent]
+        if not changed and np.array_equal(jumped, parent):
+            return parent
+        parent = jumped
+
+
+def opening_measures(hx: np.ndarray, hy: np.ndarray, h0: float, spacing: float) -> dict:
+    """Order parameters of the grain contacts of a 2D state (docs/model.md 14, "The map").
+
+    ``hx[j, i]`` is the contraction [m] of the contact G(i,j)-G(i+1,j) (shape (N+1, N)), ``hy[j, i]``
+    that of G(i,j)-G(i,j+1) (shape (N, N+1)), ``h0`` the initial contraction, ``spacing`` the node
+    spacing l [m].  Returns:
+
+    - ``open``: contacts with h <= 0;
+    - ``cluster``: the open contacts of the largest connected set, two being connected when they are
+      sides of one pore (a crack crosses pores: the contacts it opens are the sides of the pores on its
+      path), and ``extent``, the largest distance of one of them from the lattice centre, as a
+      fraction of the half-width N l / 2;
+    - ``localisation``: the share of the total opening ``sum max(0, h0 - h)`` carried by the 5 % most
+      opened contacts (0.05 for a uniform opening, 1 when a few contacts take all of it; 0 when
+      nothing opened).
+    """
+    n = hx.shape[1]
+    nx = hx.size
+    opened_by = np.concatenate([np.maximum(0.0, h0 - hx).ravel(), np.maximum(0.0, h0 - hy).ravel()])
+    total = opened_by.sum()
+    top = max(1, int(round(0.05 * opened_by.size)))
+    localisation = float(np.sort(opened_by)[-top:].sum() / total) if total > 0 else 0.0
+    is_open = np.concatenate([(hx <= 0).ravel(), (hy <= 0).ravel()])
+    result = {"open": int(is_open.sum()), "cluster": 0, "extent": 0.0, "localisation": localisation}
+    if not is_open.any():
+        return result
+    # The four sides of pore (i, j): x-contacts (i, j) below and (i, j+1) above, y-contacts (i, j)
+    # left and (i+1, j) right; contact ids: x first (j (N) + i), then y (nx + j (N+1) + i).
+    jj, ii = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    sides = np.stack([jj * n + ii, (jj + 1) * n + ii, nx + jj * (n + 1) + ii, nx + jj * (n + 1) + ii + 1],
+                     axis=-1).reshape(-1, 4)
+    a, b = [], []
+    for s in range(1, 4):                      # every open side to every other open side of its pore
+        for r in range(s):
+            both = is_open[sides[:, r]] & is_open[sides[:, s]]
+            a.append(sides[both, r])
+            b.append(sides[both, s])
+    labels = _union_find_labels(is_open.size, np.concatenate(a), np.concatenate(b))
+    open_ids = np.flatnonzero(is_open)
+    sizes = np.bincount(labels[open_ids])
+    biggest = np.argmax(sizes)
+    members = open_ids[labels[open_ids] == biggest]
+    # Contact midpoints in units of l, from the lattice centre N l / 2.
+    xj, xi = np.divmod(np.minimum(members, nx - 1), n)
+    yj, yi = np.divmod(np.maximum(members - nx, 0), n + 1)
+    is_x = members < nx
+    mx = np.where(is_x, xi + 0.5, yi) - n / 2.0
+    my = np.where(is_x, xj, yj + 0.5) - n / 2.0
+    result.update(cluster=int(sizes[biggest]), extent=float(np.hypot(mx, my).max() / (n / 2.0)))
+    return result
