@@ -94,14 +94,20 @@ def solve_failed(solver: str, step: int, exc, comm, wait: float = 30.0) -> Solve
     seconds, the rank says what failed, on one line, and aborts the job (exit code 3; the newest
     checkpoint on disk stays)."""
     text, code = petsc_error_text(exc), getattr(exc, "ierr", "?")
-    done = comm.Ibarrier()
-    deadline = time.monotonic() + wait
-    while not done.Test():
-        if time.monotonic() > deadline:
-            sys.stderr.write(f"hmpnm: error: {solver} failed at step {step} on rank {comm.Get_rank()}: "
-                             f"PETSc error {code}: {text}; the other ranks did not "
-                             f"fail with it, so the job is aborted; the newest checkpoint is kept\n")
-            sys.stderr.flush()
-            comm.Abort(EXIT_SOLVER)
-        time.sleep(0.01)
+    wait_or_abort(comm.Ibarrier(), comm, wait, EXIT_SOLVER,
+                  f"{solver} failed at step {step} on rank {comm.Get_rank()}: PETSc error {code}: {text}; the other "
+                  f"ranks did not fail with it, so the job is aborted; the newest checkpoint is kept")
     return SolverError(solver, step, f"PETSc error {code}", text)
+
+
+def wait_or_abort(request, comm, wait: float, code: int, message: str) -> None:
+    """Wait for the non-blocking collective ``request`` on ``comm``; if the other ranks have not
+    joined it within ``wait`` seconds (they are stuck in another collective), print ``message`` as
+    this rank's one error line and abort the job with exit code ``code``."""
+    deadline = time.monotonic() + wait
+    while not request.Test():
+        if time.monotonic() > deadline:
+            sys.stderr.write(f"hmpnm: error: {message}\n")
+            sys.stderr.flush()
+            comm.Abort(code)
+        time.sleep(0.005)

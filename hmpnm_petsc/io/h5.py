@@ -16,14 +16,13 @@ import errno
 import os
 import re
 import sys
-import time
 from contextlib import contextmanager
 
 import h5py
 import numpy as np
 from mpi4py import MPI
 
-from ..core.errors import EXIT_WRITE, OutputError, WriteError  # noqa: F401  (OutputError: importable from here)
+from ..core.errors import EXIT_WRITE, OutputError, WriteError, wait_or_abort  # noqa: F401  (OutputError: importable from here)
 
 RESERVE = 1 << 18           #: bytes a write must leave free on its file system beyond its estimate
 DATASET_OVERHEAD = 4096     #: bytes of HDF5 metadata counted per dataset a write creates
@@ -136,16 +135,10 @@ def agreed(path: str, comm, wait: float = AGREE_WAIT):
         failure = _errno_of(ignored[0].exc_value)
     mine = np.array([failure], dtype=np.int64)
     worst = np.zeros(1, dtype=np.int64)
-    request = comm.Iallreduce(mine, worst, op=MPI.MAX)
-    deadline = time.monotonic() + wait
-    while not request.Test():
-        if time.monotonic() > deadline:
-            sys.stderr.write(f"hmpnm: error: cannot write {path}: {errno.errorcode.get(failure, failure)} on rank "
-                             f"{comm.Get_rank()}, and the other ranks did not finish the write within {wait:.0f} s; "
-                             f"the job is aborted; the newest checkpoint is kept\n")
-            sys.stderr.flush()
-            comm.Abort(EXIT_WRITE)
-        time.sleep(0.005)
+    wait_or_abort(comm.Iallreduce(mine, worst, op=MPI.MAX), comm, wait, EXIT_WRITE,
+                  f"cannot write {path}: {errno.errorcode.get(failure, failure)} on rank {comm.Get_rank()}, and the "
+                  f"other ranks did not finish the write within {wait:.0f} s; the job is aborted; the newest "
+                  f"checkpoint is kept")
     if worst[0]:
         free = 0
         try:
