@@ -27,6 +27,7 @@ class Console:
         self.comm, self.log = comm, log
         self.rank = comm.Get_rank()
         self.last_error = None          #: the last error message (a sweep records it)
+        self.last_exception = None      #: the exception behind it, when there was one (the Python API raises it)
 
     def _write(self, text: str, stream) -> None:
         if self.rank != 0:
@@ -43,8 +44,8 @@ class Console:
     def say(self, text: str) -> None:
         self._write(text, sys.stdout)
 
-    def error(self, text: str) -> None:
-        self.last_error = text
+    def error(self, text: str, exc: BaseException | None = None) -> None:
+        self.last_error, self.last_exception = text, exc
         self._write(f"hmpnm: error: {text}", sys.stderr)
 
 
@@ -225,10 +226,10 @@ def run(req: Request, comm, console: Console | None = None, start: float | None 
         try:
             code = simulate(plan, lat, req.walltime, console, start, tick)
         except InputError as exc:     # the same on all ranks
-            console.error(str(exc))
+            console.error(str(exc), exc)
             code = EXIT_INPUT
         except WriteError as exc:     # while setting up: run.h5 or the first checkpoint (all ranks)
-            console.error(f"{exc}; {_kept(plan.outdir)}")
+            console.error(f"{exc}; {_kept(plan.outdir)}", exc)
             code = EXIT_WRITE
         lat.destroy()
     except BaseException:
@@ -416,7 +417,7 @@ def _write_failed(plan: Plan, controller, console: Console, exc) -> int:
             note = f"; the state of step {sim.state.step} is checkpointed in {path}"
         except WriteError:
             pass
-    console.error(f"{exc}{note}; {_kept(plan.outdir)}")
+    console.error(f"{exc}{note}; {_kept(plan.outdir)}", exc)
     return EXIT_WRITE
 
 
@@ -430,7 +431,7 @@ def _run_and_close(plan: Plan, controller, console: Console) -> int:
         sim.restore_step_start()              # the last good state: the end of the previous step
         saved = controller.checkpoint() if sim.state.step > 0 else None
         writer.close()          # series and snapshots so far; no half-finished step as "final"
-        console.error(str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""))
+        console.error(str(exc) + (f"; last good state (step {sim.state.step}) in {saved}" if saved else ""), exc)
         return EXIT_SOLVER
     if not finished:
         writer.close(sim, peak_memory=_peak_memory(comm))
