@@ -80,3 +80,27 @@ print("ok")
 """
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ENV, capture_output=True, text=True)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_failing_setups_and_solves_free_their_objects(tmp_path):
+    """50 runs whose preconditioner cannot be set up, then 50 whose first solve fails, in one
+    process through the API: PETSc's own log counts as many destroyed objects as created, class by
+    class (-log_view), and the resident memory does not grow from the 10th run to the 50th of each."""
+    view = tmp_path / "view.txt"
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "tests", "mpi", "leak_case.py"), "50", str(tmp_path),
+                           "-log_view", f":{view}"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rss = {(kind, int(a)): int(b) for _, kind, a, b in (line.split() for line in proc.stdout.splitlines()
+                                                         if line.startswith("rss"))}
+    for kind in ("setup", "solve"):                       # kB: flat, up to the allocator's slack
+        assert rss[(kind, 50)] - rss[(kind, 10)] < 2048, rss
+    text = view.read_text()
+    table = text.split("Object Type", 1)[1].split("===", 1)[0]
+    counts = {}
+    for line in table.splitlines():
+        parts = line.rsplit(None, 2)
+        if len(parts) == 3 and parts[1].isdigit() and parts[2].isdigit():
+            counts[parts[0].strip()] = (int(parts[1]), int(parts[2]))
+    assert counts.get("Krylov Solver", (0, 0))[0] >= 50 and counts.get("SNES", (0, 0))[0] >= 50, counts
+    leaked = {name: c for name, c in counts.items() if c[0] != c[1] and name != "Viewer"}   # the log's own viewer
+    assert not leaked, leaked

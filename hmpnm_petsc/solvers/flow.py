@@ -98,7 +98,11 @@ class PressureSolver:
     def __init__(self, lat: Lattice, cfg: Config):
         self.lat, self.cfg = lat, cfg
         self.system = PressureSystem(lat, cfg)
-        self.solver = PressureKSP(lat.comm, cfg, self.system.pattern, lat.n_pores)
+        try:
+            self.solver = PressureKSP(lat.comm, cfg, self.system.pattern, lat.n_pores)
+        except BaseException:        # a bad -flow_ option: nothing of this solver outlives it
+            self.system.destroy()
+            raise
         #: -flow_active_set_monitor: one line per active-set iteration (its set changes), PETSc-style
         self.monitor = PETSc.Options().getBool("flow_active_set_monitor", False)
         self._last_full = None                    # padded full mask of the previous solve

@@ -68,15 +68,18 @@ class Simulation:
     def __init__(self, cfg: Config, lat: Lattice, state: State | None = None):
         self.cfg, self.lat = cfg, lat
         self.state = state or State.initial(lat)
-        self.flow = PressureSolver(lat, cfg)
-        self.mechanics = None
-        if cfg.mechanics.enabled:
-            from .mechanics import MechanicsSolver
-            try:
+        self.flow = self.mechanics = None
+        try:
+            self.flow = PressureSolver(lat, cfg)
+            if cfg.mechanics.enabled:
+                from .mechanics import MechanicsSolver
                 self.mechanics = MechanicsSolver(lat, cfg)
-            except BaseException:               # a bad -mech_ option: the caller gets no Simulation
+        except BaseException:            # a bad -flow_ or -mech_ option: the caller gets no Simulation
+            if self.flow is not None:
                 self.flow.destroy()
-                raise
+            if state is None:
+                self.state.destroy()     # the state made here goes with it
+            raise
         self.n_open = 0
         self.steady = False
         self.last_flow = None                   #: the FlowResult of the last step
