@@ -47,6 +47,19 @@ def read_run(directory):
     return series, fields, attrs
 
 
+def assert_same_series(a, b, final_field: str | None = None):
+    """Two run directories hold the same series bit for bit (the wall time aside), and the same
+    final ``final_field`` when one is named."""
+    import numpy as np
+    sa, fa, _ = read_run(a)
+    sb, fb, _ = read_run(b)
+    for key in sa:
+        if key != "wall_time":
+            np.testing.assert_array_equal(sa[key], sb[key], err_msg=key)
+    if final_field is not None:
+        np.testing.assert_array_equal(fa["final"][final_field], fb["final"][final_field])
+
+
 def small_case(tmp_path, name, sets, np_=1, extra=()):
     """Run a case given by --set overrides into tmp_path/name; returns read_run of it."""
     out = tmp_path / name

@@ -6,21 +6,11 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
-from conftest import ENV, MPIRUN, ROOT, read_run, run_cli
+from conftest import ENV, MPIRUN, ROOT, assert_same_series, run_cli
 
 REF = os.path.join(ROOT, "runs", "reference.toml")
-
-
-def _same_series(a, b):
-    sa, fa, _ = read_run(a)
-    sb, fb, _ = read_run(b)
-    for key in sa:
-        if key != "wall_time":
-            np.testing.assert_array_equal(sa[key], sb[key], err_msg=key)
-    np.testing.assert_array_equal(fa["final"]["saturation"], fb["final"]["saturation"])
 
 
 @pytest.mark.mpi
@@ -35,8 +25,8 @@ def test_api_runs_are_the_cli_runs_and_share_no_state(tmp_path, np_):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     run_cli(["run", REF, "--output", str(tmp_path / "cli"), "--set", "lattice.n=24",
              "--set", "output.progress_seconds=0"], np_=np_)
-    _same_series(tmp_path / "a", tmp_path / "cli")
-    _same_series(tmp_path / "b", tmp_path / "cli")
+    assert_same_series(tmp_path / "a", tmp_path / "cli", "saturation")
+    assert_same_series(tmp_path / "b", tmp_path / "cli", "saturation")
 
 
 def test_bad_configuration_raises_the_cli_message(tmp_path):

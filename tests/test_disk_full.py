@@ -11,10 +11,9 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
-from conftest import ENV, MPIRUN, ROOT, read_run, run_cli
+from conftest import ENV, MPIRUN, ROOT, assert_same_series, read_run, run_cli
 
 REF = os.path.join(ROOT, "runs", "reference.toml")
 SHORT = ["--set", "run.max_steps=300", "--set", "output.progress_seconds=0"]
@@ -81,14 +80,6 @@ def _assert_clean_write_failure(proc, took, what):
     assert "Traceback" not in text and "egmentation" not in text and "signal 11" not in text, text
 
 
-def _same_series(a, b):
-    sa, _, _ = read_run(a)
-    sb, _, _ = read_run(b)
-    for key in sa:
-        if key != "wall_time":
-            np.testing.assert_array_equal(sa[key], sb[key], err_msg=key)
-
-
 @pytest.mark.parametrize("np_", [1, 2, 3])
 def test_disk_full_during_run_h5_writes(disk, tmp_path, np_):
     """The reference case with a snapshot every 20 steps on a 1.5 MB disk: exit code 5 within 60 s,
@@ -103,7 +94,7 @@ def test_disk_full_during_run_h5_writes(disk, tmp_path, np_):
     again = run_cli(["run", "--restart", out], np_=np_)
     assert "restarted from" in again.stdout
     run_cli(["run", REF, "--output", str(tmp_path / "whole"), "--set", "output.every=20", *SHORT], np_=np_)
-    _same_series(out, tmp_path / "whole")
+    assert_same_series(out, tmp_path / "whole")
 
 
 def test_write_failing_inside_hdf5_one_rank(disk, tmp_path):
@@ -118,7 +109,7 @@ def test_write_failing_inside_hdf5_one_rank(disk, tmp_path):
     fs.remount("size=40m")
     run_cli(["run", "--restart", out], np_=1)
     run_cli(["run", REF, "--output", str(tmp_path / "whole"), "--set", "output.every=20", *SHORT], np_=1)
-    _same_series(out, tmp_path / "whole")
+    assert_same_series(out, tmp_path / "whole")
 
 
 def test_disk_full_during_a_checkpoint(disk, tmp_path):
@@ -140,7 +131,7 @@ def test_disk_full_during_a_checkpoint(disk, tmp_path):
     again = run_cli(["run", "--restart", out], np_=2)
     assert f"restarted from {newest}" in again.stdout
     run_cli(["run", REF, "--output", str(tmp_path / "whole"), *ck, *SHORT], np_=2)
-    _same_series(out, tmp_path / "whole")
+    assert_same_series(out, tmp_path / "whole")
 
 
 def test_read_only_output_at_start_and_mid_run(disk):
