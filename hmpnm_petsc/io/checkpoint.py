@@ -32,7 +32,8 @@ from petsc4py import PETSc
 
 from ..core.config import Config
 from ..core.errors import InputError, WriteError
-from .h5 import DATASET_OVERHEAD, agreed, close_h5, blocks_bytes, check_room, make_directory, open_h5, read_blocks, write_blocks
+from .h5 import (DATASET_OVERHEAD, agreed, blocks_bytes, check_room, close_h5, make_directory, open_h5,
+                 read_blocks, write_blocks)
 from .series import INT_SERIES, SERIES
 
 CHECKPOINT_VERSION = 3          #: 2 added /solver (the pressure solver's memory); 3 named the radii aperture_x, ...

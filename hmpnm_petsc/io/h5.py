@@ -35,10 +35,20 @@ def free_space(path: str) -> tuple[int, bool]:
     return st.f_bavail * st.f_frsize, bool(st.f_flag & os.ST_RDONLY)
 
 
-def _existing(path: str) -> str:
-    while path and not os.path.exists(path):
+def _room(path: str) -> tuple[int, bool]:
+    """:func:`free_space` of the file system that holds (or will hold) ``path``: measured at its
+    nearest existing ancestor."""
+    path = os.path.abspath(path)
+    while not os.path.exists(path):
         path = os.path.dirname(path)
-    return path or "."
+    return free_space(path)
+
+
+def _free_or_zero(path: str) -> int:
+    try:
+        return _room(path)[0]
+    except OSError:
+        return 0
 
 
 def check_room(path: str, nbytes: int, comm) -> None:
@@ -47,7 +57,7 @@ def check_room(path: str, nbytes: int, comm) -> None:
     verdict = None
     if comm.Get_rank() == 0:
         try:
-            free, readonly = free_space(_existing(os.path.dirname(os.path.abspath(path))))
+            free, readonly = _room(path)
             if readonly:
                 verdict = (errno.EROFS, free, "")
             elif free < nbytes + RESERVE:
@@ -140,12 +150,7 @@ def agreed(path: str, comm, wait: float = AGREE_WAIT):
                   f"other ranks did not finish the write within {wait:.0f} s; the job is aborted; the newest "
                   f"checkpoint is kept")
     if worst[0]:
-        free = 0
-        try:
-            free = free_space(_existing(os.path.dirname(os.path.abspath(path))))[0]
-        except OSError:
-            pass
-        raise WriteError(path, int(worst[0]), comm.bcast(free, root=0))
+        raise WriteError(path, int(worst[0]), comm.bcast(_free_or_zero(path) if comm.Get_rank() == 0 else 0, root=0))
 
 
 def make_directory(path: str, comm, running: bool = False) -> None:
@@ -157,7 +162,7 @@ def make_directory(path: str, comm, running: bool = False) -> None:
         try:
             os.makedirs(path, exist_ok=True)
             if not os.access(path, os.W_OK):
-                readonly = free_space(path)[1]
+                readonly = _room(path)[1]
                 err = (f"output directory {path} is not writable", errno.EROFS if readonly else errno.EACCES)
         except OSError as exc:
             err = (f"cannot create output directory {path}: {exc.strerror or exc}", exc.errno or errno.EIO)
@@ -167,12 +172,6 @@ def make_directory(path: str, comm, running: bool = False) -> None:
             raise WriteError(path, err[1], comm.bcast(_free_or_zero(path) if comm.Get_rank() == 0 else 0, root=0))
         raise OutputError(err[0])
 
-
-def _free_or_zero(path: str) -> int:
-    try:
-        return free_space(_existing(path))[0]
-    except OSError:
-        return 0
 
 
 def open_h5(path: str, mode: str, comm, reuse_freed_space: bool = False):

@@ -17,7 +17,8 @@ from petsc4py import PETSc
 
 from ..core.config import FORMAT_VERSION
 from .fields import aperture_blocks, field_blocks, mesh_blocks
-from .h5 import DATASET_OVERHEAD, agreed, close_h5, blocks_bytes, check_room, make_directory, open_h5, write_blocks
+from .h5 import (DATASET_OVERHEAD, agreed, blocks_bytes, check_room, close_h5, make_directory, open_h5,
+                 write_blocks)
 from .series import INT_SERIES, SERIES
 from .xdmf import xdmf_text
 

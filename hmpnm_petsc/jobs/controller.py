@@ -25,6 +25,9 @@ from . import guard, heap
 from .signals import Signals
 
 
+_ASKED, _LATE, _SIGNAL = 1, 2, 3      # reasons to stop a run early, in rising precedence
+
+
 class Controller:
     """Runs ``sim`` until it is finished or stopped.
 
@@ -121,13 +124,14 @@ class Controller:
         lat = self.sim.lat
         now = time.perf_counter()
         elapsed = now - self.start
-        signalled = lat.any(Signals.name is not None)
-        asked = lat.any(asked) if self.tick is not None else False
         # elapsed + 2 x mean step time would cross the limit: stop while there is time to write.
         mean_step = (now - self._case_start) / self._steps
-        late = self.limit > 0 and lat.any(elapsed + 2.0 * mean_step > self.limit)
-        if signalled or late or asked:
-            self.stop_reason = "signal" if signalled else "wall-time limit" if late else self.tick_reason
+        late = self.limit > 0 and elapsed + 2.0 * mean_step > self.limit
+        # The three reasons to stop in one reduction: the largest code over ranks, in their order of
+        # precedence (a signal, the wall time, the tick's request), so every rank gives the same one.
+        why = lat.max(_SIGNAL if Signals.name is not None else _LATE if late else _ASKED if asked else 0)
+        if why:
+            self.stop_reason = {_SIGNAL: "signal", _LATE: "wall-time limit", _ASKED: self.tick_reason}[why]
             self.checkpoint()
             return True
         c = self.cfg.checkpoint

@@ -411,7 +411,7 @@ def _write_failed(plan: Plan, controller, console: Console, exc) -> int:
     line; exit code 5."""
     sim = controller.sim
     note = ""
-    if not exc.path.startswith(controller.checkpoint_dir + os.sep) and sim.state.step > 0:
+    if not (exc.path + os.sep).startswith(controller.checkpoint_dir + os.sep) and sim.state.step > 0:
         try:
             path = controller.checkpoint()
             note = f"; the state of step {sim.state.step} is checkpointed in {path}"

@@ -66,16 +66,15 @@ class _Segments:
         self.count = chains * length
         self.flat = self.label.ravel()
         self.line = line
+        below = np.take(h[lat.lower(d)], [0], axis=ax) > 0.0     # the contact below the first node closed
         if has_lo:
-            np.put_along_axis(self.whole_below, np.zeros_like(np.take(run, [0], axis=ax)),
-                              np.take(h[lat.lower(d)], [0], axis=ax) > 0.0, axis=ax)
+            np.put_along_axis(self.whole_below, np.zeros_like(np.take(run, [0], axis=ax)), below, axis=ax)
         if line is None:
             return
         # The pieces at the edges: the first and last segment of every chain on this rank.
         self.first = np.take(self.label, 0, axis=ax).ravel()
         self.last = np.take(self.label, length - 1, axis=ax).ravel()
-        below = np.take(h[lat.lower(d)], 0, axis=ax).ravel() > 0.0          # the contact below the first node
-        flags = np.stack([below & has_lo, self.first == self.last]).astype(np.int8)
+        flags = np.stack([below.ravel() & has_lo, self.first == self.last]).astype(np.int8)
         gathered = np.empty((line.Get_size(),) + flags.shape, dtype=np.int8)
         line.Allgather(flags, gathered)
         self.below, self.single = gathered[:, 0].astype(bool), gathered[:, 1].astype(bool)
@@ -130,7 +129,6 @@ class SegmentSearch:
             sizes = [p for e, p in enumerate(lat.procs) if e != d]
             color = int(np.ravel_multi_index(others, sizes)) if others else 0
             self.lines.append(lat.mpi.Split(color, lat.proc_coords[d]))
-        self.searches = 0          #: directions scaled by segment so far (a count for the record)
 
     def destroy(self) -> None:
         for vec in (self.scale, self.trial):
@@ -148,7 +146,6 @@ class SegmentSearch:
         self.trial.waxpy(-1.0, Y, X)
         if net.formObjective(None, self.trial) - net.formObjective(None, X) <= -ARMIJO * slope:
             return False
-        self.searches += 1
         U, V = net.padded(X), net.padded(Y)
         h = net.springs(U)
         segs = [_Segments(lat, d, h[d], self.lines[d]) for d in range(dim)]
