@@ -181,3 +181,40 @@ def test_large_deformation_warns_once(tmp_path):
     assert len(lines) == 2, text
     assert f"at step {series['step'][k_u]} a grain has moved by" in text
     assert f"at step {series['step'][k_h]} a contact overlaps by" in text
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_segments_that_close_a_gap_together_still_lower_the_energy(seed):
+    """Without shear, a Newton direction that moves neighbouring chain segments into each other by
+    ten times the gaps between them (as at N = 64, sigma0 = 50 Pa, E* = 500 kPa, seed 3, step 1420,
+    where it ended in DIVERGED_LINE_SEARCH): each segment's step length alone would crush the
+    contact between them, so the pre-check must find them together (docs/model.md 14.4).  The
+    scaled direction lowers the energy by Armijo's fraction of its slope."""
+    from hmpnm_petsc.solvers.segment_search import ARMIJO
+    n = 16
+    _, lat, mech = make(n, ["mechanics.confining_stress=100"])
+    net, search = mech.network, mech.segment_search
+    rng = np.random.default_rng(seed)
+    X = lat.da_node.createGlobalVec()
+    Y, T = X.duplicate(), X.duplicate()
+    x = lat.nodes(X)
+    fixed = lat.owned(lat.node_fixed)
+    for d in range(2):          # gaps of 1-40 h0 at a third of the contacts, the chain ends at rest
+        jumps = np.where(rng.random(x[..., d].shape) < 0.35, rng.uniform(1.0, 40.0, x[..., d].shape) * net.h0, 0.0)
+        ud = np.cumsum(jumps, axis=lat.np_axis(d))
+        x[..., d] = np.where(fixed, 0.0, ud - ud.mean())
+    lat.nodes(Y)[...] = 10.0 * x                # X - Y: every gap reversed, overlapping by 9 gaps
+    net.set_pressure(lat.pore_vec(np.zeros((lat.ye - lat.ys, lat.xe - lat.xs))))
+    net.set_bonds(None, None)
+    net.set_start(X)
+    net.formFunction(None, X, mech.F)
+    T.waxpy(-1.0, Y, X)
+    assert net.formObjective(None, T) > 0.0               # the full step crushes the gaps
+    assert search(X, Y)
+    slope = Y.dot(mech.F)
+    T.waxpy(-1.0, Y, X)
+    assert slope > 0.0
+    assert net.formObjective(None, T) <= -ARMIJO * slope
+    for vec in (X, Y, T):
+        vec.destroy()
+    mech.destroy()

@@ -12,12 +12,20 @@ E* = 50 kPa, where a step length per segment converges in 5 (mean over 100 steps
 
 :class:`SegmentSearch` is the line search's pre-check.  Where the full Newton step already lowers
 the energy enough (Armijo, the test the bt line search makes) it leaves the direction as it is, so
-that a run which never needs it is unchanged bit for bit.  Otherwise every segment finds its own
-step length s in [0, 1] along the direction: the minimum of the energy in s with the other segments
-held, by safeguarded Newton in a bracket, started from the full step, where the force of a Hertz
-contact that the step closes too far is convex and Newton descends without overshoot.  The direction
-is scaled segment by segment, and the line search then tries it (and backtracks it as a whole if it
-must).
+that a run which never needs it is unchanged bit for bit.  Otherwise every
+segment finds its own step length s in [0, 1] along the direction: the minimum of the energy in s,
+by safeguarded Newton in a bracket, started from the full step, where the force of a Hertz contact
+that the step closes too far is convex and Newton descends without overshoot.  All segments search
+at once, each seeing its neighbours where they are in the same iteration; that takes few
+evaluations, and it is enough unless neighbouring segments close the open contact between them
+together: moved at once from their separate minima they crush it by the width of the gap (tens of
+h0 in the fracturing regime, +80 J where W is 1e-8 J).  So the result is tested with Armijo's
+condition, and where it fails the step lengths come from a block coordinate descent in two colours,
+the segments of a chain numbered along it alternately: the segments of one colour have only
+neighbours of the other, held where they are, so each finds the exact minimum of a convex function
+of its own s, and every half-sweep lowers the energy.  The sweeps end when every segment's slope is
+small (1/10 of its slope at s = 0) with its neighbours where they are now.  The direction is scaled
+segment by segment, and the line search then tries it (and backtracks it as a whole if it must).
 
 A segment may cross ranks.  Each rank labels its own nodes, cutting segments at its edges too; the
 pieces that meet across a rank edge through a closed contact are summed along the process line (in
@@ -34,7 +42,8 @@ from .hertz_network import HertzNetwork
 
 ARMIJO = 1e-4                  #: sufficient decrease of the energy per step, as PETSc's bt line search
 WOLFE = 0.1                    #: a segment's step is found when its energy slope is 1/10 of the start's
-MAX_ITERATIONS = 60            #: iterations of the search before the line search takes over
+SIMULTANEOUS_ITERATIONS = 60   #: iterations of the simultaneous search before its result is tested
+DESCENT_ITERATIONS = 400       #: slope evaluations of the descent before the line search takes over
 
 
 def _shifted_down(a: np.ndarray, ax: int, fill) -> np.ndarray:
@@ -69,16 +78,27 @@ class _Segments:
         below = np.take(h[lat.lower(d)], [0], axis=ax) > 0.0     # the contact below the first node closed
         if has_lo:
             np.put_along_axis(self.whole_below, np.zeros_like(np.take(run, [0], axis=ax)), below, axis=ax)
+        runs = np.take(run, length - 1, axis=ax).ravel() + 1        # segments (pieces) per chain here
         if line is None:
+            self.colour = self._colours(np.zeros(chains, dtype=np.int64), length)
             return
         # The pieces at the edges: the first and last segment of every chain on this rank.
         self.first = np.take(self.label, 0, axis=ax).ravel()
         self.last = np.take(self.label, length - 1, axis=ax).ravel()
-        flags = np.stack([below.ravel() & has_lo, self.first == self.last]).astype(np.int8)
-        gathered = np.empty((line.Get_size(),) + flags.shape, dtype=np.int8)
+        flags = np.stack([below.ravel() & has_lo, self.first == self.last, runs]).astype(np.int64)
+        gathered = np.empty((line.Get_size(),) + flags.shape, dtype=np.int64)
         line.Allgather(flags, gathered)
         self.below, self.single = gathered[:, 0].astype(bool), gathered[:, 1].astype(bool)
         self.rank = line.Get_rank()
+        # The number along the whole chain of this rank's first segment: the pieces below, less
+        # those that continue a segment from the rank below them.
+        before = gathered[:self.rank, 2].sum(axis=0) - gathered[1:self.rank + 1, 0].sum(axis=0)
+        self.colour = self._colours(before, length)
+
+    @staticmethod
+    def _colours(before: np.ndarray, length: int) -> np.ndarray:
+        """Per label: the parity of the segment's number along its chain (the same on every piece)."""
+        return ((before[:, None] + np.arange(length)[None, :]) % 2).ravel().astype(bool)
 
     def sums(self, weights: np.ndarray) -> np.ndarray:
         return np.bincount(self.flat, weights=weights.ravel(), minlength=self.count)
@@ -144,21 +164,33 @@ class SegmentSearch:
         net, lat, dim = self.net, self.lat, self.lat.dim
         slope = Y.dot(self.gradient)                   # -dW/dlambda at lambda = 0 [J]
         self.trial.waxpy(-1.0, Y, X)
-        if net.formObjective(None, self.trial) - net.formObjective(None, X) <= -ARMIJO * slope:
+        start = net.formObjective(None, X)
+        if net.formObjective(None, self.trial) - start <= -ARMIJO * slope:
             return False
         U, V = net.padded(X), net.padded(Y)
         h = net.springs(U)
         segs = [_Segments(lat, d, h[d], self.lines[d]) for d in range(dim)]
         g, y = lat.nodes(self.gradient), lat.nodes(Y)
         initial = [segs[d].merge([segs[d].sums(g[..., d] * y[..., d])])[0] for d in range(dim)]
+        s = self._simultaneous(U, V, segs, initial)
+        if not self._sufficient(X, Y, s, segs, start):
+            s = self._coordinate_descent(U, V, segs, initial, s)
+        for d in range(dim):
+            y[..., d] *= s[d][segs[d].label]
+        return True
+
+    def _simultaneous(self, U, V, segs, initial):
+        """Every segment's step length at once, each with its neighbours where they are in the same
+        iteration: few evaluations, and the minimum where segments do not close a gap together."""
+        dim = self.lat.dim
         D, D2 = self._derivatives(U, V, segs, np.ones(U.shape))
         # The full step where it does not overshoot; no step where the direction does not descend.
         s = [np.where((D[d] > 0.0) & (initial[d] <= 0.0), 0.0, 1.0) for d in range(dim)]
         lo = [np.zeros_like(x) for x in s]
         hi = [np.ones_like(x) for x in s]
         done = [(D[d] <= WOLFE * initial[d]) | (initial[d] <= 0.0) for d in range(dim)]
-        for _ in range(MAX_ITERATIONS):
-            if lat.mpi.allreduce(int(all(k.all() for k in done)), op=MPI.MIN):
+        for _ in range(SIMULTANEOUS_ITERATIONS):
+            if self.lat.mpi.allreduce(int(all(k.all() for k in done)), op=MPI.MIN):
                 break
             for d in range(dim):
                 busy = ~done[d]
@@ -168,15 +200,75 @@ class SegmentSearch:
                     newton = s[d] - D[d] / D2[d]
                 inside = (newton > lo[d]) & (newton < hi[d])
                 s[d] = np.where(busy, np.where(inside, newton, 0.5 * (lo[d] + hi[d])), s[d])
-            nodal = lat.nodes(self.scale)
-            for d in range(dim):
-                nodal[..., d] = s[d][segs[d].label]
-            D, D2 = self._derivatives(U, V, segs, lat.padded(lat.da_node, self.scale, fill=1.0))
+            D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
             done = [done[d] | (np.abs(D[d]) <= WOLFE * initial[d]) | (hi[d] - lo[d] <= 1e-9 * hi[d])
                     for d in range(dim)]
-        for d in range(dim):
-            y[..., d] *= s[d][segs[d].label]
-        return True
+        return s
+
+    def _sufficient(self, X, Y, s, segs, start) -> bool:
+        """Whether the direction scaled by ``s`` lowers the energy by Armijo's fraction of its slope."""
+        self._padded_scale(s, segs)
+        self.trial.pointwiseMult(self.scale, Y)
+        slope = self.trial.dot(self.gradient)
+        self.trial.aypx(-1.0, X)
+        return self.net.formObjective(None, self.trial) - start <= -ARMIJO * slope
+
+    def _coordinate_descent(self, U, V, segs, initial, s):
+        """The step lengths by descent in two colours from ``s`` (module docstring): where
+        neighbouring segments closed a gap together and crushed it."""
+        dim = self.lat.dim
+        D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
+        colour, settled = False, 0
+        busy = self._half_sweep(segs, colour, D, s, initial)
+        lo = [np.zeros_like(x) for x in s]
+        hi = [np.ones_like(x) for x in s]
+        for _ in range(DESCENT_ITERATIONS):
+            if not self.lat.mpi.allreduce(int(any(b.any() for b in busy)), op=MPI.MAX):
+                # This colour is settled; the slopes just computed start the other one.  Two
+                # colours settled in a row, and every segment is at its minimum.
+                settled = settled + 1 if self._fresh else 1
+                if settled == 2:
+                    break
+                colour = not colour
+                busy = self._half_sweep(segs, colour, D, s, initial)
+                lo = [np.zeros_like(x) for x in s]
+                hi = [np.ones_like(x) for x in s]
+                continue
+            self._fresh = False
+            for d in range(dim):
+                b = busy[d]
+                hi[d] = np.where(b & (D[d] > 0.0), s[d], hi[d])
+                lo[d] = np.where(b & (D[d] <= 0.0), s[d], lo[d])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    newton = s[d] - D[d] / D2[d]
+                inside = (newton > lo[d]) & (newton < hi[d])
+                # Newton beyond the box: its edge, where the minimum is when the slope keeps its sign.
+                edge = np.where(newton <= 0.0, 0.0, 1.0)
+                at_edge = ~inside & (((newton <= 0.0) & (lo[d] == 0.0)) | ((newton >= 1.0) & (hi[d] == 1.0))) \
+                    & (s[d] != edge)
+                s[d] = np.where(b, np.where(inside, newton, np.where(at_edge, edge, 0.5 * (lo[d] + hi[d]))), s[d])
+            D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
+            for d in range(dim):
+                busy[d] = busy[d] & ~self._found(D[d], s[d], initial[d]) & (hi[d] - lo[d] > 1e-9 * hi[d])
+        return s
+
+    @staticmethod
+    def _found(D, s, initial):
+        """Per segment: its step length is the minimum along the direction, neighbours held (within
+        the Wolfe tolerance, or at an edge of [0, 1] that the slope points out of)."""
+        return (np.abs(D) <= WOLFE * np.abs(initial)) | ((s == 1.0) & (D <= 0.0)) | ((s == 0.0) & (D >= 0.0))
+
+    def _half_sweep(self, segs, colour, D, s, initial):
+        """The segments of ``colour`` whose step length is not yet the minimum, per axis."""
+        self._fresh = True
+        return [(segs[d].colour == colour) & ~self._found(D[d], s[d], initial[d]) for d in range(self.lat.dim)]
+
+    def _padded_scale(self, s, segs):
+        """The step length per node and component, padded with the neighbouring ranks' halo."""
+        nodal = self.lat.nodes(self.scale)
+        for d in range(self.lat.dim):
+            nodal[..., d] = s[d][segs[d].label]
+        return self.lat.padded(self.lat.da_node, self.scale, fill=1.0)
 
     def _derivatives(self, U, V, segs, S):
         first, second = self.net.segment_derivatives(U, V, segs, S)
