@@ -157,6 +157,9 @@ SHORT = {"hmpnm.flow.ksp": "flow KSP", "hmpnm.flow.assembly": "flow assembly", "
          "hmpnm.trapping": "trapping", "hmpnm.invasion": "invasion"}
 
 
+FIGURE = "scaling_per_rank.png"      #: drawn beside the document by scripts/scaling_figure.py
+
+
 def report(results: list[dict], doc: str, asm: list[dict] | None = None, overrides=()) -> None:
     """docs/scaling.md from the measurements: per-N tables, the checks, the projection."""
     by = {(r["n"], r["ranks"]): r for r in results}
@@ -180,7 +183,13 @@ def report(results: list[dict], doc: str, asm: list[dict] | None = None, overrid
         lines += mechanics_comparison(results, asm)
     lines += [""]
     lines += projection(results, by, ns, ps)
+    lines += ["", "## The figure", "",
+              "The counts above against P, and the projection's efficiencies (drawn from the tables of this page by "
+              "`scripts/scaling_figure.py`, which this script runs after writing it):", "",
+              f"![work and traffic per rank against P, and the projected efficiency](figures/{FIGURE})"]
     write_doc(doc, lines)
+    import scaling_figure
+    scaling_figure.draw(scaling_figure.read(doc), os.path.join(os.path.dirname(doc), "figures", FIGURE))
 
 
 def phase_table(by: dict, n: int, ps: list[int]) -> tuple[list[str], list[tuple]]:
