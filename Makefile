@@ -10,7 +10,7 @@ NP      ?= 2
 MPIRUN  := mpirun --allow-run-as-root --oversubscribe
 DEB_PKGS := python3-petsc4py python3-mpi4py python3-h5py-mpi openmpi-bin libpetsc-real-dev \
             python3-pytest python3-matplotlib python3-scipy python3-venv python3-setuptools python3-pip \
-            paraview python3-paraview xvfb xauth procps
+            paraview python3-paraview xvfb xauth procps python3-rich
 
 .PHONY: setup system-packages demo test test-serial test-mpi bench clean
 
@@ -40,7 +40,16 @@ demo: setup
 	@# --overwrite: `make demo` again replaces the previous demo run (a plain hmpnm run would refuse)
 	$(MPIRUN) -n $(NP) $(VENV)/bin/hmpnm run runs/reference.toml --output output/reference --overwrite
 
-test: setup
+# meshio, a test-only client of run.xdmf and of `hmpnm export` (tests/test_meshio.py): pure Python,
+# from PyPI, --no-deps (its numpy stays Debian's; rich, its one other import, is python3-rich).
+MESHIO := meshio==5.3.5
+
+$(VENV)/.test-clients: $(VENV)/.installed
+	$(PY) -m pip install -q --no-deps "$(MESHIO)"
+	@$(PY) -c "import meshio, numpy; assert numpy.__file__.startswith('/usr/lib/python3/'), numpy.__file__"
+	@touch $@
+
+test: setup $(VENV)/.test-clients
 	$(PY) -m pytest -q tests
 
 bench: setup

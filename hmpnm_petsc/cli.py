@@ -36,6 +36,7 @@ OWN_OPTIONS = {
     "sweep": ({"--output", "--walltime"}, {"--help", "-h"}),
     "info": (set(), {"--help", "-h"}),
     "plot": ({"--group", "--magnify", "--out"}, {"--help", "-h"}),
+    "export": ({"--format", "--step", "--out"}, {"--deformed", "--overwrite", "--help", "-h"}),
 }
 
 
@@ -142,6 +143,18 @@ def _parser():
                    help="displacement magnification of the drawn lattice (default: a round factor "
                         "that makes the largest displacement about 0.3 grain spacings)")
     g.add_argument("--out", default=None, metavar="DIR", help="folder for the PNGs (default: DIR/figures)")
+    e = sub.add_parser("export", help="write a run's snapshots as VTK unstructured grids (.vtu, with a "
+                       "run.pvd time collection) for meshio, ParaView, VisIt (no MPI/PETSc needed)",
+                       add_help=False)
+    e.add_argument("-h", "--help", action="help", help="show this help and exit")
+    e.add_argument("directory", help="run directory (holding run.h5) or the run.h5 file")
+    e.add_argument("--format", dest="fmt", default="vtu", choices=["vtu"], help="file format (default vtu)")
+    e.add_argument("--step", default=None, metavar="K|final|initial",
+                   help="export one snapshot (default: every snapshot)")
+    e.add_argument("--deformed", action="store_true",
+                   help="points at the deformed grain positions (default: the lattice at rest)")
+    e.add_argument("--out", default=None, metavar="DIR", help="folder for the files (default: DIR/export)")
+    e.add_argument("--overwrite", action="store_true", help="replace files exported before")
     return p
 
 
@@ -155,7 +168,7 @@ def _magnification(text):
     return value
 
 
-SERIAL_COMMANDS = ("info", "plot")      # read run.h5 with h5py only; never initialise PETSc or MPI
+SERIAL_COMMANDS = ("info", "plot", "export")      # read run.h5 with h5py only; never initialise PETSc or MPI
 
 
 def main(argv=None) -> int:
@@ -172,7 +185,7 @@ def main(argv=None) -> int:
     if args.command in SERIAL_COMMANDS:
         if petsc_args:
             parser.error(f"unrecognized arguments: {' '.join(petsc_args)}")
-        return _info(args) if args.command == "info" else _plot(args)
+        return {"info": _info, "plot": _plot, "export": _export}[args.command](args)
     # Signals first, and the guard process before MPI starts (jobs/guard.py): a rank stuck inside
     # MPI still ends on a second SIGTERM, and the watchdog ends a stalled job.
     from .jobs import guard
@@ -310,6 +323,23 @@ def _info(args) -> int:
         print(table, flush=True)
     except BrokenPipeError:                     # `hmpnm info DIR | head`: the reader left, fine
         sys.stderr.close()
+    return EXIT_OK
+
+
+def _export(args) -> int:
+    if _launcher_rank() != 0:
+        return EXIT_OK
+    from .io.export import export_run
+    from .io.runfile import RunFileError
+    try:
+        paths = export_run(args.directory, out=args.out, step=args.step, deformed=args.deformed,
+                           overwrite=args.overwrite, fmt=args.fmt)
+    except RunFileError as exc:
+        return _serial_fail(str(exc))
+    except OSError as exc:                      # e.g. --out not writable, a full disk
+        return _serial_fail(f"cannot write the export: {exc}")
+    print(f"hmpnm: exported {len(paths)} file(s) to {os.path.dirname(paths[0])}: "
+          f"{', '.join(os.path.basename(p) for p in paths)}", flush=True)
     return EXIT_OK
 
 

@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import ROOT, small_case
+from conftest import ROOT, run_cli, small_case
 
 from hmpnm_petsc.io.plots import default_magnification
 
@@ -27,6 +27,7 @@ def paraview_view(tmp_path_factory, request):
     tmp = tmp_path_factory.mktemp("pv")
     small_case(tmp, "run", [f"lattice.n={N}", "output.every=25", f"output.precision={request.param}"], np_=2)
     directory = tmp / "run"
+    run_cli(["export", str(directory)])
     shot = tmp / "saturation_warped.png"
     result, groups, data, scale, a = open_in_paraview(directory, 25, "displacement_xyz", shot)
     with h5py.File(directory / "checkpoints" / sorted(os.listdir(directory / "checkpoints"))[-2], "r") as ck:
@@ -52,8 +53,11 @@ def open_in_paraview(directory, every, vector, shot):
     # probe closes its display connection just before the render view opens the next one.  A
     # connection made during the reset fails ("bad X server connection", SIGABRT in
     # vtkXOpenGLRenderWindow): measured 16 of 40 calls with all cores busy, 0 of 25 with -noreset.
+    pvd = []
+    if (directory / "export" / "run.pvd").exists():       # hmpnm export's files, at rest
+        pvd = [str(directory / "export" / "run.pvd")]
     proc = subprocess.run(["xvfb-run", "-a", "-s", XVFB_ARGS, "pvpython", SCRIPT, str(directory / "run.xdmf"),
-                           str(shot), repr(scale)],
+                           str(shot), repr(scale)] + pvd,
                           capture_output=True, text=True, timeout=300, cwd=str(directory.parent))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     # ParaView's own error lines first: the stack trace that follows an abort fills the tail.
@@ -94,8 +98,9 @@ def check_snapshots(steps, groups, data, scale, a, n, dim, vector):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS"])
+@pytest.mark.parametrize("reader", ["XDMFReader", "Xdmf3ReaderS", "PVDReader"])
 def test_paraview_reads_every_snapshot(paraview_view, reader):
+    """run.xdmf with both XDMF readers, and the files of ``hmpnm export`` (run.pvd)."""
     result, groups, data, scale, _, a = paraview_view
     assert len(groups) >= 3
     check_snapshots(result[reader], groups, data, scale, a, N, 2, "displacement_xyz")

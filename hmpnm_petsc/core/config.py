@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, fields
 
 from .errors import ConfigError  # noqa: F401  (defined with the other input errors; importable from here too)
 
-FORMAT_VERSION = 2          #: run.h5 layout (docs/file-format.md); 2 added /mesh and the quadrilateral run.xdmf
+FORMAT_VERSION = 3          #: run.h5 layout (docs/file-format.md); 2 added /mesh and the quadrilateral run.xdmf, 3 the flat /xdmf views
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,8 @@ def check_run_file(path: str) -> str | None:
     try:
         with h5py.File(path, "r", locking=False) as h5:
             version = h5.attrs.get("format_version")
-            if version is None or int(version) != FORMAT_VERSION:
+            # Version 2 differs only by the views, which the restart adds (io/writer.py).
+            if version is None or int(version) not in (2, FORMAT_VERSION):
                 return f"it has format version {version}, this program writes {FORMAT_VERSION}"
             # A series added since the file was written is added by the restart (io/writer.py).
             missing = [name for name in ["series/step", "mesh", "fields/initial"] if name not in h5]

@@ -13,8 +13,8 @@ import numpy as np
 
 from ..core.errors import InputError
 
-FORMAT_VERSIONS = (1, 2)    # the run.h5 layouts this module reads (2 = hmpnm_petsc.core.config.FORMAT_VERSION;
-                            # version 1 lacks only /mesh, which nothing here reads)
+FORMAT_VERSIONS = (1, 2, 3)    # the run.h5 layouts this module reads (3 = hmpnm_petsc.core.config.FORMAT_VERSION;
+                               # 1 lacks /mesh and 2 the /xdmf views, which nothing here reads)
 
 
 class RunFileError(InputError, ValueError):

@@ -2,7 +2,7 @@
 
 Layout (docs/file-format.md): file attributes ``format_version, config, percolated, n_ranks``;
 ``/series/<name>`` one row per completed step; ``/fields/<group>/<name>`` arrays indexed ``[j, i]``
-(``[k, j, i]`` on the cubic lattice).
+(``[k, j, i]`` on the cubic lattice); in 2D ``/xdmf/...`` the flat views that run.xdmf names.
 Under mpirun with an MPI-enabled h5py every rank writes its own block of each field (driver
 ``mpio``); no rank holds a global field.  On one process the file is written serially.  When h5py
 lacks MPI but several ranks run, blocks are gathered to rank 0 (a fallback, announced once).
@@ -20,7 +20,7 @@ from .fields import aperture_blocks, field_blocks, mesh_blocks
 from .h5 import (DATASET_OVERHEAD, agreed, blocks_bytes, check_room, close_h5, make_directory, open_h5,
                  write_blocks)
 from .series import INT_SERIES, SERIES
-from .xdmf import xdmf_text
+from .xdmf import MESH_FIELDS, SNAPSHOT_FIELDS, drop_views, write_views, xdmf_text
 
 _EV_OUTPUT = PETSc.Log.Event("hmpnm.output")
 
@@ -55,7 +55,7 @@ class Writer:
         # Snapshot fields in float32 halve the output (output.precision); checkpoints stay float64.
         self.float_type = np.float32 if sim_cfg.output.precision == "single" else np.float64
         self.gather = False
-        setup = blocks_bytes(mesh_blocks(lat)) + len(SERIES) * DATASET_OVERHEAD if self.created else 0
+        setup = blocks_bytes(mesh_blocks(lat)) + (len(SERIES) + 2) * DATASET_OVERHEAD if self.created else 0
         with self._file("w" if self.created else "a", setup) as h5:
             if self.gather and self.rank == 0:
                 print("note: h5py without MPI; fields are gathered to rank 0 for output", flush=True)
@@ -68,10 +68,16 @@ class Writer:
                         h5.create_dataset(f"series/{name}", shape=(0,), maxshape=(None,), chunks=(1024,),
                                           dtype=dtype)
                 write_blocks(h5, self.comm, self.gather, "mesh", mesh_blocks(lat))
+                self._views(h5, "mesh")
             else:
                 self._add_missing_series(h5)
                 self._truncate(h5, resume_step)
-                self._attrs(h5, n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml())
+                # A run of format version 2 gains the views of its mesh and kept snapshots.
+                self._views(h5, "mesh")
+                for g in self._groups(h5):
+                    self._views(h5, f"fields/{g}")
+                self._attrs(h5, n_ranks=np.int64(self.size), percolated=False, config=sim_cfg.to_toml(),
+                            format_version=np.int64(FORMAT_VERSION))
 
     # ------------------------------------------------------------ primitives
     @contextmanager
@@ -105,11 +111,20 @@ class Writer:
                 h5.create_dataset(f"series/{name}", shape=(0,), maxshape=(None,), chunks=(1024,),
                                   dtype=np.int64 if name in INT_SERIES else np.float64)
 
+    def _groups(self, h5) -> list[str]:
+        """The snapshot groups under /fields, as rank 0 sees them (the same on every rank)."""
+        return self.comm.bcast(sorted(h5["fields"]) if h5 is not None and "fields" in h5 else [], root=0)
+
+    def _views(self, h5, group: str) -> None:
+        """The flat views of ``group`` that run.xdmf names (2D; io/xdmf.py)."""
+        if self.lat.dim == 2:
+            write_views(h5, group, MESH_FIELDS if group == "mesh" else SNAPSHOT_FIELDS)
+
     def _truncate(self, h5, step: int) -> None:
-        names = self.comm.bcast(sorted(h5["fields"]) if h5 is not None and "fields" in h5 else [], root=0)
-        for g in names:
+        for g in self._groups(h5):
             if g == "final" or (g.startswith("step_") and int(g[5:]) > step):
                 if h5 is not None:
+                    drop_views(h5, f"fields/{g}")
                     del h5[f"fields/{g}"]
 
     def restore_series(self, series: dict) -> None:
@@ -146,8 +161,9 @@ class Writer:
         blocks = field_blocks(sim)
         blocks.update(aperture_blocks(sim.lat, sim.state.r))
         blocks = self._cast(blocks)
-        with self._file(nbytes=blocks_bytes(blocks)) as h5:
+        with self._file(nbytes=blocks_bytes(blocks) + len(SNAPSHOT_FIELDS) * DATASET_OVERHEAD) as h5:
             write_blocks(h5, self.comm, self.gather, f"fields/{group}", blocks)
+            self._views(h5, f"fields/{group}")
             self._write_rows(h5)
         if group.startswith("step_"):
             self._snaps = [sn for sn in self._snaps if sn[0] != group] + \

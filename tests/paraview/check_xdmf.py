@@ -1,9 +1,10 @@
 """Run by tests/test_paraview.py as
-``xvfb-run -a -s "-screen 0 1280x1024x24 -noreset" pvpython check_xdmf.py RUN.xdmf SHOT.png SCALE``.
+``xvfb-run -a -s "-screen 0 1280x1024x24 -noreset" pvpython check_xdmf.py RUN.xdmf SHOT.png SCALE [RUN.pvd]``.
 
 Opens the run with both of ParaView's XDMF readers, as a user would, and prints one JSON object:
 per reader, per time step, what ParaView sees (array names and sizes, bounds, and how far Warp
-By Vector moves the points out of the plane and away from point + scale * displacement).  Then it
+By Vector moves the points out of the plane and away from point + scale * displacement); with
+RUN.pvd (``hmpnm export``), the same through ParaView's PVD reader.  Then it
 saves a screenshot of the saturation over the warped lattice.  The assertions are the test's.
 """
 import json
@@ -11,8 +12,8 @@ import sys
 
 import numpy as np
 from paraview import servermanager as sm
-from paraview.simple import (ColorBy, GetActiveViewOrCreate, Render, ResetCamera, SaveScreenshot, Show,
-                             UpdatePipeline, WarpByVector, XDMFReader, Xdmf3ReaderS)
+from paraview.simple import (ColorBy, GetActiveViewOrCreate, PVDReader, Render, ResetCamera, SaveScreenshot,
+                             Show, UpdatePipeline, WarpByVector, XDMFReader, Xdmf3ReaderS)
 from vtk.util.numpy_support import vtk_to_numpy
 
 
@@ -57,6 +58,8 @@ def main():
                        ("Xdmf3ReaderS", lambda: Xdmf3ReaderS(FileName=[xdmf]))):
         reader = make()
         result[name], warp = inspect(reader, scale)
+    if len(sys.argv) > 4:
+        result["PVDReader"] = inspect(PVDReader(FileName=sys.argv[4]), scale)[0]
     # Saturation over the warped lattice, at the last time, as a user would look at it.
     view = GetActiveViewOrCreate("RenderView")
     view.ViewSize = [600, 600]

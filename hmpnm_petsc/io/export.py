@@ -1,0 +1,184 @@
+"""``hmpnm export``: a run's snapshots as VTK XML unstructured grids (``.vtu``), one file per
+snapshot, and a ParaView collection (``run.pvd``) that orders them in time (docs/file-format.md,
+"Exported files").
+
+For readers of unstructured meshes only (meshio, VisIt, scripts that convert to Exodus or Gmsh),
+and for 3D runs, whose run.xdmf is a structured grid.  Read with h5py alone (no MPI, no PETSc),
+written with numpy: the points are the grain centres (deformed by the displacement with
+``deformed``), the cells the pores (2D quadrilaterals, 3D hexahedra), and every array is stored as
+little-endian binary, base64 encoded inline (``header_type="UInt64"``), which ParaView and meshio
+read.
+
+Cell data: ``saturation``, ``pressure`` [Pa] and ``aperture_x``, ``aperture_y`` (, ``aperture_z``)
+[m], the radius of the throat on the cell's +x (+y, +z) face, NaN on the last layer along that axis
+(it has no such throat).  Point data: ``displacement`` [m], always three components (u_z = 0 in 2D).
+"""
+from __future__ import annotations
+
+import base64
+import os
+import xml.sax.saxutils as sax
+
+import h5py
+import numpy as np
+
+from .runfile import RunFileError, run_file, snapshot_groups
+
+VTK_QUAD, VTK_HEXAHEDRON = 9, 12
+FORMATS = ("vtu",)
+
+
+def export_run(directory: str, out: str | None = None, step: str | None = None, deformed: bool = False,
+               overwrite: bool = False, fmt: str = "vtu") -> list[str]:
+    """Write the snapshots of the run in ``directory`` (all of them, as run.xdmf lists them, or ``step``: ``final``,
+    ``initial`` or a step number) as .vtu files into ``out`` (default DIR/export), with run.pvd when
+    there is more than one.  Refuses to replace files unless ``overwrite``.  Returns the paths."""
+    if fmt not in FORMATS:
+        raise RunFileError(f"unknown export format {fmt!r} (known: {', '.join(FORMATS)})")
+    path = run_file(directory)
+    out = out or os.path.join(os.path.dirname(path), "export")
+    with h5py.File(path, "r", locking=False) as h5:
+        groups = snapshot_groups(h5)
+        times = dict(zip(h5["series/step"][:].tolist(), h5["series/time"][:].tolist()))
+        last = max(times) if times else 0
+        if step is None and len(groups) > 1 and groups[-1] == "final" and groups[-2] == f"step_{last}":
+            groups = groups[:-1]          # the same state as the last snapshot, as run.xdmf has it
+        if step is not None:
+            group = step if step in ("final", "initial") else f"step_{_step_number(step)}"
+            if group not in h5.get("fields", {}):
+                raise RunFileError(f"{path} has no snapshot {step!r}: it has {', '.join(groups) or 'none'}")
+            groups = [group]
+        if not groups:
+            raise RunFileError(f"{path} has no field snapshot to export")
+        targets = [os.path.join(out, f"{g}.vtu") for g in groups]
+        pvd = os.path.join(out, "run.pvd") if len(groups) > 1 else None
+        present = [t for t in targets + ([pvd] if pvd else []) if os.path.exists(t)]
+        if present and not overwrite:
+            raise RunFileError(f"{out} already holds {', '.join(os.path.basename(p) for p in present)}; "
+                               "replace them with --overwrite")
+        os.makedirs(out, exist_ok=True)
+        n = _lattice_size(h5)
+        dim = 3 if "nodes_xyz" in h5["mesh"] else 2
+        spacing = _spacing(h5, n, dim)
+        entries = []
+        for g, target in zip(groups, targets):
+            fields = h5[f"fields/{g}"]
+            t = 0.0 if g == "initial" else times.get(last if g == "final" else int(g[5:]), 0.0)
+            _write_vtu(target, _grid(fields, n, dim, spacing, deformed))
+            entries.append((t, os.path.basename(target)))
+    if pvd:
+        _write_pvd(pvd, entries)
+    return targets + ([pvd] if pvd else [])
+
+
+def _step_number(text: str) -> int:
+    try:
+        return int(text[5:] if text.startswith("step_") else text)
+    except ValueError:
+        raise RunFileError(f"--step wants a step number, final or initial, not {text!r}") from None
+
+
+def _lattice_size(h5) -> int:
+    mesh = h5["mesh"]
+    nodes = mesh["nodes_xyz"] if "nodes_xyz" in mesh else mesh["nodes_xy"]
+    return int(nodes.shape[0]) - 1
+
+
+def _spacing(h5, n: int, dim: int) -> float:
+    """The grain spacing l [m], from the mesh (node 1 along x minus node 0)."""
+    nodes = h5["mesh/nodes_xyz" if dim == 3 else "mesh/nodes_xy"]
+    first = nodes[(0,) * dim]
+    second = nodes[(0,) * (dim - 1) + (1,)]
+    return float(second[0] - first[0])
+
+
+def _grid(fields, n: int, dim: int, l: float, deformed: bool) -> dict:
+    """Points, connectivity and data of one snapshot in VTK's order (x fastest)."""
+    m = n + 1
+    axes = np.meshgrid(*[np.arange(m)] * dim, indexing="ij")           # [k,] j, i
+    coords = [a.ravel() * l for a in reversed(axes)]                    # x, y (, z), x fastest
+    points = np.zeros((m ** dim, 3))
+    for d in range(dim):
+        points[:, d] = coords[d]
+    point_data = {}
+    if "displacement" in fields:
+        u = fields["displacement"][()].reshape(m ** dim, dim).astype(np.float64)
+        disp = np.zeros((m ** dim, 3))
+        disp[:, :dim] = u
+        point_data["displacement"] = disp
+        if deformed:
+            points += disp
+    cell_axes = np.meshgrid(*[np.arange(n)] * dim, indexing="ij")
+    c = [a.ravel() for a in reversed(cell_axes)]                        # i, j (, k) per cell
+    node = (lambda i, j, k=0: i + m * (j + m * k))
+    if dim == 2:
+        i, j = c
+        cells = np.stack([node(i, j), node(i + 1, j), node(i + 1, j + 1), node(i, j + 1)], axis=1)
+        cell_type = VTK_QUAD
+    else:
+        i, j, k = c
+        cells = np.stack([node(i, j, k), node(i + 1, j, k), node(i + 1, j + 1, k), node(i, j + 1, k),
+                          node(i, j, k + 1), node(i + 1, j, k + 1), node(i + 1, j + 1, k + 1),
+                          node(i, j + 1, k + 1)], axis=1)
+        cell_type = VTK_HEXAHEDRON
+    cell_data = {}
+    for name in ("saturation", "pressure"):
+        if name in fields:
+            cell_data[name] = fields[name][()].astype(np.float64).ravel()
+    for d in range(dim):
+        name = "aperture_" + "xyz"[d]
+        if name in fields:
+            r = fields[name][()].astype(np.float64)          # one fewer along numpy axis dim-1-d
+            full = np.full((n,) * dim, np.nan)
+            full[tuple(slice(0, n - 1) if a == dim - 1 - d else slice(None) for a in range(dim))] = r
+            cell_data[name] = full.ravel()
+    return {"points": points, "cells": cells.astype(np.int64), "cell_type": cell_type,
+            "point_data": point_data, "cell_data": cell_data}
+
+
+def _data_array(name: str, array: np.ndarray, components: int = 1) -> str:
+    types = {np.dtype("float64"): "Float64", np.dtype("int64"): "Int64", np.dtype("uint8"): "UInt8"}
+    raw = np.ascontiguousarray(array).astype(array.dtype.newbyteorder("<"), copy=False).tobytes()
+    payload = base64.b64encode(np.uint64(len(raw)).tobytes() + raw).decode("ascii")
+    comps = f' NumberOfComponents="{components}"' if components > 1 else ""
+    return (f'<DataArray type="{types[array.dtype]}" Name={sax.quoteattr(name)}{comps} format="binary">'
+            f'{payload}</DataArray>\n')
+
+
+def _write_vtu(path: str, grid: dict) -> None:
+    points, cells = grid["points"], grid["cells"]
+    ncell, per = cells.shape
+    parts = ['<?xml version="1.0"?>\n',
+             '<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n',
+             '<UnstructuredGrid>\n', f'<Piece NumberOfPoints="{len(points)}" NumberOfCells="{ncell}">\n',
+             '<Points>\n', _data_array("Points", points, 3), '</Points>\n', '<Cells>\n',
+             _data_array("connectivity", cells.ravel()),
+             _data_array("offsets", np.arange(1, ncell + 1, dtype=np.int64) * per),
+             _data_array("types", np.full(ncell, grid["cell_type"], dtype=np.uint8)), '</Cells>\n']
+    parts.append('<PointData>\n')
+    for name, a in grid["point_data"].items():
+        parts.append(_data_array(name, a, a.shape[1] if a.ndim > 1 else 1))
+    parts.append('</PointData>\n<CellData>\n')
+    for name, a in grid["cell_data"].items():
+        parts.append(_data_array(name, a))
+    parts.append('</CellData>\n</Piece>\n</UnstructuredGrid>\n</VTKFile>\n')
+    _replace(path, "".join(parts))
+
+
+def _write_pvd(path: str, entries) -> None:
+    rows = "".join(f'  <DataSet timestep="{t!r}" part="0" file={sax.quoteattr(f)}/>\n' for t, f in entries)
+    _replace(path, f'<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n <Collection>\n'
+                   f'{rows} </Collection>\n</VTKFile>\n')
+
+
+def _replace(path: str, text: str) -> None:
+    """Write ``path`` whole or not at all (a full disk leaves the previous file, or none)."""
+    tmp = path + ".tmp"
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
