@@ -50,7 +50,7 @@ $(VENV)/.test-clients: $(VENV)/.installed
 	@touch $@
 
 test: setup $(VENV)/.test-clients
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=25 tests
 
 bench: setup
 	$(PY) scripts/bench_flow.py
