@@ -83,7 +83,7 @@ def draw(data: dict, out: str) -> str:
             e = counts.get((n, phase))
             if e and e["flops"][0] > 0:
                 ax.loglog(e["P"], e["flops"], style, color=colour, label=f"{phase}, N = {n}")
-                ax.loglog(e["P"], [e["flops"][0] / p for p in e["P"]], color=colour, lw=0.6, alpha=0.5)
+                ax.loglog(e["P"], [e["flops"][0] * e["P"][0] / p for p in e["P"]], color=colour, lw=0.6, alpha=0.5)
     ax.set_xlabel("ranks P")
     ax.set_ylabel("flops of the busiest rank per step")
     ax.set_title("work per rank (thin: ideal 1/P)")

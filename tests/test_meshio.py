@@ -116,6 +116,23 @@ def test_export_2d_every_snapshot_and_one(run2d, tmp_path):
     _check_export(run2d, "final", meshio.read(str(tmp_path / "one" / "final.vtu")), 2, deformed=True)
     missing = run_cli(["export", str(run2d), "--step", "7"], check=False)
     assert missing.returncode == 2 and "has no snapshot '7'" in missing.stderr
+    # What is not a run: one message, exit 2, and no folder left behind.
+    bad = tmp_path / "bad.h5"
+    bad.write_text("not HDF5")
+    proc = run_cli(["export", str(bad), "--out", str(tmp_path / "none")], check=False)
+    assert proc.returncode == 2 and proc.stderr.count("error") == 1 and "Traceback" not in proc.stderr
+    assert not (tmp_path / "none").exists()
+    # A version 1 file (no /mesh, no views) exports the same grid, from its configuration.
+    import shutil
+    old = tmp_path / "v1.h5"
+    shutil.copy(run2d / "run.h5", old)
+    with h5py.File(old, "a") as h5:
+        del h5["mesh"], h5["xdmf"]
+        h5.attrs["format_version"] = np.int64(1)
+    run_cli(["export", str(old), "--step", "final", "--out", str(tmp_path / "v1")])
+    a, b = (meshio.read(str(tmp_path / d / "final.vtu")) for d in ("v1", "one"))
+    np.testing.assert_array_equal(a.cells[0].data, b.cells[0].data)
+    np.testing.assert_allclose(a.points + a.point_data["displacement"], b.points, rtol=0, atol=1e-15)
 
 
 def test_export_3d_on_two_ranks(tmp_path):

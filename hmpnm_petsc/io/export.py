@@ -19,10 +19,9 @@ import base64
 import os
 import xml.sax.saxutils as sax
 
-import h5py
 import numpy as np
 
-from .runfile import RunFileError, run_file, snapshot_groups
+from .runfile import RunFileError, _config, _open, run_file, snapshot_groups
 
 VTK_QUAD, VTK_HEXAHEDRON = 9, 12
 FORMATS = ("vtu",)
@@ -30,45 +29,57 @@ FORMATS = ("vtu",)
 
 def export_run(directory: str, out: str | None = None, step: str | None = None, deformed: bool = False,
                overwrite: bool = False, fmt: str = "vtu") -> list[str]:
-    """Write the snapshots of the run in ``directory`` (all of them, as run.xdmf lists them, or ``step``: ``final``,
-    ``initial`` or a step number) as .vtu files into ``out`` (default DIR/export), with run.pvd when
-    there is more than one.  Refuses to replace files unless ``overwrite``.  Returns the paths."""
+    """Write the snapshots of the run in ``directory`` (all of them, as run.xdmf lists them, or
+    ``step``: ``final``, ``initial`` or a step number) as .vtu files into ``out`` (default
+    DIR/export), with run.pvd when there is more than one.  Refuses to replace files unless
+    ``overwrite``.  Returns the paths.  A run file that cannot be read, or lacks what is asked,
+    raises RunFileError; only a failed write raises OSError."""
     if fmt not in FORMATS:
         raise RunFileError(f"unknown export format {fmt!r} (known: {', '.join(FORMATS)})")
     path = run_file(directory)
     out = out or os.path.join(os.path.dirname(path), "export")
-    with h5py.File(path, "r", locking=False) as h5:
-        groups = snapshot_groups(h5)
-        times = dict(zip(h5["series/step"][:].tolist(), h5["series/time"][:].tolist()))
-        last = max(times) if times else 0
-        if step is None and len(groups) > 1 and groups[-1] == "final" and groups[-2] == f"step_{last}":
-            groups = groups[:-1]          # the same state as the last snapshot, as run.xdmf has it
-        if step is not None:
-            group = step if step in ("final", "initial") else f"step_{_step_number(step)}"
-            if group not in h5.get("fields", {}):
-                raise RunFileError(f"{path} has no snapshot {step!r}: it has {', '.join(groups) or 'none'}")
-            groups = [group]
-        if not groups:
-            raise RunFileError(f"{path} has no field snapshot to export")
-        targets = [os.path.join(out, f"{g}.vtu") for g in groups]
-        pvd = os.path.join(out, "run.pvd") if len(groups) > 1 else None
-        present = [t for t in targets + ([pvd] if pvd else []) if os.path.exists(t)]
+    with _open(path) as h5:                  # checks the format version (1 to 3 are read)
+        try:
+            plan, pvd, lattice = _plan(h5, path, out, step)
+        except (KeyError, ValueError) as exc:          # a damaged or partial file
+            raise RunFileError(f"{path}: cannot read the snapshots to export ({exc})") from None
+        present = [t for t in [target for _, target, _ in plan] + ([pvd] if pvd else []) if os.path.exists(t)]
         if present and not overwrite:
             raise RunFileError(f"{out} already holds {', '.join(os.path.basename(p) for p in present)}; "
                                "replace them with --overwrite")
-        os.makedirs(out, exist_ok=True)
-        n = _lattice_size(h5)
-        dim = 3 if "nodes_xyz" in h5["mesh"] else 2
-        spacing = _spacing(h5, n, dim)
-        entries = []
-        for g, target in zip(groups, targets):
-            fields = h5[f"fields/{g}"]
-            t = 0.0 if g == "initial" else times.get(last if g == "final" else int(g[5:]), 0.0)
-            _write_vtu(target, _grid(fields, n, dim, spacing, deformed))
-            entries.append((t, os.path.basename(target)))
+        for group, target, _ in plan:            # one snapshot in memory at a time
+            try:
+                grid = _grid(h5[f"fields/{group}"], *lattice, deformed)
+            except (KeyError, ValueError, OSError) as exc:
+                raise RunFileError(f"{path}: cannot read snapshot {group} ({exc})") from None
+            os.makedirs(out, exist_ok=True)
+            _write_vtu(target, grid)
     if pvd:
-        _write_pvd(pvd, entries)
-    return targets + ([pvd] if pvd else [])
+        _write_pvd(pvd, [(t, os.path.basename(target)) for _, target, t in plan])
+    return [target for _, target, _ in plan] + ([pvd] if pvd else [])
+
+
+def _plan(h5, path: str, out: str, step: str | None):
+    """(group, target file, time) per snapshot to write, run.pvd's path (None for one snapshot),
+    and the lattice (N, dimension, spacing l [m])."""
+    groups = snapshot_groups(h5)
+    times = dict(zip(h5["series/step"][:].tolist(), h5["series/time"][:].tolist()))
+    last = max(times) if times else 0
+    if step is None and len(groups) > 1 and groups[-1] == "final" and groups[-2] == f"step_{last}":
+        groups = groups[:-1]          # the same state as the last snapshot, as run.xdmf has it
+    if step is not None:
+        group = step if step in ("final", "initial") else f"step_{_step_number(step)}"
+        if group not in h5.get("fields", {}):
+            raise RunFileError(f"{path} has no snapshot {step!r}: it has {', '.join(groups) or 'none'}")
+        groups = [group]
+    if not groups:
+        raise RunFileError(f"{path} has no field snapshot to export")
+    # The lattice from the configuration and a field's shape: version 1 files have no /mesh.
+    l = 2.0 * float(_config(h5)["lattice"]["grain_radius"])
+    shape = h5[f"fields/{groups[0]}/aperture_x"].shape            # (N, N - 1) or (N, N, N - 1)
+    plan = [(g, os.path.join(out, f"{g}.vtu"),
+             0.0 if g == "initial" else times.get(last if g == "final" else int(g[5:]), 0.0)) for g in groups]
+    return plan, (os.path.join(out, "run.pvd") if len(groups) > 1 else None), (shape[0], len(shape), l)
 
 
 def _step_number(text: str) -> int:
@@ -76,20 +87,6 @@ def _step_number(text: str) -> int:
         return int(text[5:] if text.startswith("step_") else text)
     except ValueError:
         raise RunFileError(f"--step wants a step number, final or initial, not {text!r}") from None
-
-
-def _lattice_size(h5) -> int:
-    mesh = h5["mesh"]
-    nodes = mesh["nodes_xyz"] if "nodes_xyz" in mesh else mesh["nodes_xy"]
-    return int(nodes.shape[0]) - 1
-
-
-def _spacing(h5, n: int, dim: int) -> float:
-    """The grain spacing l [m], from the mesh (node 1 along x minus node 0)."""
-    nodes = h5["mesh/nodes_xyz" if dim == 3 else "mesh/nodes_xy"]
-    first = nodes[(0,) * dim]
-    second = nodes[(0,) * (dim - 1) + (1,)]
-    return float(second[0] - first[0])
 
 
 def _grid(fields, n: int, dim: int, l: float, deformed: bool) -> dict:

@@ -24,7 +24,10 @@ condition, and where it fails the step lengths come from a block coordinate desc
 the segments of a chain numbered along it alternately: the segments of one colour have only
 neighbours of the other, held where they are, so each finds the exact minimum of a convex function
 of its own s, and every half-sweep lowers the energy.  The sweeps end when every segment's slope is
-small (1/10 of its slope at s = 0) with its neighbours where they are now.  The direction is scaled
+small (1/10 of its slope at s = 0) with its neighbours where they are now, or, sooner, once the
+step passes Armijo and a sweep of both colours lowers the energy by under 1 % of the descent's
+decrease (Gauss-Seidel carries a change along a run of floating segments one segment per
+half-sweep; Newton's next iteration corrects the rest).  The direction is scaled
 segment by segment, and the line search then tries it (and backtracks it as a whole if it must).
 
 A segment may cross ranks.  Each rank labels its own nodes, cutting segments at its edges too; the
@@ -43,7 +46,8 @@ from .hertz_network import HertzNetwork
 ARMIJO = 1e-4                  #: sufficient decrease of the energy per step, as PETSc's bt line search
 WOLFE = 0.1                    #: a segment's step is found when its energy slope is 1/10 of the start's
 SIMULTANEOUS_ITERATIONS = 60   #: iterations of the simultaneous search before its result is tested
-DESCENT_ITERATIONS = 400       #: slope evaluations of the descent before the line search takes over
+DESCENT_ITERATIONS = 400       #: iterations of the descent (most evaluate the slopes) before the line search takes over
+SWEEP_GAIN = 0.01              #: the descent stops once a sweep lowers W by less than this part of its decrease
 
 
 def _shifted_down(a: np.ndarray, ax: int, fill) -> np.ndarray:
@@ -174,7 +178,7 @@ class SegmentSearch:
         initial = [segs[d].merge([segs[d].sums(g[..., d] * y[..., d])])[0] for d in range(dim)]
         s = self._simultaneous(U, V, segs, initial)
         if not self._sufficient(X, Y, s, segs, start):
-            s = self._coordinate_descent(U, V, segs, initial, s)
+            s = self._coordinate_descent(X, Y, U, V, segs, initial, s, start)
         for d in range(dim):
             y[..., d] *= s[d][segs[d].label]
         return True
@@ -205,20 +209,25 @@ class SegmentSearch:
                     for d in range(dim)]
         return s
 
-    def _sufficient(self, X, Y, s, segs, start) -> bool:
-        """Whether the direction scaled by ``s`` lowers the energy by Armijo's fraction of its slope."""
+    def _change(self, X, Y, s, segs, start) -> tuple[float, float]:
+        """The energy change [J] of the step along the direction scaled by ``s``, and its slope."""
         self._padded_scale(s, segs)
         self.trial.pointwiseMult(self.scale, Y)
         slope = self.trial.dot(self.gradient)
         self.trial.aypx(-1.0, X)
-        return self.net.formObjective(None, self.trial) - start <= -ARMIJO * slope
+        return self.net.formObjective(None, self.trial) - start, slope
 
-    def _coordinate_descent(self, U, V, segs, initial, s):
+    def _sufficient(self, X, Y, s, segs, start) -> bool:
+        """Whether the direction scaled by ``s`` lowers the energy by Armijo's fraction of its slope."""
+        change, slope = self._change(X, Y, s, segs, start)
+        return change <= -ARMIJO * slope
+
+    def _coordinate_descent(self, X, Y, U, V, segs, initial, s, start):
         """The step lengths by descent in two colours from ``s`` (module docstring): where
         neighbouring segments closed a gap together and crushed it."""
         dim = self.lat.dim
         D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
-        colour, settled = False, 0
+        colour, settled, before = False, 0, None
         busy = self._half_sweep(segs, colour, D, s, initial)
         lo = [np.zeros_like(x) for x in s]
         hi = [np.ones_like(x) for x in s]
@@ -229,6 +238,14 @@ class SegmentSearch:
                 settled = settled + 1 if self._fresh else 1
                 if settled == 2:
                     break
+                if colour:
+                    # A sweep of both colours done: enough once the step passes Armijo and the
+                    # sweep lowered W by under 1 % of what the descent has (the rest is slow
+                    # Gauss-Seidel along runs of floating segments, and Newton corrects it).
+                    change, slope = self._change(X, Y, s, segs, start)
+                    if change <= -ARMIJO * slope and before is not None and before - change <= SWEEP_GAIN * abs(change):
+                        break
+                    before = change
                 colour = not colour
                 busy = self._half_sweep(segs, colour, D, s, initial)
                 lo = [np.zeros_like(x) for x in s]
