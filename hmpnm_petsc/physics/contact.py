@@ -100,6 +100,12 @@ def contact_energy_change(h, h_start, dh, modulus: float, a: float, k_floor: flo
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = (s ** 4 + s ** 3 * t + s * s * t * t + s * t ** 3 + t ** 4) / (s + t)
     c5 = (8.0 / 15.0) * modulus * math.sqrt(a / 2.0)
-    plain = contact_energy(h, modulus, a, k_floor) - contact_energy(h_start, modulus, a, k_floor)
-    return np.where(closed, c5 * dh * np.where(closed, ratio, 0.0),
-                    np.where(opened, 0.5 * k_floor * dh * (h + h_start), plain))
+    out = c5 * dh * np.where(closed, ratio, 0.0)
+    if closed.all():                  # the common case, all contacts closed: no other branch to mix in
+        return out
+    # (The other branches only where they apply: the objective is evaluated several times per
+    # Newton iteration, and the plain differences cost two energies each.)
+    across = ~(closed | opened)
+    plain = (contact_energy(h, modulus, a, k_floor) - contact_energy(h_start, modulus, a, k_floor)
+             if across.any() else 0.0)
+    return np.where(closed, out, np.where(opened, 0.5 * k_floor * dh * (h + h_start), plain))

@@ -108,6 +108,7 @@ class HertzNetwork:
         self._forces_of = self._forces = None
         self._bond = self._ref = None             # padded, per contact axis / per tangential pair
         self._u_start = None                      # padded displacement at the start of the solve
+        self._last_objective = (None, None)       # ((Vec handle, state), W) of the last evaluation
 
     def destroy(self) -> None:
         self.J.destroy()
@@ -116,6 +117,7 @@ class HertzNetwork:
     def set_pressure(self, p: PETSc.Vec) -> None:
         """The pore pressure [Pa] (pore Vec) of the coming solve."""
         self._p_pad = self.lat.padded(self.lat.da_pore, p)
+        self._last_objective = (None, None)
 
     def set_bonds(self, bond: PETSc.Vec | None, ref: PETSc.Vec | None) -> None:
         """The bonds (node Vec, dof d: the contact leaving the node along +d) and tangential
@@ -125,12 +127,14 @@ class HertzNetwork:
         lat = self.lat
         B = lat.padded(lat.node_da(self.dim), bond)
         R = lat.padded(lat.node_da(len(self.pairs)), ref)
+        self._last_objective = (None, None)
         self._bond = [B[..., d][self._spring_lo(d)] for d in range(self.dim)]
         self._ref = {pair: R[..., k][self._spring_lo(pair[0])] for k, pair in enumerate(self.pairs)}
 
     def set_start(self, u: PETSc.Vec) -> None:
         """The displacement the solve starts from: the energy is measured from it."""
         self._u_start = self.padded(u)
+        self._last_objective = (None, None)
 
     def _pore_forces(self):
         """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
@@ -197,7 +201,14 @@ class HertzNetwork:
     def formObjective(self, snes, X) -> float:
         """W(X) - W(start) [J]: the potential energy (docs/model.md 14) measured from the solve's
         start, contact by contact from the displacement change, so that it keeps its digits near
-        convergence where W itself is a sum of large terms.  Its gradient is :meth:`formFunction`."""
+        convergence where W itself is a sum of large terms.  Its gradient is :meth:`formFunction`.
+
+        The line search's pre-check (segment_search.py) and then the line search itself evaluate
+        W at the same iterate: the value is kept for the Vec and its PETSc state (which every PETSc
+        operation on it advances), so that the second is free (the same number, bit for bit)."""
+        key = (X.handle, X.stateGet())
+        if self._last_objective[0] == key:
+            return self._last_objective[1]
         _EV_OBJ.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
         U, U0 = self.padded(X), self._u_start
@@ -223,7 +234,9 @@ class HertzNetwork:
             total -= np.where(fixed, 0.0, f[d] * v[..., d]).sum()
             total += np.where(fixed, 0.5 * self.k0 * v[..., d] * (u[..., d] + u0[..., d]), 0.0).sum()
         _EV_OBJ.end()
-        return lat.sum(total)
+        value = lat.sum(total)
+        self._last_objective = (key, value)
+        return value
 
     # ------------------------------------------------------------ step lengths per segment
     def segment_derivatives(self, U: np.ndarray, V: np.ndarray, segments, S: np.ndarray):
