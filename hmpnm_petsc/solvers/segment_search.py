@@ -168,8 +168,9 @@ class SegmentSearch:
         net, lat, dim = self.net, self.lat, self.lat.dim
         slope = Y.dot(self.gradient)                   # -dW/dlambda at lambda = 0 [J]
         self.trial.waxpy(-1.0, Y, X)
-        start = net.formObjective(None, X)
-        if net.formObjective(None, self.trial) - start <= -ARMIJO * slope:
+        full = net.formObjective(None, self.trial)
+        start = net.formObjective(None, X)      # last, so that the line search finds it kept
+        if full - start <= -ARMIJO * slope:
             return False
         U, V = net.padded(X), net.padded(Y)
         h = net.springs(U)
