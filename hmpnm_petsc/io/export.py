@@ -22,6 +22,7 @@ import xml.sax.saxutils as sax
 import numpy as np
 
 from .runfile import RunFileError, _config, _open, run_file, snapshot_groups
+from .text_file import replace_text
 
 VTK_QUAD, VTK_HEXAHEDRON = 9, 12
 FORMATS = ("vtu",)
@@ -159,23 +160,11 @@ def _write_vtu(path: str, grid: dict) -> None:
     for name, a in grid["cell_data"].items():
         parts.append(_data_array(name, a))
     parts.append('</CellData>\n</Piece>\n</UnstructuredGrid>\n</VTKFile>\n')
-    _replace(path, "".join(parts))
+    replace_text(path, "".join(parts))
 
 
 def _write_pvd(path: str, entries) -> None:
     rows = "".join(f'  <DataSet timestep="{t!r}" part="0" file={sax.quoteattr(f)}/>\n' for t, f in entries)
-    _replace(path, f'<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n <Collection>\n'
+    replace_text(path, f'<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n <Collection>\n'
                    f'{rows} </Collection>\n</VTKFile>\n')
 
-
-def _replace(path: str, text: str) -> None:
-    """Write ``path`` whole or not at all (a full disk leaves the previous file, or none)."""
-    tmp = path + ".tmp"
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except OSError:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

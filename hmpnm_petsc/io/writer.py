@@ -20,6 +20,7 @@ from .fields import aperture_blocks, field_blocks, mesh_blocks
 from .h5 import (DATASET_OVERHEAD, agreed, blocks_bytes, check_room, close_h5, make_directory, open_h5,
                  write_blocks)
 from .series import INT_SERIES, SERIES
+from .text_file import replace_text
 from .xdmf import MESH_FIELDS, SNAPSHOT_FIELDS, drop_views, write_views, xdmf_text
 
 _EV_OUTPUT = PETSc.Log.Event("hmpnm.output")
@@ -181,15 +182,7 @@ class Writer:
         check_room(path, len(text), self.comm)
         with agreed(path, self.comm):
             if self.rank == 0:
-                tmp = path + ".tmp"
-                try:
-                    with open(tmp, "w") as fh:
-                        fh.write(text)
-                    os.replace(tmp, path)
-                except OSError:
-                    if os.path.exists(tmp):
-                        os.remove(tmp)          # the previous run.xdmf stays as it was
-                    raise
+                replace_text(path, text)        # or the previous run.xdmf stays as it was
 
     def append_series(self, row: dict) -> None:
         self._pending.append(row)
