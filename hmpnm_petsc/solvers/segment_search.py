@@ -56,6 +56,25 @@ def _shifted_down(a: np.ndarray, ax: int, fill) -> np.ndarray:
     return np.concatenate([first, np.take(a, range(a.shape[ax] - 1), axis=ax)], axis=ax)
 
 
+def _newton_in_bracket(busy, D, D2, s, lo, hi, to_edge: bool = False):
+    """One safeguarded Newton step on dW/ds for the ``busy`` segments: the bracket [lo, hi] shrunk
+    to the side of the minimum that the slope ``D`` at ``s`` shows, then Newton (``D2`` the
+    curvature) where it stays inside, else bisection.  With ``to_edge``, a Newton step beyond an
+    edge of [0, 1] that the bracket still holds goes to that edge once (the minimum is there when the
+    slope keeps its sign).  Returns (s, lo, hi)."""
+    hi = np.where(busy & (D > 0.0), s, hi)
+    lo = np.where(busy & (D <= 0.0), s, lo)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        newton = s - D / D2
+    inside = (newton > lo) & (newton < hi)
+    fallback = 0.5 * (lo + hi)
+    if to_edge:
+        edge = np.where(newton <= 0.0, 0.0, 1.0)
+        at_edge = ~inside & (((newton <= 0.0) & (lo == 0.0)) | ((newton >= 1.0) & (hi == 1.0))) & (s != edge)
+        fallback = np.where(at_edge, edge, fallback)
+    return np.where(busy, np.where(inside, newton, fallback), s), lo, hi
+
+
 class _Segments:
     """The segments of the chains of u_d at one displacement: labels per owned node, and how the
     pieces at this rank's edges continue on the neighbouring ranks of the process line along d."""
@@ -198,13 +217,7 @@ class SegmentSearch:
             if self.lat.mpi.allreduce(int(all(k.all() for k in done)), op=MPI.MIN):
                 break
             for d in range(dim):
-                busy = ~done[d]
-                hi[d] = np.where(busy & (D[d] > 0.0), s[d], hi[d])
-                lo[d] = np.where(busy & (D[d] <= 0.0), s[d], lo[d])
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    newton = s[d] - D[d] / D2[d]
-                inside = (newton > lo[d]) & (newton < hi[d])
-                s[d] = np.where(busy, np.where(inside, newton, 0.5 * (lo[d] + hi[d])), s[d])
+                s[d], lo[d], hi[d] = _newton_in_bracket(~done[d], D[d], D2[d], s[d], lo[d], hi[d])
             D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
             done = [done[d] | (np.abs(D[d]) <= WOLFE * initial[d]) | (hi[d] - lo[d] <= 1e-9 * hi[d])
                     for d in range(dim)]
@@ -229,14 +242,13 @@ class SegmentSearch:
         dim = self.lat.dim
         D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
         colour, settled, before = False, 0, None
-        busy = self._half_sweep(segs, colour, D, s, initial)
-        lo = [np.zeros_like(x) for x in s]
-        hi = [np.ones_like(x) for x in s]
+        busy, lo, hi = self._half_sweep(segs, colour, D, s, initial)
+        fresh = True                   # this half-sweep has moved nothing yet
         for _ in range(DESCENT_ITERATIONS):
             if not self.lat.mpi.allreduce(int(any(b.any() for b in busy)), op=MPI.MAX):
                 # This colour is settled; the slopes just computed start the other one.  Two
                 # colours settled in a row, and every segment is at its minimum.
-                settled = settled + 1 if self._fresh else 1
+                settled = settled + 1 if fresh else 1
                 if settled == 2:
                     break
                 if colour:
@@ -248,23 +260,12 @@ class SegmentSearch:
                         break
                     before = change
                 colour = not colour
-                busy = self._half_sweep(segs, colour, D, s, initial)
-                lo = [np.zeros_like(x) for x in s]
-                hi = [np.ones_like(x) for x in s]
+                busy, lo, hi = self._half_sweep(segs, colour, D, s, initial)
+                fresh = True
                 continue
-            self._fresh = False
+            fresh = False
             for d in range(dim):
-                b = busy[d]
-                hi[d] = np.where(b & (D[d] > 0.0), s[d], hi[d])
-                lo[d] = np.where(b & (D[d] <= 0.0), s[d], lo[d])
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    newton = s[d] - D[d] / D2[d]
-                inside = (newton > lo[d]) & (newton < hi[d])
-                # Newton beyond the box: its edge, where the minimum is when the slope keeps its sign.
-                edge = np.where(newton <= 0.0, 0.0, 1.0)
-                at_edge = ~inside & (((newton <= 0.0) & (lo[d] == 0.0)) | ((newton >= 1.0) & (hi[d] == 1.0))) \
-                    & (s[d] != edge)
-                s[d] = np.where(b, np.where(inside, newton, np.where(at_edge, edge, 0.5 * (lo[d] + hi[d]))), s[d])
+                s[d], lo[d], hi[d] = _newton_in_bracket(busy[d], D[d], D2[d], s[d], lo[d], hi[d], to_edge=True)
             D, D2 = self._derivatives(U, V, segs, self._padded_scale(s, segs))
             for d in range(dim):
                 busy[d] = busy[d] & ~self._found(D[d], s[d], initial[d]) & (hi[d] - lo[d] > 1e-9 * hi[d])
@@ -277,9 +278,10 @@ class SegmentSearch:
         return (np.abs(D) <= WOLFE * np.abs(initial)) | ((s == 1.0) & (D <= 0.0)) | ((s == 0.0) & (D >= 0.0))
 
     def _half_sweep(self, segs, colour, D, s, initial):
-        """The segments of ``colour`` whose step length is not yet the minimum, per axis."""
-        self._fresh = True
-        return [(segs[d].colour == colour) & ~self._found(D[d], s[d], initial[d]) for d in range(self.lat.dim)]
+        """The start of a half-sweep: per axis, the segments of ``colour`` whose step length is not
+        yet the minimum, and their brackets, the whole of [0, 1]."""
+        busy = [(segs[d].colour == colour) & ~self._found(D[d], s[d], initial[d]) for d in range(self.lat.dim)]
+        return busy, [np.zeros_like(x) for x in s], [np.ones_like(x) for x in s]
 
     def _padded_scale(self, s, segs):
         """The step length per node and component, padded with the neighbouring ranks' halo."""
