@@ -48,9 +48,10 @@ def export_run(directory: str, out: str | None = None, step: str | None = None, 
         if present and not overwrite:
             raise RunFileError(f"{out} already holds {', '.join(os.path.basename(p) for p in present)}; "
                                "replace them with --overwrite")
+        mesh = _mesh(*lattice)                   # the same lattice at rest for every snapshot
         for group, target, _ in plan:            # one snapshot in memory at a time
             try:
-                grid = _grid(h5[f"fields/{group}"], *lattice, deformed)
+                grid = _snapshot(h5[f"fields/{group}"], mesh, lattice[0], lattice[1], deformed)
             except (KeyError, ValueError, OSError) as exc:
                 raise RunFileError(f"{path}: cannot read snapshot {group} ({exc})") from None
             os.makedirs(out, exist_ok=True)
@@ -90,22 +91,14 @@ def _step_number(text: str) -> int:
         raise RunFileError(f"--step wants a step number, final or initial, not {text!r}") from None
 
 
-def _grid(fields, n: int, dim: int, l: float, deformed: bool) -> dict:
-    """Points, connectivity and data of one snapshot in VTK's order (x fastest)."""
+def _mesh(n: int, dim: int, l: float) -> dict:
+    """The lattice at rest in VTK's order (x fastest): the grain centres [m] as points, three
+    coordinates, and the pores as cells."""
     m = n + 1
     axes = np.meshgrid(*[np.arange(m)] * dim, indexing="ij")           # [k,] j, i
-    coords = [a.ravel() * l for a in reversed(axes)]                    # x, y (, z), x fastest
     points = np.zeros((m ** dim, 3))
-    for d in range(dim):
-        points[:, d] = coords[d]
-    point_data = {}
-    if "displacement" in fields:
-        u = fields["displacement"][()].reshape(m ** dim, dim).astype(np.float64)
-        disp = np.zeros((m ** dim, 3))
-        disp[:, :dim] = u
-        point_data["displacement"] = disp
-        if deformed:
-            points += disp
+    for d, a in enumerate(reversed(axes)):                              # x, y (, z)
+        points[:, d] = a.ravel() * l
     cell_axes = np.meshgrid(*[np.arange(n)] * dim, indexing="ij")
     c = [a.ravel() for a in reversed(cell_axes)]                        # i, j (, k) per cell
     node = (lambda i, j, k=0: i + m * (j + m * k))
@@ -119,6 +112,20 @@ def _grid(fields, n: int, dim: int, l: float, deformed: bool) -> dict:
                           node(i, j, k + 1), node(i + 1, j, k + 1), node(i + 1, j + 1, k + 1),
                           node(i, j + 1, k + 1)], axis=1)
         cell_type = VTK_HEXAHEDRON
+    return {"points": points, "cells": cells.astype(np.int64), "cell_type": cell_type}
+
+
+def _snapshot(fields, mesh: dict, n: int, dim: int, deformed: bool) -> dict:
+    """One snapshot on ``mesh``: its point and cell data, and the points moved by the displacement
+    with ``deformed``."""
+    m = n + 1
+    points, point_data = mesh["points"], {}
+    if "displacement" in fields:
+        disp = np.zeros((m ** dim, 3))
+        disp[:, :dim] = fields["displacement"][()].reshape(m ** dim, dim)
+        point_data["displacement"] = disp
+        if deformed:
+            points = points + disp
     cell_data = {}
     for name in ("saturation", "pressure"):
         if name in fields:
@@ -130,8 +137,7 @@ def _grid(fields, n: int, dim: int, l: float, deformed: bool) -> dict:
             full = np.full((n,) * dim, np.nan)
             full[tuple(slice(0, n - 1) if a == dim - 1 - d else slice(None) for a in range(dim))] = r
             cell_data[name] = full.ravel()
-    return {"points": points, "cells": cells.astype(np.int64), "cell_type": cell_type,
-            "point_data": point_data, "cell_data": cell_data}
+    return dict(mesh, points=points, point_data=point_data, cell_data=cell_data)
 
 
 def _data_array(name: str, array: np.ndarray, components: int = 1) -> str:
