@@ -81,6 +81,15 @@ def test_jacobian_and_residual_are_derivatives(dim, n):
     Fv = residual(u).dot(v)
     assert dW == pytest.approx(Fv, rel=1e-6)
     assert net.formObjective(None, u) == 0.0
+    # The values kept per displacement (formObjective) are those computed afresh, in any order,
+    # and 0 at the start is what the evaluation gives, not only what set_start keeps.
+    points = [shifted(t) for t in (eps, -eps, 0.0, 2 * eps)]
+    kept = [net.formObjective(None, x) for x in points + points[::-1]]
+    fresh = []
+    for x in points + points[::-1]:
+        net._energy_memo.clear()
+        fresh.append(net.formObjective(None, x))
+    assert kept == fresh and fresh[2] == 0.0 and len(set(fresh)) == 4, fresh
 
 
 def test_energy_change_keeps_its_digits():

@@ -108,7 +108,7 @@ class HertzNetwork:
         self._forces_of = self._forces = None
         self._bond = self._ref = None             # padded, per contact axis / per tangential pair
         self._u_start = None                      # padded displacement at the start of the solve
-        self._last_objective = (None, None)       # ((Vec handle, state), W) of the last evaluation
+        self._energy_memo = []                    # [(padded displacement, this rank's share of W)]
 
     def destroy(self) -> None:
         self.J.destroy()
@@ -117,7 +117,7 @@ class HertzNetwork:
     def set_pressure(self, p: PETSc.Vec) -> None:
         """The pore pressure [Pa] (pore Vec) of the coming solve."""
         self._p_pad = self.lat.padded(self.lat.da_pore, p)
-        self._last_objective = (None, None)
+        self._energy_memo = []
 
     def set_bonds(self, bond: PETSc.Vec | None, ref: PETSc.Vec | None) -> None:
         """The bonds (node Vec, dof d: the contact leaving the node along +d) and tangential
@@ -127,14 +127,16 @@ class HertzNetwork:
         lat = self.lat
         B = lat.padded(lat.node_da(self.dim), bond)
         R = lat.padded(lat.node_da(len(self.pairs)), ref)
-        self._last_objective = (None, None)
+        self._energy_memo = []
         self._bond = [B[..., d][self._spring_lo(d)] for d in range(self.dim)]
         self._ref = {pair: R[..., k][self._spring_lo(pair[0])] for k, pair in enumerate(self.pairs)}
 
     def set_start(self, u: PETSc.Vec) -> None:
         """The displacement the solve starts from: the energy is measured from it."""
         self._u_start = self.padded(u)
-        self._last_objective = (None, None)
+        # W is measured from here: at the start itself it is 0 (every change term is a product with
+        # a zero displacement change), which the first line search asks for.
+        self._energy_memo = [(self._u_start, 0.0)]
 
     def _pore_forces(self):
         """Pore-pressure forces of this solve's pressure, computed once per pressure field."""
@@ -203,15 +205,20 @@ class HertzNetwork:
         start, contact by contact from the displacement change, so that it keeps its digits near
         convergence where W itself is a sum of large terms.  Its gradient is :meth:`formFunction`.
 
-        The line search's pre-check (segment_search.py) and then the line search itself evaluate
-        W at the same iterate: the value is kept for the Vec and its PETSc state (which every PETSc
-        operation on it advances), so that the second is free (the same number, bit for bit)."""
-        key = (X.handle, X.stateGet())
-        if self._last_objective[0] == key:
-            return self._last_objective[1]
+        W is asked for three times per Newton iteration at two displacements: the line search's
+        pre-check (segment_search.py) at the trial step and at the iterate, and the line search at
+        the iterate (a copy of the last accepted trial) and at its trial (the same as the
+        pre-check's where it kept the direction).  So this rank's share is kept for the last two
+        padded displacements it was computed at, matched by content: a hit returns the same number
+        bit for bit, and costs a comparison instead of an evaluation.  Every rank still makes the
+        ghost exchange and the reduction, so a hit on one rank and a miss on another cannot hang."""
+        U = self.padded(X)
+        for kept, share in self._energy_memo:
+            if np.array_equal(kept, U):
+                return self.lat.sum(share)
         _EV_OBJ.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
-        U, U0 = self.padded(X), self._u_start
+        U0 = self._u_start
         V = U - U0
         total = 0.0
         for d in range(self.dim):
@@ -234,9 +241,8 @@ class HertzNetwork:
             total -= np.where(fixed, 0.0, f[d] * v[..., d]).sum()
             total += np.where(fixed, 0.5 * self.k0 * v[..., d] * (u[..., d] + u0[..., d]), 0.0).sum()
         _EV_OBJ.end()
-        value = lat.sum(total)
-        self._last_objective = (key, value)
-        return value
+        self._energy_memo = self._energy_memo[-1:] + [(U, total)]
+        return lat.sum(total)
 
     # ------------------------------------------------------------ step lengths per segment
     def segment_derivatives(self, U: np.ndarray, V: np.ndarray, segments, S: np.ndarray):

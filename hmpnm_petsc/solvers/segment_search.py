@@ -188,7 +188,7 @@ class SegmentSearch:
         slope = Y.dot(self.gradient)                   # -dW/dlambda at lambda = 0 [J]
         self.trial.waxpy(-1.0, Y, X)
         full = net.formObjective(None, self.trial)
-        start = net.formObjective(None, X)      # last, so that the line search finds it kept
+        start = net.formObjective(None, X)
         if full - start <= -ARMIJO * slope:
             return False
         U, V = net.padded(X), net.padded(Y)
