@@ -3,7 +3,7 @@ docs/large-domain.md from them.
 
     /usr/bin/python3 scripts/large_domain.py                 # N = 50 128 256 512 on 2 ranks
     /usr/bin/python3 scripts/large_domain.py --sizes 50 128 --np 2 --work output/large
-    /usr/bin/python3 scripts/large_domain.py --doc-only      # redo the document from the runs
+    /usr/bin/python3 scripts/large_domain.py --doc-only      # redo the document from the runs or their records
 
 Every run is `hmpnm run runs/reference.toml --set lattice.n=N --set run.step_rule=batched` (the
 batched step of docs/model.md section 4, the reference physics otherwise).  The largest one is run
@@ -11,6 +11,9 @@ as a batch job would be: started with `--walltime` (`--first-part`, default 00:3
 stops at least once, then continued with `hmpnm run --restart DIR` until it percolates; the
 document reports the parts.  Finished runs in the work folder are reused, and an unfinished one is
 continued, so the script itself can be stopped and started again.
+
+Every finished run leaves a record in docs/records/large_nN (_records.py); a size whose run
+directory is gone is documented from its record.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import time
 import numpy as np
 
 from _common import MPIRUN, ROOT, cli_cmd, log, markdown_table, pyplot, read_run, run as run_cmd, write_doc
+from _records import read_record, run_with_sizes, write_record
 
 
 def percolated(directory) -> bool:
@@ -57,12 +61,20 @@ def run(n: int, np_: int, work: str, first_part: str | None) -> dict:
 
 
 # ------------------------------------------------------------------------------------ reading
-def load(directory: str) -> dict:
-    """The run's series, first and last fields, attributes and configuration (read_run), and the
-    sizes [bytes] of its run.h5 and of its whole directory (checkpoints included)."""
-    out = read_run(directory, fields=("final", "initial"))
-    size = sum(os.path.getsize(os.path.join(dp, name)) for dp, _, names in os.walk(directory) for name in names)
-    return {**out, "bytes": size, "run_h5": os.path.getsize(os.path.join(directory, "run.h5"))}
+def load(work: str, n: int, records: str) -> dict | None:
+    """The N x N run: from the work folder when it percolated there (its record in ``records`` is
+    then rewritten from it), else from its committed record (docs/records/large_nN, _records.py),
+    else None."""
+    directory, record = os.path.join(work, f"n{n}"), os.path.join(records, f"large_n{n}")
+    if percolated(directory):
+        run = run_with_sizes(directory, parts_of(os.path.join(work, f"n{n}.log")))
+        write_record(run, record, source=f"scripts/large_domain.py, run directory {directory}")
+        log(f"N = {n}: from {directory}; record {os.path.relpath(record, ROOT)} written")
+        return run
+    if os.path.exists(os.path.join(record, "record.json")):
+        log(f"N = {n}: from its record {os.path.relpath(record, ROOT)}")
+        return read_record(record)
+    return None
 
 
 def parts_of(log_path: str) -> list[tuple[str, str]]:
@@ -217,14 +229,14 @@ def part_table(series: dict, parts: list[tuple[str, str]]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------ document
-def runs_table(runs: dict, work: str) -> list[str]:
+def runs_table(runs: dict) -> list[str]:
     """One row per run: size, steps, its own wall time, peak memory, file sizes and parts."""
     rows = []
     for n, r in sorted(runs.items()):
         s, at = r["series"], r["attrs"]
         wall = float(s["wall_time"][-1])
         mem = int(at.get("peak_memory", 0))
-        parts = parts_of(os.path.join(work, f"n{n}.log"))
+        parts = r["parts"]
         took = f"{wall / 60:.1f} min" if wall >= 120 else f"{wall:.1f} s"
         rows.append([n, n * n, len(s["step"]), took, f"{wall / len(s['step']):.3f}", f"{mem / 2**20:.0f} MiB",
                      f"{mem / n / n:.0f}", f"{r['run_h5'] / 2**20:.1f} MiB", f"{r['bytes'] / 2**20:.1f} MiB",
@@ -278,11 +290,12 @@ def size_discussion(runs: dict) -> list[str]:
     return lines
 
 
-def document(work: str, sizes: list[int], np_: int, doc: str, shared: bool = False) -> None:
-    """docs/large-domain.md (and its figures beside it) from the finished runs in ``work``."""
-    runs = {n: load(os.path.join(work, f"n{n}")) for n in sizes if percolated(os.path.join(work, f"n{n}"))}
+def document(work: str, sizes: list[int], np_: int, doc: str, records: str, shared: bool = False) -> None:
+    """docs/large-domain.md (and its figures beside it) from the finished runs in ``work`` and, for
+    the sizes not finished there, from their records in ``records``."""
+    runs = {n: r for n in sizes if (r := load(work, n, records)) is not None}
     if not runs:
-        sys.exit("no finished run to document")
+        sys.exit("no finished run and no record to document")
     figdir = os.path.join(os.path.dirname(doc), "figures")
     os.makedirs(figdir, exist_ok=True)
     big = max(runs)
@@ -300,9 +313,13 @@ def document(work: str, sizes: list[int], np_: int, doc: str, shared: bool = Fal
         "",
         "## Runs",
         "",
-        *runs_table(runs, work),
+        *runs_table(runs),
+        "",
+        "Each run's record (docs/records/large_nN: its configuration, series as CSV, initial and final "
+        "fields at single precision) is what this page is drawn from when the run directory is gone: "
+        "`scripts/large_domain.py --doc-only` regenerates it from a clean checkout.",
     ]
-    parts = parts_of(os.path.join(work, f"n{big}.log"))
+    parts = runs[big]["parts"]
     lines += ["", f"The {big} x {big} run in parts, as a batch job runs it (`--walltime` on the first part, "
               "then `hmpnm run --restart DIR`): " + "; ".join(f"from {a} to {b}" for a, b in parts) + ".",
               "The wall time is the run's own (`series/wall_time`, summed over the parts; start-up of each part "
@@ -327,7 +344,9 @@ def main():
     ap.add_argument("--work", default=os.path.join(ROOT, "output", "large"))
     ap.add_argument("--first-part", default="00:30:00", help="--walltime of the largest run's first part")
     ap.add_argument("--doc", default=os.path.join(ROOT, "docs", "large-domain.md"))
-    ap.add_argument("--doc-only", action="store_true")
+    ap.add_argument("--doc-only", action="store_true", help="no runs: the document from the work folder and the records")
+    ap.add_argument("--records", default=os.path.join(ROOT, "docs", "records"),
+                    help="the runs' records: read for sizes not finished in --work, rewritten for those that are")
     ap.add_argument("--shared-machine", action="store_true",
                     help="say in the document that other work shared the machine during the runs")
     args = ap.parse_args()
@@ -335,7 +354,7 @@ def main():
     if not args.doc_only:
         for n in sorted(args.sizes):
             run(n, args.np_, args.work, args.first_part if n == max(args.sizes) else None)
-    document(args.work, sorted(args.sizes), args.np_, args.doc, args.shared_machine)
+    document(args.work, sorted(args.sizes), args.np_, args.doc, args.records, args.shared_machine)
 
 
 if __name__ == "__main__":
