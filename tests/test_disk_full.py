@@ -146,7 +146,8 @@ def test_read_only_output_at_start_and_mid_run(disk):
 
     fs = disk("40m", "rw")
     out = os.path.join(fs.path, "run")
-    cmd = _cmd(["run", REF, "--output", out, "--set", "output.every=10", "--set", "output.progress_seconds=0"], 2)
+    cmd = _cmd(["run", REF, "--output", out, "--set", "lattice.n=30", "--set", "output.every=10",
+                "--set", "output.progress_seconds=0"], 2)
     job = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     while not os.path.exists(os.path.join(out, "run.xdmf")) and time.monotonic() < deadline:

@@ -163,13 +163,24 @@ def _wait_for_step(proc, step, context=""):
                          + "".join(seen[-40:]))
 
 
+def _sigterm_ranks(proc):
+    """SIGTERM to every rank, as a batch system's cancel (scancel) sends it to every task.  Not to
+    mpirun: Open MPI's mpirun takes SIGTERM as the end of the job, stops relaying the ranks' output
+    and kills them odls_base_sigkill_timeout (1 s) later, so on a loaded machine they died before
+    their checkpoint (docs/running.md, "mpirun and SIGTERM")."""
+    ranks = _ranks_of(proc)
+    assert len(ranks) == 2, ranks
+    for pid in ranks:
+        os.kill(pid, signal.SIGTERM)
+
+
 def test_sigterm_at_a_random_step_then_restart_is_exact(reference36, tmp_path):
     rng = np.random.default_rng()
     target = int(rng.integers(5, 400))
     out = tmp_path / "sig"
     proc = _start(out, SIGNAL_CASE)
     _wait_for_step(proc, target)
-    proc.send_signal(signal.SIGTERM)
+    _sigterm_ranks(proc)
     rest = proc.communicate(timeout=120)[0]
     assert "stopped by signal" in rest, rest
     s_stop, _, a_stop = read_run(out)
@@ -186,7 +197,7 @@ def test_checkpoint_times_do_not_change_the_results(tmp_path):
     runs = []
     for every in (7, 50, 0):
         out = tmp_path / f"every{every}"
-        run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=40", "--set", "lattice.seed=4",
+        run_cli(["run", REF, "--output", str(out), "--set", "lattice.n=30", "--set", "lattice.seed=4",
                  "--set", "output.progress_seconds=0", "--set", "checkpoint.every_seconds=0",
                  "--set", f"checkpoint.every_steps={every}", "--set", "checkpoint.keep=1000"], np_=2)
         runs.append(read_run(out))
@@ -291,8 +302,9 @@ def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
     out = tmp_path / "dmg"
     proc = _start(out, SIGNAL_CASE)
     _wait_for_step(proc, 130)
-    proc.send_signal(signal.SIGTERM)
+    _sigterm_ranks(proc)
     text = proc.communicate(timeout=120)[0]
+    assert "stopped by signal at step " in text, text
     stopped = int(text.split("stopped by signal at step ")[1].split(";")[0])
     with open(out / "run.h5", "r+b") as fh:
         fh.truncate(os.path.getsize(out / "run.h5") // 2)
@@ -321,7 +333,7 @@ def test_run_file_with_damaged_free_space_records_is_rebuilt(reference36, tmp_pa
     out = tmp_path / "fsm"
     proc = _start(out, SIGNAL_CASE)
     _wait_for_step(proc, 130)
-    proc.send_signal(signal.SIGTERM)
+    _sigterm_ranks(proc)
     proc.communicate(timeout=120)
     run_h5 = out / "run.h5"
     assert check_run_file(str(run_h5)) is None

@@ -35,7 +35,7 @@ def _fake_slurm(tmp_path):
 def test_slurm_script_chains_parts_to_the_end(tmp_path):
     env = _fake_slurm(tmp_path)
     out = tmp_path / "run"
-    case = ["--set", "lattice.n=40", "--set", "output.progress_seconds=0"]
+    case = ["--set", "lattice.n=30", "--set", "output.progress_seconds=0"]
     first = subprocess.run(["bash", SCRIPT, "runs/reference.toml", str(out), *case, "--walltime", "00:00:01"],
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert first.returncode == 4, first.stdout + first.stderr

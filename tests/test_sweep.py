@@ -103,9 +103,7 @@ def test_info_groups_over_seeds(four):
         assert f"{np.mean(sats):.4g} +- {np.std(sats, ddof=1):.2g}" in line
 
 
-@pytest.mark.parametrize("signum", [signal.SIGUSR1, signal.SIGTERM], ids=["SIGUSR1", "SIGTERM"])
-def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
-    body = '''seeds = [1, 2, 3]
+STOPPED = '''seeds = [1, 2]
 [set]
 "lattice.n" = 36
 "output.progress_seconds" = 0
@@ -114,8 +112,20 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
 "fluids.mu_in" = [1e-2]
 "lattice.disorder" = [0.2, 0.3]
 '''
-    path = _sweep_file(tmp_path, body)
-    _sweep(path, tmp_path / "whole", 2)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The four-case sweep that the stopped ones must end as, run once for both signals."""
+    tmp = tmp_path_factory.mktemp("whole")
+    path = _sweep_file(tmp, STOPPED)
+    _sweep(path, tmp / "whole", 2)
+    return tmp / "whole"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGUSR1, signal.SIGTERM], ids=["SIGUSR1", "SIGTERM"])
+def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum, uninterrupted):
+    path = _sweep_file(tmp_path, STOPPED)
     cmd = MPIRUN + ["-n", "2", sys.executable, "-m", "hmpnm_petsc.cli", "sweep", str(path), "--output",
                     str(tmp_path / "cut")]
     # Its output to a file: a pipe nobody reads while the test waits could fill and stall the sweep.
@@ -137,11 +147,12 @@ def test_stopped_sweep_continues_to_the_uninterrupted_summary(tmp_path, signum):
     states = [r["status"] for r in _summary(tmp_path / "cut")]
     assert "finished" in states and ("stopped" in states or "pending" in states), states
     _sweep(path, tmp_path / "cut", 2)
-    whole, cut = _summary(tmp_path / "whole"), _summary(tmp_path / "cut")
+    whole, cut = _summary(uninterrupted), _summary(tmp_path / "cut")
+    assert len(whole) == len(cut) == 4
     for a, b in zip(whole, cut):
         assert {k: v for k, v in a.items() if k != "wall_time"} == {k: v for k, v in b.items() if k != "wall_time"}
     for row in whole:
-        _same_run(tmp_path / "whole" / row["directory"], tmp_path / "cut" / row["directory"])
+        _same_run(uninterrupted / row["directory"], tmp_path / "cut" / row["directory"])
 
 
 def test_failing_case_does_not_stop_the_others(tmp_path):

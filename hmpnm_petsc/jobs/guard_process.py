@@ -18,7 +18,7 @@ and this process reads it:
 A job suspended as a whole (SIGSTOP, SIGTSTP, a scheduler's suspend) stops its guards too; the
 time they did not run is not counted.  Either way the rank dies by SIGKILL (exit status 137 from the shell; mpirun reports the signal),
 and the newest checkpoint on disk, written before, is kept.  The pipes' end (the rank exited)
-ends this process.
+ends this process; SIGTERM, SIGINT and SIGUSR1 do not (they are the rank's to handle).
 
 Usage: guard_process.py SIGNAL_FD PROGRESS_FD RANK PARENT_PID
 """
@@ -46,6 +46,11 @@ def kill(parent: int) -> None:
 
 
 def main(signal_fd: int, progress_fd: int, rank: int, parent: int) -> None:
+    # The job's signals reach this process through the rank's wakeup pipe.  Sent to the whole
+    # process group (Ctrl-C at a terminal, mpirun ending a job), they must not end it first: the
+    # rank's next signal would find the pipe broken, and Python prints a traceback for that.
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+        signal.signal(sig, signal.SIG_IGN)
     seconds, factor = 0.0, 0.0          # the watchdog is off until the rank sends its limits
     longest: dict[str, float] = {}
     phase, step, since = "setup", 0, time.monotonic()
