@@ -30,6 +30,10 @@ def test_pore_opening_effect_reference_case(reference_pair):
     """docs/model.md section 11 trend 1: same P_in at the first step, lower in the soft medium later,
     and the throats next to the inlet widen."""
     (soft, fs, attrs), (stiff, _, _) = reference_pair
+    # The reference case's numbers (docs/results.md), unchanged by the energy-minimising
+    # solve and its kink cure at kappa = 0 (docs/model.md 14), here on 2 ranks.
+    assert (len(soft["step"]), round(float(soft["p_in"][-1]), 3), round(float(soft["saturation"][-1]), 4)) == \
+        (1236, 650.174, 0.5235)
     assert soft["p_in"][0] == pytest.approx(stiff["p_in"][0], rel=1e-6)
 
     def late_mean(s):
