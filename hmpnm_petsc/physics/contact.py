@@ -97,8 +97,18 @@ def contact_energy_change(h, h_start, dh, modulus: float, a: float, k_floor: flo
     t = sqrt(h'); open at both, (1/2) k_floor dh (h + h'); across the kink, the plain difference."""
     s, t = np.sqrt(np.maximum(h, 0.0)), np.sqrt(np.maximum(h_start, 0.0))
     closed, opened = (h > 0) & (h_start > 0), (h <= 0) & (h_start <= 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ratio = (s ** 4 + s ** 3 * t + s * s * t * t + s * t ** 3 + t ** 4) / (s + t)
+    # s^4 + s^3 t + s^2 t^2 + s t^3 + t^4 = ss (ss + st) + st (st + tt) + tt tt, by products only
+    # (a power per term cost most of the objective, and np.errstate a fixed 30 us); the denominator
+    # is s + t + 1 where a contact is not closed at both ends, whose ratio is not used, so never 0.
+    ss, st, tt = s * s, s * t, t * t
+    ratio = ss + st                   # in place from here: large lattices are memory bound
+    ratio *= ss
+    st += tt
+    st *= s * t
+    ratio += st
+    tt *= tt
+    ratio += tt
+    ratio /= s + t + ~closed
     c5 = (8.0 / 15.0) * modulus * math.sqrt(a / 2.0)
     out = c5 * dh * np.where(closed, ratio, 0.0)
     if closed.all():                  # the common case, all contacts closed: no other branch to mix in

@@ -108,6 +108,7 @@ class HertzNetwork:
         self._forces_of = self._forces = None
         self._bond = self._ref = None             # padded, per contact axis / per tangential pair
         self._u_start = None                      # padded displacement at the start of the solve
+        self._h_start = None                      # springs() there
         self._energy_memo = []                    # [(padded displacement, this rank's share of W)]
 
     def destroy(self) -> None:
@@ -134,6 +135,7 @@ class HertzNetwork:
     def set_start(self, u: PETSc.Vec) -> None:
         """The displacement the solve starts from: the energy is measured from it."""
         self._u_start = self.padded(u)
+        self._h_start = self.springs(self._u_start)        # the contractions there, per axis
         # W is measured from here: at the start itself it is 0 (every change term is a product with
         # a zero displacement change), which the first line search asks for.
         self._energy_memo = [(self._u_start, 0.0)]
@@ -224,7 +226,7 @@ class HertzNetwork:
         for d in range(self.dim):
             hi, lo = self._spring_hi(d), self._spring_lo(d)
             dh = -(V[..., d][hi] - V[..., d][lo])
-            h0 = self.h0 - (U0[..., d][hi] - U0[..., d][lo])
+            h0 = self._h_start[d]
             # Each contact once: the one leaving each owned node along +d.
             total += contact_energy_change(h0 + dh, h0, dh, E, a, kf)[lat.upper(d)].sum()
             if self.shear:
