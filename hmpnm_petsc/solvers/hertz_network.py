@@ -207,7 +207,7 @@ class HertzNetwork:
         start, contact by contact from the displacement change, so that it keeps its digits near
         convergence where W itself is a sum of large terms.  Its gradient is :meth:`formFunction`.
 
-        W is asked for three times per Newton iteration at two displacements: the line search's
+        W is asked for four times per Newton iteration at two displacements: the line search's
         pre-check (segment_search.py) at the trial step and at the iterate, and the line search at
         the iterate (a copy of the last accepted trial) and at its trial (the same as the
         pre-check's where it kept the direction).  So this rank's share is kept for the last two
