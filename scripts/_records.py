@@ -21,6 +21,7 @@ with the fields, plus ``bytes``, ``run_h5`` and ``parts``), so a document's code
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import time
@@ -28,7 +29,8 @@ import tomllib
 
 import numpy as np
 
-from _common import read_run
+from _common import read_run, save_json
+from hmpnm_petsc.io.text_file import replace_text
 
 FIELDS = ("saturation", "pressure", "displacement", "aperture_x", "aperture_y")   #: kept per snapshot
 GROUPS = ("initial", "final")
@@ -43,44 +45,35 @@ def _plain(value):
     return value
 
 
-def write_record(run: dict, record: str, source: str) -> list[str]:
+def write_record(run: dict, record: str, source: str) -> None:
     """Write ``run`` (a dictionary as :func:`read_record` returns it: ``_common.read_run`` of a run
     directory with the fields of :data:`GROUPS`, plus ``bytes``, ``run_h5`` and ``parts``) into the
     folder ``record``; ``source`` names where it came from.  Each file is written whole or not at
-    all (a temporary file renamed into place).  Returns the paths written."""
+    all (a temporary file renamed into place)."""
     os.makedirs(record, exist_ok=True)
-    written = []
-
-    def put(name, write, mode="w"):
-        path = os.path.join(record, name)
-        tmp = path + ".tmp"
-        with open(tmp, mode, **({} if "b" in mode else {"newline": ""})) as fh:
-            write(fh)
-        os.replace(tmp, path)
-        written.append(path)
-
-    attrs = {k: _plain(v) for k, v in run["attrs"].items() if k != "config"}
     text = run["attrs"]["config"]
-    put("config.toml", lambda fh: fh.write(text.decode("utf-8") if isinstance(text, bytes) else text))
+    replace_text(os.path.join(record, "config.toml"), text.decode("utf-8") if isinstance(text, bytes) else text)
     series = run["series"]
     names = sorted(series)
     columns = [np.asarray(series[k]) for k in names]
     kinds = [bool(np.issubdtype(c.dtype, np.integer) or c.dtype == bool) for c in columns]
-
-    def rows(fh):
-        out = csv.writer(fh, lineterminator="\n")
-        out.writerow(names)
-        for i in range(len(columns[0])):
-            out.writerow([int(c[i]) if k else f"{float(c[i]):.12g}" for c, k in zip(columns, kinds)])
-    put("series.csv", rows)
+    table = io.StringIO()
+    out = csv.writer(table, lineterminator="\n")
+    out.writerow(names)
+    for i in range(len(columns[0])):
+        out.writerow([int(c[i]) if k else f"{float(c[i]):.12g}" for c, k in zip(columns, kinds)])
+    replace_text(os.path.join(record, "series.csv"), table.getvalue())
     arrays = {f"{g}/{k}": np.asarray(run[g][k], dtype=np.float32) for g in GROUPS for k in FIELDS if k in run[g]}
-    put("fields.npz", lambda fh: np.savez_compressed(fh, **arrays), mode="wb")
-    meta = {"attrs": attrs, "bytes": int(run["bytes"]), "run_h5": int(run["run_h5"]),
-            "parts": [list(p) for p in run.get("parts", [])], "source": source,
-            "integer_series": [k for k, integer in zip(names, kinds) if integer],
-            "recorded": time.strftime("%Y-%m-%d")}
-    put("record.json", lambda fh: (json.dump(meta, fh, indent=1), fh.write("\n")))
-    return written
+    fields = os.path.join(record, "fields.npz")
+    with open(fields + ".tmp", "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    os.replace(fields + ".tmp", fields)
+    save_json(os.path.join(record, "record.json"), {
+        "attrs": {k: _plain(v) for k, v in run["attrs"].items() if k != "config"},
+        "bytes": int(run["bytes"]), "run_h5": int(run["run_h5"]),
+        "parts": [list(p) for p in run.get("parts", [])], "source": source,
+        "integer_series": [k for k, integer in zip(names, kinds) if integer],
+        "recorded": time.strftime("%Y-%m-%d")})
 
 
 def read_record(record: str) -> dict:

@@ -103,9 +103,9 @@ def contact_energy_change(h, h_start, dh, modulus: float, a: float, k_floor: flo
     ss, st, tt = s * s, s * t, t * t
     ratio = ss + st                   # in place from here: large lattices are memory bound
     ratio *= ss
-    st += tt
-    st *= s * t
-    ratio += st
+    cross = st + tt
+    cross *= st
+    ratio += cross
     tt *= tt
     ratio += tt
     ratio /= s + t + ~closed
