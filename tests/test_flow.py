@@ -138,20 +138,20 @@ def test_trapping_shortcut_equals_global_labelling(case):
     runs, skipped = [], []
     for shortcut in (True, False):
         sim = simulation.Simulation(cfg, Lattice(cfg))
-        original = simulation.trapping_unchanged
+        original = simulation.keeps_trapped_set
         if not shortcut:
-            simulation.trapping_unchanged = lambda lat, before, full: False
+            simulation.keeps_trapped_set = lambda change: False
         else:
-            def counting(lat, before, full):
-                out = original(lat, before, full)
+            def counting(change):
+                out = original(change)
                 skipped.append(out)
                 return out
-            simulation.trapping_unchanged = counting
+            simulation.keeps_trapped_set = counting
         controller = Controller(sim)
         try:
             controller.run()
         finally:
-            simulation.trapping_unchanged = original
+            simulation.keeps_trapped_set = original
         runs.append({k: np.asarray(v) for k, v in controller.series.items()})
     for key in ("n_trapped", "n_full", "p_in", "time", "saturation"):
         np.testing.assert_array_equal(runs[0][key], runs[1][key], err_msg=key)
@@ -171,7 +171,7 @@ def test_trapping_ring_rule(wet, expected):
     """The ring test on one filled pore of a 7 x 7 lattice (1 rank): edge neighbours joined only
     through j make the shortcut refuse."""
     from hmpnm_petsc.core.config import Config
-    from hmpnm_petsc.physics.invasion import trapping_unchanged
+    from hmpnm_petsc.physics.invasion import keeps_trapped_set, trapping_change
     from hmpnm_petsc.grid.lattice import Lattice
     ring = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))   # N, NE, E, ... NW
     lat = Lattice(Config.load(None, ["lattice.n=7"]))
@@ -181,7 +181,7 @@ def test_trapping_ring_rule(wet, expected):
         before[j + dj, i + di] = w == "0"
     full = lat.owned(before).copy()
     full[j - 1, i - 1] = True
-    assert trapping_unchanged(lat, before, full) is expected
+    assert keeps_trapped_set(trapping_change(lat, before, full)) is expected
 
 
 @pytest.mark.parametrize("wet_faces,expected", [
@@ -194,7 +194,7 @@ def test_trapping_ring_rule(wet, expected):
 def test_trapping_shortcut_rule_3d(wet_faces, expected):
     """The 3^3 block test on one filled pore of a 7^3 lattice (1 rank)."""
     from hmpnm_petsc.core.config import Config
-    from hmpnm_petsc.physics.invasion import trapping_unchanged
+    from hmpnm_petsc.physics.invasion import keeps_trapped_set, trapping_change
     from hmpnm_petsc.grid.lattice import Lattice
     lat = Lattice(Config.load(None, ["lattice.n=7", "lattice.dim=3"]))
     before = np.ones(lat.inside.shape, dtype=bool)           # full unless made defending
@@ -207,4 +207,4 @@ def test_trapping_shortcut_rule_3d(wet_faces, expected):
     before[c, c, c] = False                                  # j itself was defending before the step
     full = lat.owned(before).copy()
     full[c - 1, c - 1, c - 1] = True
-    assert trapping_unchanged(lat, before, full) is expected
+    assert keeps_trapped_set(trapping_change(lat, before, full)) is expected

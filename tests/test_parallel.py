@@ -11,6 +11,19 @@ pytestmark = pytest.mark.mpi          # every test here runs the code under mpir
 CASE = ["lattice.n=24", "lattice.seed=5", "mechanics.enabled=false"]   # rigid lattice
 
 
+@pytest.mark.parametrize("np_", [1, 2, 3])
+def test_combined_reduction(np_):
+    """One Allreduce of packed sums and maxima gives the sums and maxima of the values gathered from
+    every rank; on 1 and 2 ranks each sum is bit for bit the scalar allreduce it replaced (a + b is
+    b + a), so fusing reductions left runs unchanged; minima, flags, counts and NaN go through it."""
+    out = json.loads(run_mpi_script("reductions_case.py", [], np_).stdout.strip().splitlines()[-1])
+    for name, c in out["checks"].items():
+        assert c["sums_close"] and c["maxima_exact"] and all(c["shapes"]), (name, c)
+        if np_ <= 2:
+            assert c["sums_as_scalars"], (name, c)
+    assert all(out["ok"].values()), out["ok"]
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("par")

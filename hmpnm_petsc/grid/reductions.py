@@ -1,12 +1,29 @@
 """Reductions over the ranks of a lattice's communicator, deterministic on every rank count.
 
-On one rank each is the local value itself (the same number an allreduce would return): about
-20 of them are asked for per step, a few microseconds each through mpi4py.
+On one rank each is the local value itself (the same number an allreduce would return).  Each
+reduction is a synchronisation of all ranks, whose latency grows with the rank count, so values
+that are ready together are reduced together: :meth:`Reductions.combined` takes sums and maxima
+(and minima and flags through them) in a single Allreduce.
 """
 from __future__ import annotations
 
 import numpy as np
 from mpi4py import MPI
+
+
+def _sums_then_maxima(inbuf, inoutbuf, datatype) -> None:
+    """The MPI operation of :meth:`Reductions.combined`: one element is the whole packed vector
+    ``[n_sums, sums..., maxima...]`` (a contiguous datatype, so that MPI never splits it), whose
+    first ``n_sums`` values add and the rest take the larger."""
+    a = np.frombuffer(inbuf, dtype=np.float64)
+    b = np.frombuffer(inoutbuf, dtype=np.float64)
+    n = 1 + int(b[0])
+    b[1:n] += a[1:n]
+    np.maximum(b[n:], a[n:], out=b[n:])
+
+
+_SUMS_THEN_MAXIMA = None            # the MPI.Op, created on first use (after MPI_Init)
+_PACKED_TYPES: dict = {}            # packed length -> committed contiguous datatype
 
 
 class Reductions:
@@ -28,14 +45,25 @@ class Reductions:
     def any(self, flag) -> bool:
         return bool(flag) if self.serial else bool(self.mpi.allreduce(bool(flag), op=MPI.LOR))
 
-    def all_of(self, flags: np.ndarray) -> np.ndarray:
-        """Element-wise logical AND of a boolean array of the same length on every rank."""
-        local = np.ascontiguousarray(flags, dtype=np.int32)
+    def combined(self, sums=(), maxima=()) -> tuple[np.ndarray, np.ndarray]:
+        """Global sums of ``sums`` and maxima of ``maxima`` (float64 sequences of the same length on
+        every rank) in one Allreduce; returns them as two arrays.  A minimum is the negated maximum
+        of the negated values, a count a sum and a logical OR a maximum of 0/1, all exact.  On two
+        ranks each sum is the same number as a separate allreduce's (a + b = b + a)."""
+        sums = np.asarray(sums, dtype=np.float64).ravel()
+        maxima = np.asarray(maxima, dtype=np.float64).ravel()
         if self.serial:
-            return local.astype(bool)
-        out = np.empty(len(flags), dtype=np.int32)
-        self.mpi.Allreduce(local, out, op=MPI.MIN)
-        return out.astype(bool)
+            return sums.copy(), maxima.copy()
+        global _SUMS_THEN_MAXIMA
+        if _SUMS_THEN_MAXIMA is None:
+            _SUMS_THEN_MAXIMA = MPI.Op.Create(_sums_then_maxima, commute=True)
+        packed = np.concatenate([[float(len(sums))], sums, maxima])
+        kind = _PACKED_TYPES.get(len(packed))
+        if kind is None:
+            kind = _PACKED_TYPES[len(packed)] = MPI.DOUBLE.Create_contiguous(len(packed)).Commit()
+        out = np.empty_like(packed)
+        self.mpi.Allreduce([packed, 1, kind], [out, 1, kind], op=_SUMS_THEN_MAXIMA)
+        return out[1:1 + len(sums)], out[1 + len(sums):]
 
     def minloc(self, value: float, index: int) -> tuple[float, int]:
         """Global minimum of ``(value, index)`` pairs, ties broken by the lower index."""

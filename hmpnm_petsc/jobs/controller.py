@@ -92,8 +92,7 @@ class Controller:
 
     def record(self) -> dict:
         """The series row of the step just taken: kept, written, and its warnings said."""
-        row = self.sim.measures()
-        row["wall_time"] = self.wall_time()
+        row = self.sim.measures(wall_time=time.perf_counter() - self._t0)
         for text in self.sim.deformation_warnings(row):
             self.say(text)
         for key in SERIES:
@@ -127,16 +126,18 @@ class Controller:
         # elapsed + 2 x mean step time would cross the limit: stop while there is time to write.
         mean_step = (now - self._case_start) / self._steps
         late = self.limit > 0 and elapsed + 2.0 * mean_step > self.limit
-        # The three reasons to stop in one reduction: the largest code over ranks, in their order of
-        # precedence (a signal, the wall time, the tick's request), so every rank gives the same one.
-        why = lat.max(_SIGNAL if Signals.name is not None else _LATE if late else _ASKED if asked else 0)
+        c = self.cfg.checkpoint
+        # The three reasons to stop, and whether a timed checkpoint is due, in one reduction: the
+        # largest stop code over ranks, in their order of precedence (a signal, the wall time, the
+        # tick's request), so that every rank gives the same one; a checkpoint due on some rank.
+        code = _SIGNAL if Signals.name is not None else _LATE if late else _ASKED if asked else 0
+        _, (why, seconds_due) = lat.combined(
+            maxima=[code, c.every_seconds > 0 and now - self._last_ckpt >= c.every_seconds])
         if why:
-            self.stop_reason = {_SIGNAL: "signal", _LATE: "wall-time limit", _ASKED: self.tick_reason}[why]
+            self.stop_reason = {_SIGNAL: "signal", _LATE: "wall-time limit", _ASKED: self.tick_reason}[int(why)]
             self.checkpoint()
             return True
-        c = self.cfg.checkpoint
-        due = (c.every_steps and self.sim.state.step % c.every_steps == 0) or \
-            lat.any(c.every_seconds > 0 and now - self._last_ckpt >= c.every_seconds)
+        due = (c.every_steps and self.sim.state.step % c.every_steps == 0) or seconds_due
         if due and not self.sim.finished():
             self.checkpoint()
         return False

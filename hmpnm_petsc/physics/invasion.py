@@ -74,7 +74,8 @@ def fill_batch(lat: Lattice, s, inflow, threshold: float) -> tuple[float, int]:
     s += np.where(fills, 0.0, inflow * threshold / V)
     s[fills] = 1.0
     np.minimum(s, 1.0, out=s)
-    return lat.sum((s.sum() - before) * V), lat.isum(fills.sum())
+    (placed, n_filled), _ = lat.combined(sums=[(s.sum() - before) * V, fills.sum()])
+    return placed, int(n_filled)
 
 
 def advance_saturation(lat: Lattice, s, inflow, dt: float, filled: int) -> None:
@@ -91,16 +92,18 @@ def _face_structure(dim: int) -> np.ndarray:
     return ndimage.generate_binary_structure(dim, 1)
 
 
-def trapping_unchanged(lat: Lattice, full_before_pad: np.ndarray, full: np.ndarray) -> bool:
-    """True when the step provably left the trapped set as it was, so that the global labelling of
-    :func:`find_trapped` can be skipped (exact, not a heuristic).
+def trapping_change(lat: Lattice, full_before_pad: np.ndarray, full: np.ndarray) -> tuple[int, int]:
+    """This rank's part of the test whether a step provably left the trapped set as it was, so
+    that the global labelling of :func:`find_trapped` can be skipped (exact, not a heuristic):
+    ``(pores filled, 1 if the one filled here cut the defending network)``.  The caller sums them
+    over ranks, with its other flags in the same reduction, and asks :func:`keeps_trapped_set`.
 
-    That holds when exactly one pore j filled and its defending (non-full) face neighbours stay
-    connected to one another around it: within the 3^dim block of cells around j (j itself left
+    The set is unchanged when exactly one pore j filled and its defending (non-full) face neighbours
+    stay connected to one another around it: within the 3^dim block of cells around j (j itself left
     out), they lie in one face-connected set of non-full cells (2D: one run of consecutive non-full
     cells of the ring of 8).  Removing j from the defending network then disconnects nothing, and no
     other pore changed.  ``full_before_pad`` is the padded full mask at the start of the step,
-    ``full`` the owned one after.  Collective; the owner of j decides, one reduction."""
+    ``full`` the owned one after.  The owner of j decides."""
     new = full & ~lat.owned(full_before_pad)
     count = int(new.sum())
     broken = 0
@@ -114,9 +117,12 @@ def trapping_unchanged(lat: Lattice, full_before_pad: np.ndarray, full: np.ndarr
                  for ax in range(lat.dim) for side in (-1, 1)]
         touching = {v for v in faces if v > 0}
         broken = int(len(touching) > 1)
-    total = np.empty(2, dtype=np.int64)
-    lat.mpi.Allreduce(np.array([count, broken], dtype=np.int64), total)
-    return bool(total[0] == 1 and total[1] == 0)
+    return count, broken
+
+
+def keeps_trapped_set(change) -> bool:
+    """From :func:`trapping_change` summed over ranks: one pore filled and it cut nothing."""
+    return bool(change[0] == 1 and change[1] == 0)
 
 
 def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
@@ -170,5 +176,6 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
 
 
 def percolated(lat: Lattice, full: np.ndarray) -> bool:
-    """Breakthrough: some outlet pore (the ring, or the shell in 3D) is full (docs/model.md section 6)."""
-    return lat.any((full & lat.owned(lat.outlet)).any())
+    """Breakthrough on this rank: one of its outlet pores (the ring, or the shell in 3D) is full
+    (docs/model.md section 6); the run has percolated when that holds on some rank."""
+    return bool((full & lat.owned(lat.outlet)).any())

@@ -62,11 +62,15 @@ class ActiveSetSearch:
     def run(self, open_: tuple, breakthrough: bool) -> ConvergedSet:
         """Search from the guess ``open_``; ``breakthrough``: a full pore touches the outlet."""
         lat = self.lat
+        some_open = None        # whether open_ opens a throat on some rank, where already known
         for it in range(1, self.flow.cfg.solver.max_active_set_iterations + 1):
-            if not breakthrough and not lat.any(owned_bits(lat, open_).any()):
-                # Before breakthrough the inlet reaches the outlet only through interface throats.
-                open_ = open_weakest(lat, self.th, self.step)
-                self.assemble = True
+            if not breakthrough:
+                if some_open is None:
+                    some_open = lat.any(owned_bits(lat, open_).any())
+                if not some_open:
+                    # Before breakthrough the inlet reaches the outlet only through interface throats.
+                    open_ = open_weakest(lat, self.th, self.step)
+                    self.assemble = True
             p, p_in, its = self._solve(open_)
             drive = self.driving(p)
             new = tuple(f > 0 for f in drive)
@@ -79,7 +83,7 @@ class ActiveSetSearch:
             if done:
                 policy = self.first_tight if self.first_tight is not None else its
                 return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy)
-            open_ = nxt
+            open_, some_open = nxt, self.next_open
         raise SolverError("flow active set", self.step, "DIVERGED_ITS",
                           f"no stable set of open interface throats after {it} iterations")
 
@@ -102,15 +106,17 @@ class ActiveSetSearch:
         ``open_`` (``same``)."""
         lat = self.lat
         self.n_loose += 1
-        eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in self.loose_history]))
+        eq = self._compare(cur, same, self.loose_history)
         self.tight = bool(eq[0]) or self.n_loose >= MAX_LOOSE_SOLVES
         if eq[0]:
             self.assemble = False          # the same matrix, now solved to the full tolerance
+            self.next_open = True
             return open_
         if eq[1:].any():
             # A loose cycle: solve the union of its sets at the full tolerance.
             first = int(np.argmax(eq[1:]))
             self.tight, self.assemble = True, True
+            self.next_open = True
             return union(lat, new, self.loose_history[first:], self.th)
         self.loose_history.append(same)
         self.assemble = True
@@ -119,7 +125,7 @@ class ActiveSetSearch:
     def _after_tight(self, cur, same, new):
         """The next set after a full-tolerance solve, or None: the set reproduced itself."""
         lat = self.lat
-        eq = lat.all_of(np.array([np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in self.history]))
+        eq = self._compare(cur, same, self.history)
         if eq[0]:
             return None
         self.history.append(same)
@@ -128,10 +134,23 @@ class ActiveSetSearch:
             # Cycle: solve once more with the union of the sets in the cycle (docs/model.md section 3).
             first = int(np.argmax(eq[1:]))
             self.cycled = True
+            self.next_open = True
             return union(lat, new, self.history[first:], self.th)
         if self.loose > 0 and self.n_loose < MAX_LOOSE_SOLVES:
             self.tight, self.loose_history = False, []     # settle the few remaining changes loosely
         return new
+
+    def _compare(self, cur, same, history) -> np.ndarray:
+        """Whether the set just found (owned bits ``cur``) equals the one solved (``same``) and each
+        set of ``history``, on every rank; one reduction, which also tells whether the set found
+        opens a throat on some rank (``self.next_open``, the check before the next solve when the
+        set found is the next one).  A set that is ``same`` or a union with sets of ``history``
+        opens one before breakthrough: every set solved then did."""
+        equal = [np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]
+        # All ranks equal: the largest of the negated flags is -1.
+        _, out = self.lat.combined(maxima=[-float(e) for e in equal] + [cur.any()])
+        self.next_open = bool(out[-1])
+        return out[:-1] < 0
 
     def _monitor(self, it, its, p_in, cur, same) -> None:
         """-flow_active_set_monitor: one line per solve whose set changes, PETSc-style."""

@@ -164,10 +164,16 @@ class PressureSolver:
                          for d in range(dim))
 
         full = s >= 1.0
-        open_ = tuple(f > 0 for f in driving(self._predict(p_guess, full)))
+        last = self._last_full
+        new = full & ~last if last is not None else np.zeros_like(full)
+        # Two flags in one reduction: did a pore fill since the last solve, and has the invader
+        # reached the outlet.
+        _, (filled, breakthrough) = lat.combined(
+            maxima=[lat.owned(new).any(), (lat.outlet & full).any()])
+        open_ = tuple(f > 0 for f in driving(self._predict(p_guess, full, new) if filled else p_guess))
         self._last_full = full
         search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving)
-        found = search.run(open_, breakthrough=lat.any((lat.outlet & full).any()))
+        found = search.run(open_, breakthrough=bool(breakthrough))
         open_, p, p_in, drive = found.open_, found.p, found.p_in, found.drive
 
         self.system.forget()
@@ -180,8 +186,9 @@ class PressureSolver:
             lo, hi = lat.face_lo(d), lat.face_hi(d)
             for term in (np.where(th.orient[d][lo] == 1, f[lo], 0.0), np.where(th.orient[d][hi] == -1, f[hi], 0.0)):
                 inflow = term if inflow is None else inflow + term
-        produced = self._production(th, p, full)
-        total = lat.sum(inflow.sum())
+        # The total inflow and the production in one reduction.
+        (total, produced), _ = lat.combined(
+            sums=[inflow.sum(), self._production(th, p, full) if breakthrough else 0.0])
         if total > 0:
             rescale = (q - produced) / total
         elif produced > 0:
@@ -193,12 +200,11 @@ class PressureSolver:
                           flux_rescale=rescale, cycled=found.cycled, production=produced, pc_setups=self.solver.pc_setups - setups)
 
     def _production(self, th, p, full):
-        """Invading fluid leaving through full outlet pores [m^3/s] (only after breakthrough, when a
-        run goes on past percolation): flux of full-full throats into a full outlet pore."""
+        """This rank's share of the invading fluid leaving through full outlet pores [m^3/s] (after
+        breakthrough, when a run goes on past percolation): flux of full-full throats into a full
+        outlet pore."""
         lat = self.lat
         out = lat.outlet & full
-        if not lat.any(out.any()):
-            return 0.0
         local = None
         for d in range(lat.dim):
             lo, hi = lat.lower(d), lat.upper(d)
@@ -207,23 +213,18 @@ class PressureSolver:
             sink = np.where(out[hi] & ~out[lo], qd, 0.0) - np.where(out[lo] & ~out[hi], qd, 0.0)
             part = np.where(ff, sink, 0.0)[lat.face_hi(d)].sum()    # each throat by its lower cell's owner
             local = part if local is None else local + part
-        return lat.sum(local)
+        return local
 
     # ------------------------------------------------------------ helpers
-    def _predict(self, p_guess, full):
+    def _predict(self, p_guess, full, new):
         """Pressure for guessing the open set: the previous solution, except that a pore filled
         since the previous solve takes the highest pressure of its full neighbours.  Once full it
         is joined to them by a throat without capillary barrier, so its pressure rises to theirs;
         guessed with its old, lower pressure its new interface throats looked closed, which cost
-        one more active-set solve in most event steps (N = 128: 3.78 -> 2.79 solves per step)."""
+        one more active-set solve in most event steps (N = 128: 3.78 -> 2.79 solves per step).
+        ``new``: the padded mask of the pores filled since then (some on some rank); collective."""
         lat = self.lat
-        last = self._last_full
-        if last is None:
-            return p_guess
-        new = full & ~last
-        if not lat.any(lat.owned(new).any()):
-            return p_guess
-        up = np.where(last, p_guess, -np.inf)
+        up = np.where(self._last_full, p_guess, -np.inf)
         nb = np.full(p_guess.shape, -np.inf)
         for d in range(lat.dim):
             lo, hi = lat.lower(d), lat.upper(d)

@@ -30,7 +30,6 @@ minimises; its gradient is the residual and its Hessian the Jacobian.
 from __future__ import annotations
 
 import numpy as np
-from mpi4py import MPI
 from petsc4py import PETSc
 
 from ..core.config import Config
@@ -361,18 +360,15 @@ class HertzNetwork:
     def contact_state(self, u: PETSc.Vec) -> tuple[int, int, float, float]:
         """(open contacts, open contacts gaping wider than ``mechanics.warn_gap`` l, widest gap [m]
         (negative: the least contracted when none is open), largest contraction [m]) over the whole
-        lattice at ``u``, in one pair of reductions.  The gap is inf where a contraction is not finite."""
+        lattice at ``u``, in one reduction.  The gap is inf where a contraction is not finite."""
         fields = self.spring_fields(u)
         mins = [h.min() for h in fields if h.size]
         maxs = [h.max() for h in fields if h.size]
         local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
-        packed = np.array([sum(int((h <= 0).sum()) for h in fields),
-                           sum(int((-h > self.warn_gap).sum()) for h in fields),
-                           local if np.isfinite(local) else np.inf, max(maxs) if maxs else 0.0])
-        total = np.empty(4)
-        self.lat.mpi.Allreduce(packed[:2].copy(), total[:2])
-        self.lat.mpi.Allreduce(packed[2:].copy(), total[2:], op=MPI.MAX)
-        return int(total[0]), int(total[1]), total[2], float(total[3])
+        counts, widest = self.lat.combined(
+            sums=[sum(int((h <= 0).sum()) for h in fields), sum(int((-h > self.warn_gap).sum()) for h in fields)],
+            maxima=[local if np.isfinite(local) else np.inf, max(maxs) if maxs else 0.0])
+        return int(counts[0]), int(counts[1]), float(widest[0]), float(widest[1])
 
     def spring_fields(self, u: PETSc.Vec):
         """Owned blocks of the contractions per axis: the spring along d from each owned node, where

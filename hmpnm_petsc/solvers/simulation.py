@@ -15,7 +15,7 @@ from petsc4py import PETSc
 from ..core.config import Config
 from .flow import PressureSolver
 from ..physics.invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
-                       percolated, trapping_unchanged)
+                       keeps_trapped_set, percolated, trapping_change)
 from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -96,20 +96,17 @@ class Simulation:
             self.state.destroy()
 
     # ------------------------------------------------------------ measures
-    def n_full(self) -> int:
-        return self.lat.isum((self.lat.pores(self.state.s) >= 1.0).sum())
-
-    def invaded_volume(self) -> float:
-        """sum_j S_j V [m^3], inlet included."""
-        return self.lat.sum(self.lat.pores(self.state.s).sum()) * self.lat.pore_volume
-
-    def front_radius(self) -> float:
-        """Largest distance [m] from the lattice centre to the centre of a full pore."""
+    def _front_distance(self) -> float:
+        """This rank's largest distance [m] from the lattice centre to the centre of a full pore (0 if none)."""
         lat = self.lat
         full = lat.pores(self.state.s) >= 1.0
         x = [(lat.owned(c) + 0.5) * lat.l - lat.center()[0] for c in lat.coords]
         d = (np.hypot(*x) if lat.dim == 2 else np.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2))[full]
-        return lat.max(d.max() if d.size else 0.0)
+        return float(d.max()) if d.size else 0.0
+
+    def front_radius(self) -> float:
+        """Largest distance [m] from the lattice centre to the centre of a full pore; collective."""
+        return self.lat.max(self._front_distance())
 
     # ------------------------------------------------------------ one step
     def step(self) -> None:
@@ -130,12 +127,16 @@ class Simulation:
             lat.pores(st.p)[:] = lat.owned(res.p)
             st.p.assemble()
             full = s >= 1.0
-        if any_filled and not trapping_unchanged(lat, s_pad >= 1.0, full):
+        # What the step changed, in one reduction: how many pores filled, whether one of them cut
+        # the defending network (then the trapped set is labelled again), whether one is at the outlet.
+        change, (perc,) = lat.combined(sums=trapping_change(lat, s_pad >= 1.0, full) if any_filled else (0, 0),
+                                       maxima=[percolated(lat, full)])
+        if any_filled and not keeps_trapped_set(change):
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
         st.step = k
         st.p_in = res.p_in
-        st.percolated = percolated(lat, full)
+        st.percolated = bool(perc)
         if self.mechanics is not None:
             self._deform(k)
 
@@ -158,17 +159,6 @@ class Simulation:
             target = r + np.clip(target - r, -limit * r, limit * r)
         r[:] = target
         st.r.assemble()
-
-    def deformation_measures(self) -> dict:
-        """max |u| [m], signed mean and largest absolute aperture change [m] against the initial."""
-        lat, st = self.lat, self.state
-        u = st.u.getArray().reshape(-1, lat.dim)
-        umax = lat.max(np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0)
-        r, r0 = lat.throats(st.r), lat.throats(st.r0)
-        exists = r0 > 0
-        dr = np.where(exists, r - r0, 0.0)
-        return dict(max_displacement=umax, mean_aperture_change=lat.sum(dr.sum()) / lat.n_throats,
-                    max_aperture_change=lat.max(np.abs(dr).max() if dr.size else 0.0))
 
     # r is not kept: it changes only after the mechanics of the step has succeeded.
     _KEPT = ("s", "trapped", "p", "u")
@@ -234,25 +224,42 @@ class Simulation:
                 dt, filled = max(lim, 0.0), -1
         return dt, filled
 
-    def measures(self) -> dict:
-        """The series row of the last step (io/series.py), all but ``wall_time``; collective."""
-        st, lat, res = self.state, self.lat, self.last_flow
-        invaded = self.invaded_volume()
-        return dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
-                    produced_volume=st.produced_volume,
-                    saturation=invaded / (lat.n_pores * lat.pore_volume),
-                    n_full=self.n_full(), n_trapped=lat.isum(lat.pores(st.trapped).sum()),
-                    flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
-                    flow_pc_setups=res.pc_setups,
-                    front_radius=self.front_radius(), flux_rescale=res.flux_rescale,
-                    n_open_contacts=self.n_open,
-                    mech_iterations=self.mechanics.iterations if self.mechanics else 0,
-                    mech_ksp_iterations=self.mechanics.ksp_iterations if self.mechanics else 0,
-                    **self.deformation_measures(),
-                    max_contraction=self.mechanics.max_contraction if self.mechanics else 0.0,
-                    max_gap=self.mechanics.max_gap if self.mechanics else 0.0,
-                    n_wide_open=self.mechanics.n_wide_open if self.mechanics else 0,
-                    n_unbonded=self.mechanics.n_unbonded if self.mechanics else 0)
+    def measures(self, wall_time: float | None = None) -> dict:
+        """The series row of the last step (io/series.py); collective, in one reduction.  With
+        ``wall_time`` (this rank's seconds since the run started) the row holds the largest over
+        ranks; without it, no ``wall_time``.
+
+        The deformation measures: max |u| [m], and the signed mean and largest absolute aperture
+        change [m] against the initial apertures, over the throats that exist."""
+        st, lat, res, mech = self.state, self.lat, self.last_flow, self.mechanics
+        s, trapped = lat.pores(st.s), lat.pores(st.trapped)
+        u = st.u.getArray().reshape(-1, lat.dim)
+        r, r0 = lat.throats(st.r), lat.throats(st.r0)
+        dr = (r - r0) * (r0 > 0)
+        sums, maxima = lat.combined(
+            sums=[s.sum(), (s >= 1.0).sum(), trapped.sum(), dr.sum()],
+            maxima=[self._front_distance(), np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0,
+                    np.abs(dr).max() if dr.size else 0.0] + ([wall_time] if wall_time is not None else []))
+        invaded = sums[0] * lat.pore_volume
+        row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
+                   produced_volume=st.produced_volume,
+                   saturation=invaded / (lat.n_pores * lat.pore_volume),
+                   n_full=int(sums[1]), n_trapped=int(sums[2]),
+                   flow_iterations=res.ksp_iterations, active_set_iterations=res.active_set_iterations,
+                   flow_pc_setups=res.pc_setups,
+                   front_radius=maxima[0], flux_rescale=res.flux_rescale,
+                   n_open_contacts=self.n_open,
+                   mech_iterations=mech.iterations if mech else 0,
+                   mech_ksp_iterations=mech.ksp_iterations if mech else 0,
+                   max_displacement=maxima[1], mean_aperture_change=sums[3] / lat.n_throats,
+                   max_aperture_change=maxima[2],
+                   max_contraction=mech.max_contraction if mech else 0.0,
+                   max_gap=mech.max_gap if mech else 0.0,
+                   n_wide_open=mech.n_wide_open if mech else 0,
+                   n_unbonded=mech.n_unbonded if mech else 0)
+        if wall_time is not None:
+            row["wall_time"] = maxima[3]
+        return row
 
     def flags(self) -> dict:
         """What, besides the state and the series, decides how the run goes on (a checkpoint keeps it):
