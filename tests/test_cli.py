@@ -3,6 +3,7 @@ and a second run never destroys or corrupts the first (issue: real clients and h
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -182,26 +183,48 @@ def _wait_for_progress(proc):
     raise AssertionError("the first job ended before it made progress")
 
 
+def _signal_session(proc, sig):
+    """Send ``sig`` to every process of ``proc``'s session (mpirun, its ranks, their guards), as a
+    batch system's suspend (SIGSTOP) and resume (SIGCONT) do."""
+    ps = subprocess.run(["ps", "-o", "pid=", "--sid", str(proc.pid)], capture_output=True, text=True)
+    pids = [proc.pid] + [int(v) for v in ps.stdout.split() if int(v) != proc.pid]
+    for pid in pids[::-1] if sig == signal.SIGCONT else pids:   # mpirun first to stop, last to resume
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+
+
 @pytest.mark.parametrize("np_", [1, pytest.param(2, marks=pytest.mark.mpi)])
 def test_directory_in_use_is_refused_and_the_running_job_unharmed(tmp_path, np_):
+    """While a job runs, a second run into its directory (plain, --overwrite, --restart) is refused
+    with one line naming the host and process that hold it.  The first job is suspended while the
+    others are tried (SIGSTOP to all its processes, then SIGCONT, as a batch system does), so that
+    it is still running whatever the machine's load, and ends with the numbers of the same run
+    made alone."""
     out = tmp_path / "busy"
     ref = tmp_path / "alone"
-    case = ["--set", "lattice.n=44", "--set", "lattice.seed=2"]
+    case = ["--set", "lattice.n=30", "--set", "lattice.seed=2"]
     run_cli(["run", REF, "--output", str(ref), *case, "--set", "output.progress_seconds=0"], np_=np_, timeout=300)
     cmd = [sys.executable, "-m", "hmpnm_petsc.cli", "run", REF, "--output", str(out), *case,
            "--set", "output.progress_seconds=0.05"]
     if np_ > 1:
         cmd = MPIRUN + ["-n", str(np_)] + cmd
-    first = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
     _wait_for_progress(first)
-    for args in (["run", REF, "--output", str(out), *case], ["run", REF, "--output", str(out), *case, "--overwrite"],
-                 ["run", "--restart", str(out)]):
-        second = run_cli(args, np_=np_, check=False, timeout=120)
-        assert second.returncode == 2, second.stdout + second.stderr
-        line = _one_error_line(second)
-        assert "is in use by a running hmpnm job" in line and "host " in line and "process " in line, line
-    first.communicate(timeout=300)
-    assert first.returncode == 0
+    _signal_session(first, signal.SIGSTOP)
+    try:
+        for args in (["run", REF, "--output", str(out), *case], ["run", REF, "--output", str(out), *case, "--overwrite"],
+                     ["run", "--restart", str(out)]):
+            second = run_cli(args, np_=np_, check=False, timeout=120)
+            assert second.returncode == 2, second.stdout + second.stderr
+            line = _one_error_line(second)
+            assert "is in use by a running hmpnm job" in line and "host " in line and "process " in line, line
+    finally:
+        _signal_session(first, signal.SIGCONT)
+    stdout, stderr = first.communicate(timeout=300)
+    assert first.returncode == 0, stdout + stderr
     alone, busy = read_run(ref), read_run(out)
     assert busy[2]["percolated"]
     for key in alone[0]:
