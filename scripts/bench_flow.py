@@ -51,6 +51,7 @@ Run (from the repository root; ~4 minutes on a 2-core machine with the defaults,
 that with ``--rigid``)::
 
     /usr/bin/python3 scripts/bench_flow.py [--sizes 50 100 200 400] [--ranks 1 2] [--steps 20] [--rigid]
+                                           [--set mechanics.shear_ratio=1 ...]
 
 Arguments after ``--`` are passed to PETSc in the workers, e.g. ``-- -flow_pc_type hypre`` or
 ``-- -mech_snes_ksp_ew``.
@@ -170,7 +171,8 @@ def result_row(sim, ser: dict, names: dict, phase, steps: int) -> dict:
 def run_case(n: int, k: int, args, petsc_args: list[str]) -> dict | None:
     """Launch one worker under mpirun and return its JSON row (None on failure)."""
     cmd = mpirun_cmd(k, os.path.abspath(__file__), "--worker", n, args.steps, "--warmup", args.warmup,
-                     *(["--rigid"] if args.rigid else []), "--", *petsc_args)
+                     *(["--rigid"] if args.rigid else []), *[a for s in args.set for a in ("--set", s)],
+                     "--", *petsc_args)
     proc = run(cmd, capture_output=True, text=True)
     rows = [json.loads(line[len(TAG):]) for line in proc.stdout.splitlines() if line.startswith(TAG)]
     if proc.returncode != 0 or not rows:
@@ -212,10 +214,13 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20, help="timed steps per case")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps before timing (>= 1)")
     p.add_argument("--rigid", action="store_true", help="run with mechanics.enabled=false")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a configuration override for every case, as `hmpnm run --set` takes it "
+                        "(e.g. mechanics.shear_ratio=1); repeatable")
     p.add_argument("--worker", type=int, nargs=2, metavar=("N", "STEPS"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        worker(*args.worker, args.warmup, args.rigid, petsc_args)
+        worker(*args.worker, args.warmup, args.rigid, petsc_args, args.set)
         return
 
     head = (f"{'N':>5} {'ranks':>5} {'steps':>5} | {'assembly':>8} {'ksp':>8} {'invasion':>8} "
@@ -223,7 +228,8 @@ def main() -> None:
             f"{'KSP it':>6} {'speedup':>7}")
     print(f"phase times in ms per step (max over ranks), {args.warmup} warm-up steps excluded; "
           f"mechanics {'off (--rigid)' if args.rigid else 'on'}; python {PYTHON}"
-          + (f"; PETSc options {' '.join(petsc_args)}" if petsc_args else ""))
+          + (f"; PETSc options {' '.join(petsc_args)}" if petsc_args else "")
+          + (f"; overrides {' '.join(args.set)}" if args.set else ""))
     print(head + "\n" + "-" * len(head), flush=True)
     base_k = min(args.ranks)
     rows = []

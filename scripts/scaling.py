@@ -64,7 +64,7 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     import petsc4py
     petsc4py.init(["-no_signal_handler"])
     from petsc4py import PETSc
-    from hmpnm_petsc.io.checkpoint import load_state, restore_flow_memory, validate
+    from hmpnm_petsc.io.checkpoint import load_state, restore_flow_memory, restore_mech_memory, validate
     from hmpnm_petsc.core.config import Config
     from hmpnm_petsc.grid.lattice import Lattice
     from hmpnm_petsc.jobs.controller import Controller
@@ -78,6 +78,7 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()
     sim.flow.x.assemble()
     restore_flow_memory(sim.flow, lat, restored["flow_memory"])
+    restore_mech_memory(sim.mechanics, lat, restored["mech_memory"])
     controller.run(steps=1)                      # the restored preconditioner is set up in this one
     PETSc.Log.begin()
     events = {name: PETSc.Log.Event(name) for name in EVENTS}

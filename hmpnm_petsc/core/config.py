@@ -86,6 +86,9 @@ class SolverConfig:
     mech_atol: float = 1.0e-8       #: Newton stops when the rms force residual per unknown is below this fraction of F(h0)
     mech_pc: str = "chains"         #: mechanics preconditioner on > 1 rank: "chains" (parallel exact chain solve, traffic
                                     #: of the subdomain boundary) or "asm" (whole chains copied to one rank each); 1 rank: exact ILU(0)
+    mech_pc_rebuild: float = 1.2    #: with tangential springs (mechanics.shear_ratio > 0): rebuild the kept mechanics
+                                    #: preconditioner at the next step when a step needs this factor more CG iterations per
+                                    #: Newton iteration (and 3 more) than the fewest since the last rebuild; 0 = every Newton iteration
 
 
 @dataclass(frozen=True)
@@ -333,6 +336,8 @@ def _validate(cfg: Config) -> None:
          "must be 0 (rebuild at every solve) or >= 1")
     need(0 < cfg.solver.mech_atol < 1, "solver.mech_atol", "must be in (0, 1)")
     need(cfg.solver.mech_pc in ("chains", "asm"), "solver.mech_pc", 'must be "chains" or "asm"')
+    need(cfg.solver.mech_pc_rebuild == 0 or cfg.solver.mech_pc_rebuild >= 1, "solver.mech_pc_rebuild",
+         "must be 0 (rebuild at every Newton iteration) or >= 1")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
     need(cfg.output.precision in ("double", "single"), "output.precision", "must be 'double' or 'single'")

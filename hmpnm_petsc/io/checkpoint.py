@@ -121,6 +121,17 @@ def _solver_blocks(sim) -> tuple[dict, dict, np.ndarray | None]:
         mine = long_values if flow.system.rep_local is not None else np.zeros(m)
         long_values = np.empty(m)
         lat.mpi.Allreduce(np.ascontiguousarray(mine, dtype=np.float64), long_values)
+    mech = sim.mechanics
+    if mech is not None and mech.keeps_pc:
+        m = mech.memory()
+        attrs.update(mech_rebuild=bool(m["rebuild"]), mech_ref_its=float(m["ref_its"]),
+                     mech_pc_setups_total=np.int64(m["pc_setups"]), mech_has_pc=m["pc_values"] is not None)
+        if m["pc_values"] is not None:
+            slots, _ = mech.network.pattern.slot_form(m["pc_values"])
+            per_node = lat.node_shape + (lat.dim,)
+            blocks["mech_pc_matrix"] = ((lat.n + 1,) * lat.dim, lat.node_ranges,
+                                        np.stack([v.reshape(per_node) for v in slots], axis=-1)
+                                        .reshape(lat.node_shape + (-1,)))
     return blocks, attrs, long_values
 
 
@@ -332,7 +343,31 @@ def load_state(path: str, lat, state) -> dict:
         names = [k for k, has in (("flow_last_full", memory["has_last_full"]),
                                   ("flow_pc_matrix", memory["has_pc"])) if has]
         memory.update(read_blocks(path, "solver", {k: lat.pore_ranges for k in names}))
-    return {"series": series, "wall_time": wall, "flow_memory": memory, "flags": flags}
+    with h5py.File(path, "r", locking=False) as h5:
+        a = h5.attrs
+        mech = None
+        if "mech_rebuild" in a:          # a run with the kept mechanics preconditioner
+            mech = {"rebuild": bool(a["mech_rebuild"]), "ref_its": float(a["mech_ref_its"]),
+                    "pc_setups": int(a["mech_pc_setups_total"]), "has_pc": bool(a["mech_has_pc"])}
+    if mech is not None and mech["has_pc"]:
+        mech.update(read_blocks(path, "solver", {"mech_pc_matrix": lat.node_ranges}))
+    return {"series": series, "wall_time": wall, "flow_memory": memory, "mech_memory": mech, "flags": flags}
+
+
+def restore_mech_memory(mech, lat, stored: dict | None) -> None:
+    """Give the mechanics solver the memory a checkpoint stored: the matrix its kept
+    preconditioner was built from, and its rebuild policy.  A checkpoint without it (none kept, or
+    written before the preconditioner was kept) leaves the solver to build one at its next solve."""
+    if mech is None or stored is None:
+        return
+    values = None
+    if stored["has_pc"]:
+        block = stored["mech_pc_matrix"]
+        block = block.reshape(lat.node_shape + (lat.dim, -1))
+        mech.network.pattern.fill([block[..., k] for k in range(block.shape[-1])])
+        values = mech.network.pattern.values.copy()
+    mech.restore_memory({"pc_values": values, "rebuild": stored["rebuild"], "ref_its": stored["ref_its"],
+                         "pc_setups": stored["pc_setups"]})
 
 
 def restore_flow_memory(flow, lat, stored: dict | None) -> None:

@@ -321,7 +321,7 @@ def _restarted(plan: Plan, lat, walltime, console, start, tick):
     """A run continued from its checkpoint: the state, the series and the solver's memory restored,
     run.h5 cut back to the checkpoint's step (or rebuilt), later checkpoints set aside.  Returns
     the exit code instead when the checkpoint is the end of a finished run."""
-    from ..io.checkpoint import load_state, restore_flow_memory, set_aside_after
+    from ..io.checkpoint import load_state, restore_flow_memory, restore_mech_memory, set_aside_after
     from ..io.writer import Writer
     from ..solvers.simulation import Simulation, State
     cfg, ckpt, outdir, say = plan.cfg, plan.ckpt, plan.outdir, console.say
@@ -348,6 +348,7 @@ def _restarted(plan: Plan, lat, walltime, console, start, tick):
         sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()     # the warm start the run had
         sim.flow.x.assemble()
         restore_flow_memory(sim.flow, lat, restored["flow_memory"])
+        restore_mech_memory(sim.mechanics, lat, restored["mech_memory"])
         controller = _controller(plan, sim, writer, walltime, console, start, tick, restored)
     except BaseException:
         sim.destroy()
@@ -448,6 +449,8 @@ def _run_and_close(plan: Plan, controller, console: Console) -> int:
     say(f"hmpnm: solver totals: flow KSP {sum(ser['flow_iterations'])} iterations in "
         f"{sum(ser['active_set_iterations'])} solves ({sim.flow.pc_type}, {sim.flow.pc_setups} set-ups); "
         f"mechanics SNES {sum(ser['mech_iterations'])} Newton / "
-        f"{sum(ser['mech_ksp_iterations'])} KSP iterations; max open contacts "
+        f"{sum(ser['mech_ksp_iterations'])} KSP iterations"
+        + (f" ({sim.mechanics.pc_setups} preconditioner set-ups)" if sim.mechanics is not None and sim.mechanics.keeps_pc else "")
+        + "; max open contacts "
         f"{max(ser['n_open_contacts'], default=0)}; peak memory {writer.peak_memory / 2**20:.0f} MiB (all ranks)")
     return EXIT_OK

@@ -5,9 +5,17 @@ equilibrium of the Hertz network (hertz_network.py) under each step's pore press
 SNES minimises the network's potential energy: it is the objective of the line search, so every
 Newton step lowers it.  An open contact that gapes wide is the opening itself, not a failure: it is
 recorded (``max_gap``, ``n_wide_open``) and warned about once (``mechanics.warn_gap``).
+
+With tangential springs the preconditioner (ML) costs more to build than its CG iterations, and
+the stiffness changes little from one Newton iteration or step to the next: it is kept while CG
+converges about as fast as after its build, and rebuilt at a step's first Newton iteration when
+the CG iterations grow (``solver.mech_pc_rebuild``, as the pressure solver's
+``solver.flow_pc_rebuild``).  The matrix it was built from is part of the run's state
+(checkpoints keep it), so a restart repeats the run.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
@@ -16,6 +24,7 @@ from petsc4py import PETSc
 from ..core.config import Config
 from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
 from ..grid.lattice import Lattice
+from .aij_values import _libpetsc
 from .chain_solver import ChainSolver
 from .hertz_network import HertzNetwork
 from .segment_search import SegmentSearch
@@ -50,6 +59,23 @@ def chain_subdomain(lat: Lattice) -> PETSc.IS:
     return PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
 
 
+def _lag_setter():
+    """``set(snes, lag)``: SNESSetLagPreconditioner of the libpetsc petsc4py runs on (petsc4py 3.18
+    does not wrap it), or None where that library cannot be reached (the preconditioner is then
+    rebuilt at every Newton iteration, as PETSc's default)."""
+    lib = _libpetsc()
+    if lib is None or not hasattr(lib, "SNESSetLagPreconditioner"):
+        return None
+    fn = lib.SNESSetLagPreconditioner
+    fn.restype = ctypes.c_int
+    int_type = ctypes.c_int64 if np.dtype(PETSc.IntType).itemsize == 8 else ctypes.c_int32
+
+    def set_lag(snes: PETSc.SNES, lag: int) -> None:
+        if fn(ctypes.c_void_p(snes.handle), int_type(lag)) != 0:
+            raise SolverError("mechanics SNES", 0, "SNESSetLagPreconditioner failed", f"lag {lag}")
+    return set_lag
+
+
 class MechanicsSolver:
     """One SNES (options prefix ``mech_``) for the node displacements, warm-started every step."""
 
@@ -69,6 +95,10 @@ class MechanicsSolver:
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
         self.snes.setFunction(self.network.formFunction, self.F)
         self.snes.setJacobian(self._jacobian, self.J)
+        # With tangential springs the preconditioner is kept across Newton iterations and steps,
+        # through SNES's preconditioner lag (set per iteration; petsc4py 3.18 lacks the call).
+        self._set_lag = _lag_setter() if net.shear and cfg.solver.mech_pc_rebuild != 0 else None
+        self.keeps_pc = self._set_lag is not None
         self.snes.setObjective(self.network.formObjective)
         # Without shear, a step length per chain segment (segment_search.py): the kink cure.
         self.segment_search = None if net.shear else SegmentSearch(lat, net, self.F)
@@ -100,6 +130,11 @@ class MechanicsSolver:
             else:
                 pc.setType(PETSc.PC.Type.BJACOBI)
                 defaults = {"sub_pc_type": "ilu"}
+            # Inexact Newton (Eisenstat-Walker): each linear solve only as accurate as the Newton
+            # step needs, not to 1e-10; the step still ends at solver.mech_atol.  At N = 1024 on
+            # 2 ranks 9 CG iterations per step instead of 31, for one Newton iteration more
+            # (docs/performance-notes.md, "The kept mechanics preconditioner").
+            defaults["snes_ksp_ew"] = "true"
         elif lat.comm.getSize() == 1:
             pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
             defaults = {"sub_pc_type": "ilu"}
@@ -124,6 +159,14 @@ class MechanicsSolver:
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
+        # The kept preconditioner (tangential springs only: the chain solves of kappa = 0 are exact
+        # for their own matrix and stay rebuilt at every Newton iteration).
+        self.pc_setups = 0                 #: preconditioner set-ups so far (kept preconditioner only)
+        self._pc_values = None             # CSR values of the matrix it was built from
+        self._pc_stale = False             # restored: build it from _pc_values before the next solve
+        self._rebuild = True
+        self._ref_its = 0.0
+        self._u_try = None
         self.max_gap = 0.0                 #: widest gap of an open contact of the last solve [m]
         self.n_wide_open = 0               #: open contacts gaping by more than mechanics.warn_gap l
         self.n_unbonded = 0                #: contacts without their tangential bond (after update_bonds)
@@ -134,7 +177,8 @@ class MechanicsSolver:
         self.network.destroy()
         if self.segment_search is not None:
             self.segment_search.destroy()
-        for obj in (self.snes, self.F) + ((self._chains,) if self._chains is not None else ()):
+        for obj in (self.snes, self.F) + ((self._chains,) if self._chains is not None else ()) + \
+                ((self._u_try,) if self._u_try is not None else ()):
             obj.destroy()
 
     def _jacobian(self, snes, X, J, P):
@@ -142,7 +186,57 @@ class MechanicsSolver:
         if self.chain_solver is not None:
             lower, centre, upper = self.network.slots
             self.chain_solver.set_rows(centre, lower, upper)
+        if self.keeps_pc:
+            if self._rebuild:
+                # SNES builds the preconditioner from this matrix once (lag -2), then keeps it (-1).
+                self._pc_values = self.network.pattern.values.copy()
+                self._rebuild = self._pc_stale = False
+                self.pc_setups += 1
+                self._set_lag(snes, -2)
+            else:
+                if self._pc_stale:
+                    self._setup_from_memory(snes.getKSP(), P)
+                self._set_lag(snes, -1)
         return True
+
+    def _setup_from_memory(self, ksp: PETSc.KSP, P: PETSc.Mat) -> None:
+        """The kept preconditioner of a restored state: built from the matrix it was built from in
+        the original run, then the current matrix put back."""
+        pattern = self.network.pattern
+        current = pattern.values.copy()
+        pattern.load(self._pc_values)
+        ksp.setOperators(P, P)
+        ksp.getPC().setReusePreconditioner(False)
+        ksp.setUp()
+        pattern.load(current)
+        self._pc_stale = False
+
+    def memory(self) -> dict:
+        """What, besides the state, decides how the mechanics goes on: the matrix the kept
+        preconditioner was built from (CSR values, None if none) and the rebuild policy's state."""
+        return {"pc_values": self._pc_values, "rebuild": self._rebuild, "ref_its": self._ref_its,
+                "pc_setups": self.pc_setups}
+
+    def restore_memory(self, memory: dict) -> None:
+        """Continue as a solver with ``memory`` would: the kept preconditioner is built again from
+        its matrix before the next solve."""
+        if not self.keeps_pc:
+            return
+        self._pc_values = memory["pc_values"]
+        self._rebuild = bool(memory["rebuild"]) or self._pc_values is None
+        self._ref_its = float(memory["ref_its"])
+        self.pc_setups = int(memory["pc_setups"])
+        self._pc_stale = self._pc_values is not None
+
+    def _schedule_rebuild(self, rebuilt: bool) -> None:
+        """Rebuild policy (``solver.mech_pc_rebuild`` = g), on the CG iterations per Newton
+        iteration of the step just solved: if they exceed ``max(g ref, ref + 3)``, ``ref`` being
+        the fewest since the last rebuild, the next step rebuilds the preconditioner at its first
+        Newton iteration.  Iteration counts only, so a run and its restart decide alike."""
+        per = self.ksp_iterations / max(self.iterations, 1)
+        self._ref_its = per if rebuilt else min(self._ref_its, per)
+        g = self.cfg.solver.mech_pc_rebuild
+        self._rebuild = per > max(g * self._ref_its, self._ref_its + 3)
 
     # ------------------------------------------------------------ one step
     def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec, bond=None, ref=None) -> None:
@@ -153,19 +247,27 @@ class MechanicsSolver:
         if self.chain_solver is not None:
             self.chain_solver.step = step
         self.u = u
-        lat = self.lat
         self.network.set_pressure(p)
         self.network.set_bonds(bond, ref)
-        self.network.set_start(u)
-        with self.options.inserted(), _EV_SNES:
-            try:
-                self.snes.solve(None, self.u)
-            except PETSc.Error as exc:           # e.g. -mech_sub_pc_type typo, read at set-up
-                raise solve_failed("mechanics SNES", step, exc, lat.mpi) from None
+        setups = self.pc_setups
+        if self.keeps_pc:
+            if self._u_try is None:
+                self._u_try = u.duplicate()
+            u.copy(self._u_try)                    # the warm start, for a retry
+        self._solve_from(u)
         reason = self.snes.getConvergedReason()
+        if reason < 0 and self.keeps_pc and self.pc_setups == setups:
+            # A preconditioner built from an older matrix may no longer fit: rebuild it and start
+            # again from the same warm start before calling the step failed.
+            self._u_try.copy(u)
+            self._rebuild = True
+            self._solve_from(u)
+            reason = self.snes.getConvergedReason()
         its = self.snes.getIterationNumber()
         self.iterations = its
         self.ksp_iterations = self.snes.getLinearSolveIterations()
+        if self.keeps_pc:
+            self._schedule_rebuild(self.pc_setups > setups)
         if reason < 0:
             raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
@@ -174,6 +276,15 @@ class MechanicsSolver:
             raise SolverError("mechanics SNES", step, "contraction not finite",
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
         self.max_gap = max(gap, 0.0)
+
+    def _solve_from(self, u: PETSc.Vec) -> None:
+        """One SNES solve from the warm start ``u`` (its energy measured from there)."""
+        self.network.set_start(u)
+        with self.options.inserted(), _EV_SNES:
+            try:
+                self.snes.solve(None, u)
+            except PETSc.Error as exc:           # e.g. -mech_sub_pc_type typo, read at set-up
+                raise solve_failed("mechanics SNES", self.step, exc, self.lat.mpi) from None
 
     def update_bonds(self, u: PETSc.Vec, bond: PETSc.Vec, ref: PETSc.Vec) -> None:
         """Before a solve: the bonds and references from the contacts at ``u``, the last step's

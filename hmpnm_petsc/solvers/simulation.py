@@ -173,6 +173,7 @@ class Simulation:
             getattr(self.state, name).copy(self._kept[name])
         self._kept_scalars = {name: getattr(self.state, name) for name in self._KEPT_SCALARS}
         self._kept_flow = self.flow.memory()
+        self._kept_mech = self.mechanics.memory() if self.mechanics is not None else None
 
     def restore_step_start(self) -> None:
         """Back to the state at the start of the step being taken (after a solver failure)."""
@@ -185,6 +186,8 @@ class Simulation:
         # The solver's memory too: a checkpoint of this state must restart as the run would have
         # gone on from it (the failed step may have rebuilt the preconditioner).
         self.flow.restore_memory(self._kept_flow)
+        if self._kept_mech is not None:
+            self.mechanics.restore_memory(self._kept_mech)
 
     def _advance(self, s, res) -> bool:
         """Time step and saturation update (docs/model.md section 4); advances the clock.  True if a pore filled."""
