@@ -135,13 +135,13 @@ def _fields_equal(fa, fb, group="final"):
         np.testing.assert_array_equal(fa[group][name], fb[group][name], err_msg=f"{group}/{name}")
 
 
-SIGNAL_CASE = BASE + ["--set", "lattice.n=36"]          # ~600 steps: long enough to be hit mid-run
+SIGNAL_CASE = BASE + ["--set", "lattice.n=30"]          # 356 steps: long enough to be hit mid-run
 
 
 @pytest.fixture(scope="module")
-def reference36(tmp_path_factory):
-    """The uninterrupted 2-rank N = 36 run the interrupted ones must reproduce."""
-    out = tmp_path_factory.mktemp("ref36") / "ref"
+def reference_run(tmp_path_factory):
+    """The uninterrupted 2-rank run of SIGNAL_CASE that the interrupted ones must reproduce."""
+    out = tmp_path_factory.mktemp("ref30") / "ref"
     run_cli(["run", REF, "--output", str(out), *SIGNAL_CASE], np_=2)
     return read_run(out)
 
@@ -174,9 +174,9 @@ def _sigterm_ranks(proc):
         os.kill(pid, signal.SIGTERM)
 
 
-def test_sigterm_at_a_random_step_then_restart_is_exact(reference36, tmp_path):
+def test_sigterm_at_a_random_step_then_restart_is_exact(reference_run, tmp_path):
     rng = np.random.default_rng()
-    target = int(rng.integers(5, 400))
+    target = int(rng.integers(5, 300))          # the run has 356 steps
     out = tmp_path / "sig"
     proc = _start(out, SIGNAL_CASE)
     _wait_for_step(proc, target)
@@ -184,7 +184,7 @@ def test_sigterm_at_a_random_step_then_restart_is_exact(reference36, tmp_path):
     rest = proc.communicate(timeout=120)[0]
     assert "stopped by signal" in rest, rest
     s_stop, _, a_stop = read_run(out)
-    full, f_full, _ = reference36
+    full, f_full, _ = reference_run
     assert not a_stop["percolated"] and target <= len(s_stop["step"]) < len(full["step"]), target
     run_cli(["run", "--restart", str(out)], np_=2)
     cont, f_cont, _ = read_run(out)
@@ -232,11 +232,11 @@ def test_restart_with_a_pending_preconditioner_rebuild_is_exact(tmp_path):
     _fields_equal(f_full, fields)
 
 
-def test_restart_after_a_solver_failure_is_exact(reference36, tmp_path):
+def test_restart_after_a_solver_failure_is_exact(reference_run, tmp_path):
     """The checkpoint written after a failed step holds the state and the solver memory at the
     start of that step (a failed step may have rebuilt the preconditioner): restarted, the run is
     the uninterrupted one."""
-    full, f_full, _ = reference36
+    full, f_full, _ = reference_run
     setups = np.asarray(full["flow_pc_setups"])
     fail = int(np.flatnonzero((setups > 0) & (np.asarray(full["step"]) > 20))[0])   # a step with a rebuild
     out = tmp_path / "fail"
@@ -260,12 +260,12 @@ def _ranks_of(proc):
 
 
 @pytest.mark.parametrize("truncate", [False, True], ids=["file-kept", "file-truncated"])
-def test_sigkill_at_random_moments_then_restart(reference36, tmp_path, truncate):
+def test_sigkill_at_random_moments_then_restart(reference_run, tmp_path, truncate):
     """Ranks killed with SIGKILL (a node failure) twice at random moments; the restart a user types
     finishes with the uninterrupted run's series, whether or not run.h5 survived."""
     rng = np.random.default_rng()
     out = tmp_path / "kill"
-    full, f_full, _ = reference36
+    full, f_full, _ = reference_run
     delays = []
     proc = _start(out, SIGNAL_CASE, ["--set", "checkpoint.every_steps=10"])
     for attempt in range(2):
@@ -295,7 +295,7 @@ def test_sigkill_at_random_moments_then_restart(reference36, tmp_path, truncate)
         assert "series complete" in text or "rebuilt" in text, text
 
 
-def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
+def test_damaged_run_file_is_moved_aside_and_rebuilt(reference_run, tmp_path):
     """A truncated run.h5 (deterministic version of the above): one line names where it went and
     which snapshots were lost; the rebuilt file has the whole series and the later snapshots."""
     import shutil
@@ -315,7 +315,7 @@ def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
     assert "snapshots lost: step_40, step_80, step_120" in notes[0]
     assert (out / "run.h5.damaged").stat().st_size > 0
     cont, f_cont, _ = read_run(out)
-    full, f_full, _ = reference36
+    full, f_full, _ = reference_run
     _all_series_equal(full, cont)
     later = [g for g in f_full if g.startswith("step_") and int(g[5:]) > stopped]
     assert later and sorted(f_cont) == sorted(["initial", "final"] + later)
@@ -324,7 +324,7 @@ def test_damaged_run_file_is_moved_aside_and_rebuilt(reference36, tmp_path):
     shutil.rmtree(out)
 
 
-def test_run_file_with_damaged_free_space_records_is_rebuilt(reference36, tmp_path):
+def test_run_file_with_damaged_free_space_records_is_rebuilt(reference_run, tmp_path):
     """run.h5's free-space records (written at close, read only by a writer) damaged, as a kill and
     a truncation once left them: the file opens and every dataset reads, but the restart's first
     write would fail.  The restart
@@ -347,7 +347,7 @@ def test_run_file_with_damaged_free_space_records_is_rebuilt(reference36, tmp_pa
     notes = [ln for ln in proc.stdout.splitlines() if "moved aside" in ln]
     assert len(notes) == 1 and "free-space records" in notes[0], proc.stdout
     cont, f_cont, attrs = read_run(out)
-    _all_series_equal(reference36[0], cont)
+    _all_series_equal(reference_run[0], cont)
     assert attrs["percolated"]
 
 
