@@ -277,6 +277,10 @@ def test_bonds_across_ranks_and_restarts(tmp_path):
         for key in ("p_in", "time", "saturation", "max_displacement", "max_gap", "n_unbonded", "n_open_contacts"):
             if exact:
                 np.testing.assert_array_equal(s[key], one[key], err_msg=f"{other} {key}")
+            elif key in ("max_displacement", "max_gap"):
+                # To the Newton tolerance (rms force 1e-8 F(h0)): 1e-8 grain spacings.
+                np.testing.assert_allclose(s[key], one[key], rtol=0, atol=1e-8 * 2 * Config.load(None).a,
+                                           err_msg=f"{other} {key}")
             else:
                 np.testing.assert_allclose(s[key], one[key], rtol=1e-6, atol=1e-12, err_msg=f"{other} {key}")
         if exact:

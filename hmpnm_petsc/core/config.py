@@ -88,7 +88,8 @@ class SolverConfig:
                                     #: of the subdomain boundary) or "asm" (whole chains copied to one rank each); 1 rank: exact ILU(0)
     mech_pc_rebuild: float = 1.2    #: with tangential springs (mechanics.shear_ratio > 0): rebuild the kept mechanics
                                     #: preconditioner at the next step when a step needs this factor more CG iterations per
-                                    #: Newton iteration (and 3 more) than the fewest since the last rebuild; 0 = every Newton iteration
+                                    #: Newton iteration (and 3 more) than the fewest since the last rebuild (and once more for a
+                                    #: solve that failed with the kept one); 0 = every Newton iteration
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import ctypes
 import math
 
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from ..core.config import Config
@@ -96,9 +97,20 @@ class MechanicsSolver:
         self.snes.setFunction(self.network.formFunction, self.F)
         self.snes.setJacobian(self._jacobian, self.J)
         # With tangential springs the preconditioner is kept across Newton iterations and steps,
-        # through SNES's preconditioner lag (set per iteration; petsc4py 3.18 lacks the call).
+        # through SNES's preconditioner lag (set per iteration; petsc4py 3.18 lacks the call).  The
+        # chain solves of kappa = 0 are exact for their own matrix and stay rebuilt every iteration.
         self._set_lag = _lag_setter() if net.shear and cfg.solver.mech_pc_rebuild != 0 else None
-        self.keeps_pc = self._set_lag is not None
+        # Every rank decides alike (the retry, the set-up from memory and the checkpoint's blocks are
+        # collective), even if one could not reach libpetsc.
+        self.keeps_pc = bool(lat.mpi.allreduce(self._set_lag is not None, op=MPI.LAND))
+        if not self.keeps_pc:
+            self._set_lag = None
+        self.pc_setups = 0                 #: preconditioner set-ups so far (kept preconditioner only)
+        self._pc_values = None             # CSR values of the matrix it was built from
+        self._pc_stale = False             # restored: build it from _pc_values before the next solve
+        self._rebuild = True
+        self._ref_its = 0.0
+        self._u_try = None                 # the warm start of a solve, for its retry
         self.snes.setObjective(self.network.formObjective)
         # Without shear, a step length per chain segment (segment_search.py): the kink cure.
         self.segment_search = None if net.shear else SegmentSearch(lat, net, self.F)
@@ -159,14 +171,6 @@ class MechanicsSolver:
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
-        # The kept preconditioner (tangential springs only: the chain solves of kappa = 0 are exact
-        # for their own matrix and stay rebuilt at every Newton iteration).
-        self.pc_setups = 0                 #: preconditioner set-ups so far (kept preconditioner only)
-        self._pc_values = None             # CSR values of the matrix it was built from
-        self._pc_stale = False             # restored: build it from _pc_values before the next solve
-        self._rebuild = True
-        self._ref_its = 0.0
-        self._u_try = None
         self.max_gap = 0.0                 #: widest gap of an open contact of the last solve [m]
         self.n_wide_open = 0               #: open contacts gaping by more than mechanics.warn_gap l
         self.n_unbonded = 0                #: contacts without their tangential bond (after update_bonds)
@@ -232,8 +236,12 @@ class MechanicsSolver:
         """Rebuild policy (``solver.mech_pc_rebuild`` = g), on the CG iterations per Newton
         iteration of the step just solved: if they exceed ``max(g ref, ref + 3)``, ``ref`` being
         the fewest since the last rebuild, the next step rebuilds the preconditioner at its first
-        Newton iteration.  Iteration counts only, so a run and its restart decide alike."""
-        per = self.ksp_iterations / max(self.iterations, 1)
+        Newton iteration.  Iteration counts only, so a run and its restart decide alike.  A solve
+        that converged at its start (no Newton iteration, no Jacobian) tells nothing and changes
+        nothing: a pending rebuild stays pending."""
+        if self.iterations == 0:
+            return
+        per = self.ksp_iterations / self.iterations
         self._ref_its = per if rebuilt else min(self._ref_its, per)
         g = self.cfg.solver.mech_pc_rebuild
         self._rebuild = per > max(g * self._ref_its, self._ref_its + 3)
