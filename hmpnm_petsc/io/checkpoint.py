@@ -299,7 +299,8 @@ def check_compatible(ckpt_cfg: Config, cfg: Config, path: str) -> None:
 
 def load_state(path: str, lat, state) -> dict:
     """Fill ``state`` (a fresh State on ``lat``) from checkpoint ``path``; return the series, the
-    wall time and the pressure solver's memory (None for a version 1 checkpoint)."""
+    wall time, the pressure solver's memory (None for a version 1 checkpoint) and the mechanics
+    solver's (None where it kept no preconditioner)."""
     with h5py.File(path, "r", locking=False) as h5:
         version = int(h5.attrs["checkpoint_version"])
     now, initial = _aperture_names(version, lat.dim)
@@ -339,16 +340,14 @@ def load_state(path: str, lat, state) -> dict:
                       "pc_setups": int(a["flow_pc_setups_total"]), "has_pc": bool(a["flow_has_pc"]),
                       "has_last_full": "solver/flow_last_full" in h5,
                       "long": h5["solver/flow_pc_long"][:] if "solver/flow_pc_long" in h5 else None}
-    if memory is not None:
-        names = [k for k, has in (("flow_last_full", memory["has_last_full"]),
-                                  ("flow_pc_matrix", memory["has_pc"])) if has]
-        memory.update(read_blocks(path, "solver", {k: lat.pore_ranges for k in names}))
-    with h5py.File(path, "r", locking=False) as h5:
-        a = h5.attrs
         mech = None
         if "mech_rebuild" in a:          # a run with the kept mechanics preconditioner
             mech = {"rebuild": bool(a["mech_rebuild"]), "ref_its": float(a["mech_ref_its"]),
                     "pc_setups": int(a["mech_pc_setups_total"]), "has_pc": bool(a["mech_has_pc"])}
+    if memory is not None:
+        names = [k for k, has in (("flow_last_full", memory["has_last_full"]),
+                                  ("flow_pc_matrix", memory["has_pc"])) if has]
+        memory.update(read_blocks(path, "solver", {k: lat.pore_ranges for k in names}))
     if mech is not None and mech["has_pc"]:
         mech.update(read_blocks(path, "solver", {"mech_pc_matrix": lat.node_ranges}))
     return {"series": series, "wall_time": wall, "flow_memory": memory, "mech_memory": mech, "flags": flags}

@@ -170,7 +170,7 @@ class PressureSolver:
         # reached the outlet.
         _, (filled, breakthrough) = lat.combined(
             maxima=[lat.owned(new).any(), (lat.outlet & full).any()])
-        open_ = tuple(f > 0 for f in driving(self._predict(p_guess, full, new) if filled else p_guess))
+        open_ = tuple(f > 0 for f in driving(self._predict(p_guess, new) if filled else p_guess))
         self._last_full = full
         search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving)
         found = search.run(open_, breakthrough=bool(breakthrough))
@@ -216,7 +216,7 @@ class PressureSolver:
         return local
 
     # ------------------------------------------------------------ helpers
-    def _predict(self, p_guess, full, new):
+    def _predict(self, p_guess, new):
         """Pressure for guessing the open set: the previous solution, except that a pore filled
         since the previous solve takes the highest pressure of its full neighbours.  Once full it
         is joined to them by a throat without capillary barrier, so its pressure rises to theirs;
