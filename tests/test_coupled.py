@@ -131,3 +131,25 @@ def test_batched_step_rank_invariant(tmp_path):
     np.testing.assert_array_equal(a["n_full"], b["n_full"])
     np.testing.assert_allclose(b["p_in"], a["p_in"], rtol=1e-7)
     np.testing.assert_allclose(b["time"], a["time"], rtol=1e-7)
+
+
+@pytest.mark.mpi
+def test_capped_batched_step_fills_at_most_k_pores(tmp_path):
+    """docs/model.md section 4, the capped batched step: no step fills more than run.batch_max_pores
+    pores (theta alone fills more here), the volume balance stays exact, 1 and 2 ranks fill the same
+    pores in the same steps, and a cap that never acts leaves the run bit for bit as it was."""
+    case = ["lattice.n=24", "lattice.seed=2", "run.step_rule=batched", "run.batch_fraction=0.3"]
+    free, _, _ = small_case(tmp_path, "free", case, np_=1)
+    idle, _, _ = small_case(tmp_path, "idle", case + ["run.batch_max_pores=100000"], np_=1)
+    one, _, attrs = small_case(tmp_path, "k1", case + ["run.batch_max_pores=3"], np_=1)
+    two, _, _ = small_case(tmp_path, "k2", case + ["run.batch_max_pores=3"], np_=2)
+    assert np.diff(free["n_full"]).max() > 3
+    assert np.diff(one["n_full"]).max() <= 3
+    assert len(one["step"]) > len(free["step"])
+    cfg = Config.from_toml(attrs["config"])
+    np.testing.assert_allclose(one["invaded_volume"], 4 * cfg.pore_volume + cfg.injection.rate * one["time"],
+                               rtol=1e-9, atol=0)
+    np.testing.assert_array_equal(two["n_full"], one["n_full"])
+    np.testing.assert_allclose(two["p_in"], one["p_in"], rtol=1e-7)
+    for key in ("n_full", "p_in", "time", "max_displacement"):
+        np.testing.assert_array_equal(idle[key], free[key])

@@ -46,8 +46,8 @@ def test_fixed_pattern_fill_matches_dense():
 def _spd_known(mat):
     """MatIsSPDKnown (which petsc4py 3.18 does not wrap): (set, flag)."""
     import ctypes
-    from hmpnm_petsc.solvers.aij_values import _libpetsc
-    lib = _libpetsc()
+    from hmpnm_petsc.solvers.libpetsc import libpetsc
+    lib = libpetsc()
     known, flag = ctypes.c_int(0), ctypes.c_int(0)       # PetscBool is an int-sized enum
     assert lib.MatIsSPDKnown(ctypes.c_void_p(mat.handle), ctypes.byref(known), ctypes.byref(flag)) == 0
     return bool(known.value), bool(flag.value)

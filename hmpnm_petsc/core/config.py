@@ -66,6 +66,7 @@ class RunConfig:
     stop_at_percolation: bool = True    #: stop when the invading fluid reaches the outlet (docs/model.md section 6); false: inject on after breakthrough
     step_rule: str = "event"        #: "event": one pore fills per step; "batched": many (docs/model.md section 4)
     batch_fraction: float = 0.1     #: batched step: dt = fill time of the pore at this rank among the filling
+    batch_max_pores: int = 0        #: batched step: fill at most this many pores per step (bounded work per step); 0 = no cap
     walltime: str = ""              #: "HH:MM:SS": checkpoint and exit (code 4) before this wall time
     watchdog_seconds: float = 600.0  #: end a job stalled this long in one phase of a step (and watchdog_factor x its longest so far); 0 = no watchdog
     watchdog_factor: float = 20.0   #: a phase (a step, an output write, a checkpoint) may last this many times its longest so far
@@ -317,6 +318,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.run.end_volume >= 0, "run.end_volume", "must be >= 0")
     need(cfg.run.step_rule in ("event", "batched"), "run.step_rule", "must be 'event' or 'batched'")
     need(0 <= cfg.run.batch_fraction <= 1, "run.batch_fraction", "must be in [0, 1]")
+    need(cfg.run.batch_max_pores >= 0, "run.batch_max_pores", "must be >= 0 (0: no cap)")
     need(0 < cfg.run.ds_max <= 1, "run.ds_max", "must be in (0, 1]")
     try:
         parse_walltime(cfg.run.walltime)

@@ -48,9 +48,12 @@ def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float 
     return dt, filled
 
 
-def batched_threshold(lat: Lattice, s, inflow, theta: float) -> float:
+def batched_threshold(lat: Lattice, s, inflow, theta: float, max_pores: int = 0) -> float:
     """The batched step's fill-time threshold [s]: the fill time of the pore at relative rank
-    ``theta`` (0 = the first to fill, 1 = the last) among all pores that are filling.
+    ``theta`` (0 = the first to fill, 1 = the last) among all pores that are filling, or that of
+    the ``max_pores``-th to fill when that comes first (0: no cap).  The cap bounds the pores filled
+    in one step, and with them the throats the next pressure solve must settle, whatever the
+    length of the front (docs/model.md section 4).
 
     The fill times of the filling pores (the invasion front, not a global field) are gathered on
     every rank and sorted, so the choice is the same on any number of ranks.
@@ -60,7 +63,10 @@ def batched_threshold(lat: Lattice, s, inflow, theta: float) -> float:
     everything = np.sort(np.concatenate(lat.mpi.allgather(local)))
     if everything.size == 0:
         return np.inf
-    return float(everything[int(np.floor(theta * (everything.size - 1)))])
+    rank = int(np.floor(theta * (everything.size - 1)))
+    if max_pores > 0:
+        rank = min(rank, max_pores - 1)
+    return float(everything[rank])
 
 
 def fill_batch(lat: Lattice, s, inflow, threshold: float) -> tuple[float, int]:

@@ -23,30 +23,11 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from .libpetsc import libpetsc as _libpetsc
+
 _MIN = MPI.MIN
 _CHUNK = 1 << 16                  # entries per np.compress call
 _MIN_RUN = 256                    # mean run length from which runs are copied as slices
-
-_LIB = None
-
-
-def _libpetsc():
-    """The libpetsc this process has loaded (the one petsc4py links), or None."""
-    global _LIB
-    if _LIB is None:
-        _LIB = False
-        try:
-            with open("/proc/self/maps") as maps:
-                paths = [line.split()[-1] for line in maps if "/libpetsc" in line and ".so" in line]
-            if paths:
-                lib = ctypes.CDLL(paths[0])
-                for name in ("MatMPIAIJGetSeqAIJ", "MatSeqAIJGetArray", "MatSeqAIJRestoreArray", "MatGetInfo"):
-                    getattr(lib, name).restype = ctypes.c_int
-                _LIB = lib
-        except (OSError, AttributeError):
-            _LIB = False
-    return _LIB or None
-
 
 class AIJValues:
     """Direct writes of CSR ``values`` (pattern order: rows in order, columns increasing) into the

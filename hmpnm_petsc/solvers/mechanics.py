@@ -15,7 +15,6 @@ the CG iterations grow (``solver.mech_pc_rebuild``, as the pressure solver's
 """
 from __future__ import annotations
 
-import ctypes
 import math
 
 import numpy as np
@@ -25,8 +24,8 @@ from petsc4py import PETSc
 from ..core.config import Config
 from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
 from ..grid.lattice import Lattice
-from .aij_values import _libpetsc
 from .chain_solver import ChainSolver
+from .libpetsc import snes_lag_setter
 from .hertz_network import HertzNetwork
 from .segment_search import SegmentSearch
 from .solver_options import SolverOptions
@@ -60,23 +59,6 @@ def chain_subdomain(lat: Lattice) -> PETSc.IS:
     return PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
 
 
-def _lag_setter():
-    """``set(snes, lag)``: SNESSetLagPreconditioner of the libpetsc petsc4py runs on (petsc4py 3.18
-    does not wrap it), or None where that library cannot be reached (the preconditioner is then
-    rebuilt at every Newton iteration, as PETSc's default)."""
-    lib = _libpetsc()
-    if lib is None or not hasattr(lib, "SNESSetLagPreconditioner"):
-        return None
-    fn = lib.SNESSetLagPreconditioner
-    fn.restype = ctypes.c_int
-    int_type = ctypes.c_int64 if np.dtype(PETSc.IntType).itemsize == 8 else ctypes.c_int32
-
-    def set_lag(snes: PETSc.SNES, lag: int) -> None:
-        if fn(ctypes.c_void_p(snes.handle), int_type(lag)) != 0:
-            raise SolverError("mechanics SNES", 0, "SNESSetLagPreconditioner failed", f"lag {lag}")
-    return set_lag
-
-
 class MechanicsSolver:
     """One SNES (options prefix ``mech_``) for the node displacements, warm-started every step."""
 
@@ -99,7 +81,7 @@ class MechanicsSolver:
         # With tangential springs the preconditioner is kept across Newton iterations and steps,
         # through SNES's preconditioner lag (set per iteration; petsc4py 3.18 lacks the call).  The
         # chain solves of kappa = 0 are exact for their own matrix and stay rebuilt every iteration.
-        self._set_lag = _lag_setter() if net.shear and cfg.solver.mech_pc_rebuild != 0 else None
+        self._set_lag = snes_lag_setter("mechanics SNES") if net.shear and cfg.solver.mech_pc_rebuild != 0 else None
         # Every rank decides alike (the retry, the set-up from memory and the checkpoint's blocks are
         # collective), even if one could not reach libpetsc.
         self.keeps_pc = bool(lat.mpi.allreduce(self._set_lag is not None, op=MPI.LAND))
@@ -196,11 +178,11 @@ class MechanicsSolver:
                 self._pc_values = self.network.pattern.values.copy()
                 self._rebuild = self._pc_stale = False
                 self.pc_setups += 1
-                self._set_lag(snes, -2)
+                self._set_lag(snes, -2, self.step)
             else:
                 if self._pc_stale:
                     self._setup_from_memory(snes.getKSP(), P)
-                self._set_lag(snes, -1)
+                self._set_lag(snes, -1, self.step)
         return True
 
     def _setup_from_memory(self, ksp: PETSc.KSP, P: PETSc.Mat) -> None:

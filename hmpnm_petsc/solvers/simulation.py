@@ -202,7 +202,7 @@ class Simulation:
         any_filled = filled >= 0
         batch = run.step_rule == "batched" and any_filled
         if batch:
-            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction)
+            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction, run.batch_max_pores)
             batch = self._cap_to_end(threshold, 0)[0] == threshold    # no end time/volume inside it
         if batch:
             placed, n_filled = fill_batch(lat, s, res.inflow, threshold)
