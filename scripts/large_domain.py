@@ -36,12 +36,18 @@ def percolated(directory) -> bool:
         return False
 
 
-def run(n: int, np_: int, work: str, first_part: str | None) -> dict:
+def name(n: int, kappa: float = 0.0) -> str:
+    """The run's name (work folder ``WORK/NAME``, record ``docs/records/large_NAME``): ``nN``, and
+    ``nN_kappaK`` with tangential springs (mechanics.shear_ratio = K)."""
+    return f"n{n}" if kappa == 0 else f"n{n}_kappa{kappa:g}"
+
+
+def run(n: int, np_: int, work: str, first_part: str | None, kappa: float = 0.0) -> dict:
     """Run (or continue) the N x N case to percolation; returns the parts' exit codes and times."""
-    directory = os.path.join(work, f"n{n}")
+    directory = os.path.join(work, name(n, kappa))
     parts = []
     case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched", "--set", "output.progress_seconds=60",
-            "--set", "checkpoint.every_seconds=600"]
+            "--set", "checkpoint.every_seconds=600"] + (["--set", f"mechanics.shear_ratio={kappa:g}"] if kappa else [])
     while not percolated(directory):
         started = os.path.isdir(os.path.join(directory, "checkpoints"))
         args = ["--restart", directory] if started else [os.path.join(ROOT, "runs", "reference.toml"),
@@ -51,23 +57,23 @@ def run(n: int, np_: int, work: str, first_part: str | None) -> dict:
         cmd = cli_cmd(np_, "run", *args)
         log(f"N = {n}: {' '.join(cmd[len(MPIRUN):])}")
         t = time.perf_counter()
-        with open(os.path.join(work, f"n{n}.log"), "a") as fh:
+        with open(os.path.join(work, f"{name(n, kappa)}.log"), "a") as fh:
             code = run_cmd(cmd, stdout=fh, stderr=subprocess.STDOUT).returncode
         parts.append({"exit": code, "seconds": time.perf_counter() - t})
         log(f"N = {n}: exit {code} after {parts[-1]['seconds']:.0f} s")
         if code not in (0, 4):
-            sys.exit(f"N = {n} failed (exit {code}); see {work}/n{n}.log")
+            sys.exit(f"N = {n} failed (exit {code}); see {work}/{name(n, kappa)}.log")
     return {"directory": directory, "parts": parts}
 
 
 # ------------------------------------------------------------------------------------ reading
-def load(work: str, n: int, records: str) -> dict | None:
+def load(work: str, n: int, records: str, kappa: float = 0.0) -> dict | None:
     """The N x N run: from the work folder when it percolated there (its record in ``records`` is
     then rewritten from it), else from its committed record (docs/records/large_nN, _records.py),
     else None."""
-    directory, record = os.path.join(work, f"n{n}"), os.path.join(records, f"large_n{n}")
+    directory, record = os.path.join(work, name(n, kappa)), os.path.join(records, f"large_{name(n, kappa)}")
     if percolated(directory):
-        run = run_with_sizes(directory, parts_of(os.path.join(work, f"n{n}.log")))
+        run = run_with_sizes(directory, parts_of(os.path.join(work, f"{name(n, kappa)}.log")))
         write_record(run, record, source=f"scripts/large_domain.py, run directory {directory}")
         log(f"N = {n}: from {directory}; record {os.path.relpath(record, ROOT)} written")
         return run
@@ -195,6 +201,97 @@ def size_figure(runs: dict, out: str) -> str:
     return p
 
 
+def plus_index(disp) -> float:
+    """How much the displacement follows the two lattice axes through the inlet (the "+" of
+    independent chains): mean |u| of the nodes within 2 spacings of either axis over that of the
+    other nodes, both at distances N/8 to 3N/8 from the centre.  1 for a radially symmetric field."""
+    m = disp.shape[0] - 1                                   # nodes 0..N per axis
+    c = np.arange(m + 1) - m / 2.0
+    x, y = np.meshgrid(c, c, indexing="xy")
+    r = np.hypot(x, y)
+    ring = (r >= m / 8) & (r <= 3 * m / 8)
+    near = (np.abs(x) <= 2) | (np.abs(y) <= 2)
+    u = np.hypot(disp[..., 0], disp[..., 1])
+    return float(u[ring & near].mean() / u[ring & ~near].mean())
+
+
+def shear_figure(runs: dict, n: int, out: str) -> str:
+    """|u| at percolation without and with tangential springs (one colour scale), and P_in."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4), layout="constrained")
+    l, mm = 2 * A, 1e3
+    L = n * l * mm
+    mags = {k: np.hypot(r["final"]["displacement"][..., 0], r["final"]["displacement"][..., 1]).astype(float) * mm
+            for k, r in runs.items()}
+    top = max(float(v.max()) for v in mags.values())
+    for ax, (k, umag) in zip(axes, sorted(mags.items())):
+        im = ax.imshow(umag, origin="lower", extent=(0, L, 0, L), cmap="magma", vmin=0, vmax=top)
+        ax.set_title(f"kappa = {k:g}: |u| at percolation (max {umag.max():.2f} mm)", fontsize=9)
+        ax.set_xlabel("x [mm]")
+        ax.set_ylabel("y [mm]")
+    fig.colorbar(im, ax=axes[:2], label="|u| [mm]")
+    for k, r in sorted(runs.items()):
+        s = r["series"]
+        axes[2].plot(s["time"] * r["config"]["injection"]["rate"] * 1e6, s["p_in"], lw=0.6, label=f"kappa = {k:g}")
+    axes[2].set_xlabel("injected volume [cm^3]")
+    axes[2].set_ylabel("P_in [Pa]")
+    axes[2].legend(fontsize=8)
+    axes[2].grid(alpha=0.3, lw=0.5)
+    p = os.path.join(out, f"large_n{n}_kappa.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def shear_section(runs: dict, n: int, figure: str) -> list[str]:
+    """The N x N run with tangential springs beside the one without (docs/model.md section 14)."""
+    rows = []
+    for k, r in sorted(runs.items()):
+        s = r["series"]
+        u = r["final"]["displacement"].astype(float)
+        wall = float(s["wall_time"][-1])
+        rows.append([f"{k:g}", len(s["step"]), f"{wall / 60:.1f} min", f"{s['saturation'][-1]:.4f}",
+                     f"{s['p_in'][-1]:.1f}", f"{s['max_displacement'].max() * 1e3:.3f} mm = "
+                     f"{s['max_displacement'].max() / (2 * A):.2f} l", f"{plus_index(u):.2f}",
+                     f"{np.mean(s['mech_iterations']):.2f}", f"{np.mean(s['mech_ksp_iterations']):.1f}",
+                     int(np.max(s["n_open_contacts"])), int(np.max(s.get("n_unbonded", [0])))])
+    k1 = max(runs)
+    lines = [f"## Tangential springs: kappa = {k1:g} beside kappa = 0 at N = {n}", "",
+             f"The same {n} x {n} run (the reference physics, batched step, seed 1, 2 ranks) without tangential "
+             f"springs (the independent chains of the paper's model) and with them at kappa = {k1:g} "
+             "(`mechanics.shear_ratio`, k_t = kappa K(h0); kappa = 1 is the isotropic plane of docs/model.md "
+             "section 14). "
+             "The \"+\" index is the mean |u| of the nodes within 2 spacings of the two lattice axes through the "
+             "inlet over that of the other nodes, both N/8 to 3N/8 from the centre (`plus_index`): 1 for a "
+             "radially symmetric field.", "",
+             *markdown_table(["kappa", "steps", "wall time", "saturation at percolation", "P_in at percolation [Pa]",
+                              "largest displacement", "\"+\" index", "Newton its per step", "mechanics KSP its per step",
+                              "max open contacts", "max unbonded contacts"], rows),
+             "", f"![kappa = 0 and 1]({figure})", ""]
+    (_, r0), (_, r1) = sorted(runs.items())[:2]
+    p0, p1 = plus_index(r0["final"]["displacement"].astype(float)), plus_index(r1["final"]["displacement"].astype(float))
+    u0, u1 = r0["series"]["max_displacement"].max(), r1["series"]["max_displacement"].max()
+    lines += [f"With tangential springs a pressurised grain pushes on all its neighbours, not only on its two "
+              f"chains: the \"+\" index goes from {p0:.2f} to {p1:.2f} and the largest displacement from "
+              f"{u0 * 1e3:.3f} to {u1 * 1e3:.3f} mm (x{u1 / u0:.2f}). P_in at percolation: "
+              f"{r0['series']['p_in'][-1]:.1f} -> {r1['series']['p_in'][-1]:.1f} Pa; saturation "
+              f"{r0['series']['saturation'][-1]:.4f} -> {r1['series']['saturation'][-1]:.4f}.", ""]
+    return lines
+
+
+def splice_shear_section(doc: str, section: list[str]) -> list[str]:
+    """The document as it stands with its tangential-spring section written (again): in place of
+    the old one, else before "## What changes with size", else at the end."""
+    with open(doc) as fh:
+        old = fh.read().splitlines()
+    start = next((i for i, line in enumerate(old) if line.startswith("## Tangential springs")), None)
+    if start is None:
+        at = next((i for i, line in enumerate(old) if line.startswith("## What changes with size")), len(old))
+        return old[:at] + section + old[at:]
+    end = next((i for i, line in enumerate(old) if i > start and line.startswith("## ")), len(old))
+    return old[:start] + section + old[end:]
+
+
 def _end_step(ended: str, step) -> int:
     """The last step of a part, from how it ended (see parts_of)."""
     if ended == "percolated":
@@ -290,7 +387,13 @@ def size_discussion(runs: dict) -> list[str]:
     return lines
 
 
-def document(work: str, sizes: list[int], np_: int, doc: str, records: str, shared: bool = False) -> None:
+def shear_runs(work: str, n: int, kappa: float, records: str) -> dict:
+    """{kappa: run} of the N x N runs without and with tangential springs that exist (run or record)."""
+    return {k: r for k in (0.0, kappa) if (r := load(work, n, records, k)) is not None}
+
+
+def document(work: str, sizes: list[int], np_: int, doc: str, records: str, shared: bool = False,
+             kappa_n: int | None = None, kappa: float = 1.0) -> None:
     """docs/large-domain.md (and its figures beside it) from the finished runs in ``work`` and, for
     the sizes not finished there, from their records in ``records``."""
     runs = {n: r for n in sizes if (r := load(work, n, records)) is not None}
@@ -332,6 +435,9 @@ def document(work: str, sizes: list[int], np_: int, doc: str, records: str, shar
                   "an upper bound of the run's own cost, and its wall time an upper bound of the run's.", ""]
     lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
               f"![series]({rel(figs[2])})", ""]
+    shear = {} if kappa_n is None else shear_runs(work, kappa_n, kappa, records)
+    if len(shear) == 2:
+        lines += shear_section(shear, kappa_n, rel(shear_figure(shear, kappa_n, figdir)))
     lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "", *size_table(runs)]
     lines += size_discussion(runs)
     write_doc(doc, lines)
@@ -349,12 +455,37 @@ def main():
                     help="the runs' records: read for sizes not finished in --work, rewritten for those that are")
     ap.add_argument("--shared-machine", action="store_true",
                     help="say in the document that other work shared the machine during the runs")
+    ap.add_argument("--kappa-beside", type=int, metavar="N",
+                    help="also run N x N with tangential springs (mechanics.shear_ratio = --kappa) and document it "
+                         "beside the kappa = 0 run of that size")
+    ap.add_argument("--kappa", type=float, default=1.0, help="the shear ratio of --kappa-beside (default 1)")
+    ap.add_argument("--kappa-only", action="store_true",
+                    help="with --kappa-beside: only that pair, its section written into the document as it stands")
     args = ap.parse_args()
     os.makedirs(args.work, exist_ok=True)
+    if args.kappa_only:
+        if args.kappa_beside is None:
+            sys.exit("--kappa-only needs --kappa-beside N")
+        n = args.kappa_beside
+        if not args.doc_only:
+            for k in (0.0, args.kappa):
+                if load(args.work, n, args.records, k) is None:
+                    run(n, args.np_, args.work, None, k)
+        shear = shear_runs(args.work, n, args.kappa, args.records)
+        if len(shear) < 2:
+            sys.exit(f"N = {n}: the kappa = 0 and kappa = {args.kappa:g} runs are not both finished or recorded")
+        figdir = os.path.join(os.path.dirname(args.doc), "figures")
+        os.makedirs(figdir, exist_ok=True)
+        figure = os.path.relpath(shear_figure(shear, n, figdir), os.path.dirname(args.doc))
+        write_doc(args.doc, splice_shear_section(args.doc, shear_section(shear, n, figure)))
+        return
     if not args.doc_only:
         for n in sorted(args.sizes):
             run(n, args.np_, args.work, args.first_part if n == max(args.sizes) else None)
-    document(args.work, sorted(args.sizes), args.np_, args.doc, args.records, args.shared_machine)
+        if args.kappa_beside is not None and load(args.work, args.kappa_beside, args.records, args.kappa) is None:
+            run(args.kappa_beside, args.np_, args.work, None, args.kappa)
+    document(args.work, sorted(args.sizes), args.np_, args.doc, args.records, args.shared_machine,
+             args.kappa_beside, args.kappa)
 
 
 if __name__ == "__main__":
