@@ -99,6 +99,8 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
                   "filled_per_step": (controller.series["n_full"][-1] - controller.series["n_full"][-steps - 1]) / steps,
                   "solves_per_step": sum(controller.series["active_set_iterations"][-steps:]) / steps,
                   "cg_per_step": sum(controller.series["flow_iterations"][-steps:]) / steps,
+                  "mech_ksp_per_step": sum(controller.series["mech_ksp_iterations"][-steps:]) / steps,
+                  "newton_per_step": sum(controller.series["mech_iterations"][-steps:]) / steps,
                   "events": {}}
         for name in EVENTS:
             per_rank = [e[name] for e in every]

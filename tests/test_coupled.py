@@ -124,9 +124,18 @@ def test_batched_step_keeps_mass_and_saturation_at_percolation(reference_pair, t
     assert np.diff(batched["n_full"]).max() > 1
 
 
-def test_batched_step_rank_invariant(tmp_path):
-    case = ["lattice.n=24", "lattice.seed=2", "run.step_rule=batched", "run.batch_fraction=0.3"]
-    a, _, _ = small_case(tmp_path, "b1", case, np_=1)
+BATCHED = ["lattice.n=24", "lattice.seed=2", "run.step_rule=batched", "run.batch_fraction=0.3"]
+
+
+@pytest.fixture(scope="module")
+def batched_one_rank(tmp_path_factory):
+    """The batched case of the two tests below on one rank."""
+    return small_case(tmp_path_factory.mktemp("batched"), "b1", BATCHED, np_=1)
+
+
+def test_batched_step_rank_invariant(batched_one_rank, tmp_path):
+    case = BATCHED
+    a, _, _ = batched_one_rank
     b, _, _ = small_case(tmp_path, "b3", case, np_=3)
     np.testing.assert_array_equal(a["n_full"], b["n_full"])
     np.testing.assert_allclose(b["p_in"], a["p_in"], rtol=1e-7)
@@ -134,12 +143,12 @@ def test_batched_step_rank_invariant(tmp_path):
 
 
 @pytest.mark.mpi
-def test_capped_batched_step_fills_at_most_k_pores(tmp_path):
+def test_capped_batched_step_fills_at_most_k_pores(batched_one_rank, tmp_path):
     """docs/model.md section 4, the capped batched step: no step fills more than run.batch_max_pores
     pores (theta alone fills more here), the volume balance stays exact, 1 and 2 ranks fill the same
     pores in the same steps, and a cap that never acts leaves the run bit for bit as it was."""
-    case = ["lattice.n=24", "lattice.seed=2", "run.step_rule=batched", "run.batch_fraction=0.3"]
-    free, _, _ = small_case(tmp_path, "free", case, np_=1)
+    case = BATCHED
+    free, _, _ = batched_one_rank
     idle, _, _ = small_case(tmp_path, "idle", case + ["run.batch_max_pores=100000"], np_=1)
     one, _, attrs = small_case(tmp_path, "k1", case + ["run.batch_max_pores=3"], np_=1)
     two, _, _ = small_case(tmp_path, "k2", case + ["run.batch_max_pores=3"], np_=2)
