@@ -243,7 +243,7 @@ def shear_figure(runs: dict, n: int, out: str) -> str:
     return p
 
 
-def shear_section(runs: dict, n: int, figure: str) -> list[str]:
+def shear_section(runs: dict, n: int, figure: str, shared: bool = False) -> list[str]:
     """The N x N run with tangential springs beside the one without (docs/model.md section 14)."""
     rows = []
     for k, r in sorted(runs.items()):
@@ -276,6 +276,11 @@ def shear_section(runs: dict, n: int, figure: str) -> list[str]:
               f"{u0 * 1e3:.3f} to {u1 * 1e3:.3f} mm (x{u1 / u0:.2f}). P_in at percolation: "
               f"{r0['series']['p_in'][-1]:.1f} -> {r1['series']['p_in'][-1]:.1f} Pa; saturation "
               f"{r0['series']['saturation'][-1]:.4f} -> {r1['series']['saturation'][-1]:.4f}.", ""]
+    if shared:
+        lines += ["The machine was not reserved for these runs: other work shared its two cores, unevenly, so "
+                  "their wall times are upper bounds and their ratio is not the cost of the tangential springs "
+                  "(that is measured side by side in docs/performance-notes.md, \"The kept mechanics "
+                  "preconditioner\").", ""]
     return lines
 
 
@@ -437,7 +442,7 @@ def document(work: str, sizes: list[int], np_: int, doc: str, records: str, shar
               f"![series]({rel(figs[2])})", ""]
     shear = {} if kappa_n is None else shear_runs(work, kappa_n, kappa, records)
     if len(shear) == 2:
-        lines += shear_section(shear, kappa_n, rel(shear_figure(shear, kappa_n, figdir)))
+        lines += shear_section(shear, kappa_n, rel(shear_figure(shear, kappa_n, figdir)), shared)
     lines += ["## What changes with size", "", f"![versus N]({rel(vs_n)})", "", *size_table(runs)]
     lines += size_discussion(runs)
     write_doc(doc, lines)
@@ -477,7 +482,7 @@ def main():
         figdir = os.path.join(os.path.dirname(args.doc), "figures")
         os.makedirs(figdir, exist_ok=True)
         figure = os.path.relpath(shear_figure(shear, n, figdir), os.path.dirname(args.doc))
-        write_doc(args.doc, splice_shear_section(args.doc, shear_section(shear, n, figure)))
+        write_doc(args.doc, splice_shear_section(args.doc, shear_section(shear, n, figure, args.shared_machine)))
         return
     if not args.doc_only:
         for n in sorted(args.sizes):
