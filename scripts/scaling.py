@@ -69,10 +69,13 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     from hmpnm_petsc.grid.lattice import Lattice
     from hmpnm_petsc.jobs.controller import Controller
     from hmpnm_petsc.solvers.simulation import Simulation, State
-    cfg = Config.load_text(validate(ckpt)["config"], ["output.progress_seconds=0"] + overrides)
+    # The run's own step limit would end the measurement before it starts (a checkpoint of a run
+    # stopped by run.max_steps): lifted unless overridden.
+    cfg = Config.load_text(validate(ckpt)["config"], ["output.progress_seconds=0", "run.max_steps=0"] + overrides)
     lat = Lattice(cfg)
     state = State.initial(lat)
     restored = load_state(ckpt, lat, state)
+    restored_step = state.step
     sim = Simulation(cfg, lat, state=state)
     controller = Controller(sim, series=restored["series"])
     sim.flow.x.getArray()[:] = lat.pores(state.p).ravel()
@@ -88,6 +91,9 @@ def worker(ckpt: str, steps: int, out: str, overrides: list[str]) -> None:
     t = time.perf_counter()
     controller.run(steps=steps)
     wall = time.perf_counter() - t
+    if state.step != restored_step + 1 + steps:
+        sys.exit(f"{ckpt}: {state.step - restored_step - 1} of {steps} steps measured (the run stopped: "
+                 "percolated, or a stop of its configuration)")
     after = {name: dict(ev.getPerfInfo()) for name, ev in events.items()}
     mine = {name: {k: after[name][k] - before[name][k] for k in after[name]} for name in EVENTS}
     comm = counting._comm

@@ -120,7 +120,12 @@ class MechanicsSolver:
                 pc.setType("ml")
                 defaults = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
                             "mg_levels_ksp_max_it": "1", "pc_ml_SpectralNormScheme_Anorm": "1",
-                            "pc_ml_maxCoarseSize": str(max(50, min(20000, self.n_unknowns // 8)))}
+                            # A small coarse grid: ML solves it redundantly on every rank, so its
+                            # size is bytes per rank per V-cycle.  Capped at 500 unknowns, the bytes
+                            # per rank grow like the subdomain boundary from N = 256 to 512 (x2.0;
+                            # x2.6 with the former cap of 20000), no slower on 2 ranks
+                            # (docs/performance-notes.md, "The kept mechanics preconditioner").
+                            "pc_ml_maxCoarseSize": str(max(50, min(500, self.n_unknowns // 8)))}
             else:
                 pc.setType(PETSc.PC.Type.BJACOBI)
                 defaults = {"sub_pc_type": "ilu"}
