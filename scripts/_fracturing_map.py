@@ -49,6 +49,9 @@ def run_entry(directory: str, row: dict) -> dict:
     text = run["attrs"]["config"]
     cfg = Config.from_toml(text.decode() if isinstance(text, bytes) else text)
     series, final, m = run["series"], run["final"], cfg.mechanics
+    # A key a sweep sets for all its cases (the stiff medium's E*, the corner's) is no column of its
+    # summary: the run's own configuration says it.
+    entry.update(sigma0=m.confining_stress, E=m.modulus, kappa=m.shear_ratio)
     h0 = m.h0 if m.h0 > 0 else initial_contraction(m.confining_stress, m.modulus, cfg.a, 2 * cfg.a, cfg.t)
     measures = opening_measures(final["contraction_x"], final["contraction_y"], h0, 2 * cfg.a)
     late = late_mean_p_in(series)
