@@ -41,7 +41,7 @@ from _common import (ROOT, load_json, log, markdown_table, pyplot, read_run, run
                      sweep_rows, write_doc)                      # (puts the repository root on sys.path)
 import _fracturing_map as fracturing_map
 from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices
-from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension
+from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, jaccard_index, mass_radius_dimension
 
 LOG_CA = (-10, -9, -8, -7, -6)      # at N = 128: capillary (-10) to viscous dominated (-6)
 LOG_M = (-2, -1, 0, 1, 2)
@@ -251,7 +251,7 @@ def measure_rigid(n: int, rows: list[dict], rigid_dir: str, ip_masks: dict) -> l
         cell["sat"].append(float(row["saturation_at_percolation"]))
         cell["d"].append(box_counting_dimension(S))
         cell["dmr"].append(mass_radius_dimension(S))
-        cell["jac"].append(float((S & ip_masks[seed]).sum() / (S | ip_masks[seed]).sum()))
+        cell["jac"].append(jaccard_index(S, ip_masks[seed]))
         cell["dirs"].append(directory)
     return list(cells.values())
 

@@ -23,7 +23,7 @@ import sys
 import numpy as np
 
 from _common import ROOT, log, markdown_table, read_run, run_sweep, sweep_rows, write_doc
-from hmpnm_petsc.physics.patterns import invaded
+from hmpnm_petsc.physics.patterns import invaded, jaccard_index
 
 TOLERANCE, MIN_JACCARD = 0.01, 0.95
 
@@ -60,10 +60,6 @@ def outcome(directory: str) -> dict:
             "seed": int(run["config"]["lattice"]["seed"])}
 
 
-def jaccard(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / (a | b).sum())
-
-
 def measure(work: str, sizes: list[int], theta: float, caps: list[int]) -> dict:
     """Per size and rule: the seeds' deviations from the event step, steps and wall times."""
     table = {}
@@ -75,7 +71,7 @@ def measure(work: str, sizes: list[int], theta: float, caps: list[int]) -> dict:
             for r in sorted((r for r in runs if r["rule"] == rule and r["cap"] == cap), key=lambda r: r["seed"]):
                 ev = next(e for e in runs if e["rule"] == "event" and e["seed"] == r["seed"])
                 per_seed.append({"seed": r["seed"], "dS": r["saturation"] / ev["saturation"] - 1,
-                                 "dP": r["p_in"] / ev["p_in"] - 1, "jaccard": jaccard(r["invaded"], ev["invaded"]),
+                                 "dP": r["p_in"] / ev["p_in"] - 1, "jaccard": jaccard_index(r["invaded"], ev["invaded"]),
                                  "steps": r["steps"], "wall": r["wall"], "speedup": ev["wall"] / r["wall"],
                                  "solves": r["solves"]})
             table[(n, label)] = per_seed

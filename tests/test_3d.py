@@ -18,6 +18,7 @@ from hmpnm_petsc.core.config import Config
 from hmpnm_petsc.grid.disorder import global_apertures, inlet_indices
 from hmpnm_petsc.grid.lattice import Lattice
 from hmpnm_petsc.physics.contact import hertz_force, initial_contraction
+from hmpnm_petsc.physics.patterns import invaded, jaccard_index
 
 from conftest import ROOT, read_run, run_cli, small_case
 
@@ -283,8 +284,8 @@ def test_capillary_limit_is_invasion_percolation_with_trapping(tmp_path):
     assert cfg.capillary_number < 1e-9
     r = global_apertures(n, cfg.a, cfg.lattice.disorder, cfg.lattice.seed, dim=3)
     ip = invasion_percolation_3d(r, n, cfg.fluids.ift)
-    run = fields["final"]["saturation"] >= 1.0
-    jaccard = (ip & run).sum() / (ip | run).sum()
+    run = invaded(fields["final"]["saturation"])
+    jaccard = jaccard_index(ip, run)
     assert jaccard >= 0.98, jaccard
     assert run.sum() > 150                                      # a real pattern, not the first few pores
 

@@ -134,9 +134,8 @@ def batched_one_rank(tmp_path_factory):
 
 
 def test_batched_step_rank_invariant(batched_one_rank, tmp_path):
-    case = BATCHED
     a, _, _ = batched_one_rank
-    b, _, _ = small_case(tmp_path, "b3", case, np_=3)
+    b, _, _ = small_case(tmp_path, "b3", BATCHED, np_=3)
     np.testing.assert_array_equal(a["n_full"], b["n_full"])
     np.testing.assert_allclose(b["p_in"], a["p_in"], rtol=1e-7)
     np.testing.assert_allclose(b["time"], a["time"], rtol=1e-7)
@@ -147,11 +146,10 @@ def test_capped_batched_step_fills_at_most_k_pores(batched_one_rank, tmp_path):
     """docs/model.md section 4, the capped batched step: no step fills more than run.batch_max_pores
     pores (theta alone fills more here), the volume balance stays exact, 1 and 2 ranks fill the same
     pores in the same steps, and a cap that never acts leaves the run bit for bit as it was."""
-    case = BATCHED
     free, _, _ = batched_one_rank
-    idle, _, _ = small_case(tmp_path, "idle", case + ["run.batch_max_pores=100000"], np_=1)
-    one, _, attrs = small_case(tmp_path, "k1", case + ["run.batch_max_pores=3"], np_=1)
-    two, _, _ = small_case(tmp_path, "k2", case + ["run.batch_max_pores=3"], np_=2)
+    idle, _, _ = small_case(tmp_path, "idle", BATCHED + ["run.batch_max_pores=100000"], np_=1)
+    one, _, attrs = small_case(tmp_path, "k1", BATCHED + ["run.batch_max_pores=3"], np_=1)
+    two, _, _ = small_case(tmp_path, "k2", BATCHED + ["run.batch_max_pores=3"], np_=2)
     assert np.diff(free["n_full"]).max() > 3
     assert np.diff(one["n_full"]).max() <= 3
     assert len(one["step"]) > len(free["step"])

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, mass_radius_dimension
+from hmpnm_petsc.physics.patterns import box_counting_dimension, invaded, jaccard_index, mass_radius_dimension
 
 
 @pytest.mark.parametrize("n", [64, 100, 256])
@@ -55,3 +55,11 @@ def test_opening_measures_of_cracks():
     assert opening_measures(hx, hy, h0, 1.0)["cluster"] == 5
     uniform = opening_measures(np.full((n + 1, n), 0.5), np.full((n, n + 1), 0.5), h0, 1.0)
     assert uniform["open"] == 0 and uniform["localisation"] == pytest.approx(0.05, abs=1e-3)
+
+
+def test_jaccard_index():
+    a = np.array([[True, True], [False, False]])
+    b = np.array([[True, False], [True, False]])
+    assert jaccard_index(a, a) == 1.0
+    assert jaccard_index(a, b) == pytest.approx(1 / 3)
+    assert jaccard_index(a, ~a) == 0.0

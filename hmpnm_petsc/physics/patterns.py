@@ -24,6 +24,12 @@ def invaded(saturation) -> np.ndarray:
     return np.asarray(saturation) >= 1.0
 
 
+def jaccard_index(a, b) -> float:
+    """|a & b| / |a | b| of two invaded sets (boolean masks of one shape): 1 when they are equal."""
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    return float((a & b).sum() / (a | b).sum())
+
+
 def _sizes(lo: float, hi: float, count: int = 8) -> np.ndarray:
     if hi < lo:
         return np.empty(0, dtype=int)

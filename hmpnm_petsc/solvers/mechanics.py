@@ -25,8 +25,8 @@ from ..core.config import Config
 from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
 from ..grid.lattice import Lattice
 from .chain_solver import ChainSolver
-from .libpetsc import snes_lag_setter
 from .hertz_network import HertzNetwork
+from .libpetsc import snes_lag_setter
 from .segment_search import SegmentSearch
 from .solver_options import SolverOptions
 
@@ -123,8 +123,9 @@ class MechanicsSolver:
                             # A small coarse grid: ML solves it redundantly on every rank, so its
                             # size is bytes per rank per V-cycle.  Capped at 500 unknowns, the bytes
                             # per rank grow like the subdomain boundary from N = 256 to 512 (x2.0;
-                            # x2.6 with the former cap of 20000), no slower on 2 ranks
-                            # (docs/performance-notes.md, "The kept mechanics preconditioner").
+                            # x2.6 with the former cap of 20000), for 12 % more mechanics time at
+                            # N = 1024 on 2 ranks (docs/performance-notes.md, "The kept mechanics
+                            # preconditioner").
                             "pc_ml_maxCoarseSize": str(max(50, min(500, self.n_unknowns // 8)))}
             else:
                 pc.setType(PETSc.PC.Type.BJACOBI)
