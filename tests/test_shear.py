@@ -234,22 +234,28 @@ def test_kept_preconditioner_gives_the_rebuilt_run(tmp_path):
     """kappa = 1 with contacts that open and bonds that break (N = 24, 80 steps): the mechanics
     preconditioner kept across Newton iterations and steps (solver.mech_pc_rebuild = 1.2) gives
     the run of one rebuilt at every Newton iteration (0) to solver tolerance, with a few set-ups
-    instead of one per Newton iteration (both inexact Newton, the default with shear)."""
+    instead of one per Newton iteration (both inexact Newton, the default with shear); and the
+    geometric multigrid (the default, 4 levels here) gives the run of ML."""
     steps = ["--set", "run.max_steps=80"]
-    kept = run_cli(["run", REF, "--output", str(tmp_path / "kept"), *OPENING, *steps]).stdout
+    kept = run_cli(["run", REF, "--output", str(tmp_path / "kept"), *OPENING, *steps,
+                    "-mech_ksp_view"]).stdout
+    assert "levels=4" in kept                    # the geometric multigrid was used
     run_cli(["run", REF, "--output", str(tmp_path / "every"), *OPENING, *steps,
              "--set", "solver.mech_pc_rebuild=0"])
+    run_cli(["run", REF, "--output", str(tmp_path / "ml"), *OPENING, *steps,
+             "--set", "solver.mech_shear_pc=ml"])
     a, fa, _ = read_run(tmp_path / "kept")
-    b, fb, _ = read_run(tmp_path / "every")
-    assert b["n_unbonded"].max() > 0 and b["n_open_contacts"].max() > 0
-    for key in ("p_in", "saturation"):
-        np.testing.assert_allclose(a[key], b[key], rtol=1e-7, atol=0, err_msg=key)
-    # Displacements to the Newton tolerance (rms force 1e-8 F(h0)): 1e-8 grain spacings.
-    l = 2 * Config.load(None).a
-    for key in ("max_displacement", "max_gap"):
-        np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-8 * l, err_msg=key)
-    np.testing.assert_allclose(fa["final"]["displacement"], fb["final"]["displacement"], rtol=0, atol=1e-8 * l)
-    np.testing.assert_array_equal(a["n_unbonded"], b["n_unbonded"])
+    for other in ("every", "ml"):
+        b, fb, _ = read_run(tmp_path / other)
+        assert b["n_unbonded"].max() > 0 and b["n_open_contacts"].max() > 0
+        for key in ("p_in", "saturation"):
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-7, atol=0, err_msg=f"{other} {key}")
+        # Displacements to the Newton tolerance (rms force 1e-8 F(h0)): 1e-8 grain spacings.
+        l = 2 * Config.load(None).a
+        for key in ("max_displacement", "max_gap"):
+            np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-8 * l, err_msg=f"{other} {key}")
+        np.testing.assert_allclose(fa["final"]["displacement"], fb["final"]["displacement"], rtol=0, atol=1e-8 * l)
+        np.testing.assert_array_equal(a["n_unbonded"], b["n_unbonded"])
     setups = int(re.search(r"\((\d+) preconditioner set-ups\)", kept).group(1))
     newton = int(a["mech_iterations"].sum())
     assert 1 <= setups <= 0.1 * newton, (setups, newton)

@@ -59,6 +59,49 @@ def chain_subdomain(lat: Lattice) -> PETSc.IS:
     return PETSc.IS().createGeneral(idx, comm=PETSc.COMM_SELF)
 
 
+#: Largest coarsest grid of the mechanics' geometric multigrid [unknowns]: it is solved by a
+#: factorisation on every rank (PCMG's redundant coarse solve).
+MG_MAX_COARSE = 5000
+
+
+def mg_levels(lat: Lattice) -> int:
+    """Levels of a geometric multigrid on the node lattice of ``lat`` (1: none fits).
+
+    A level halves the N springs a side (N + 1 nodes -> N/2 + 1), as the DMDA coarsens, while N
+    stays even, and while every rank keeps at least two nodes a side there (DMDA's
+    partition of the coarse grid follows the fine one's process grid).  It is used where the
+    coarsest grid has at most MG_MAX_COARSE unknowns: N = 64, 128, ..., 1024, or 3 x 2^k.
+    """
+    n, levels = lat.n, 1
+    while n % 2 == 0 and all(n // 2 + 1 >= 2 * p for p in lat.procs):
+        n //= 2
+        levels += 1
+    return levels if lat.dim * (n + 1) ** lat.dim <= MG_MAX_COARSE else 1
+
+
+def mg_hierarchy(lat: Lattice, levels: int):
+    """The coarse node DMDAs of a ``levels``-level multigrid (finest first, the lattice's own not
+    included) and the interpolations between them (finest pair first), as MPIAIJ matrices: the
+    Jacobian is MPIAIJ on every rank count, and PETSc forms the Galerkin product only of like
+    types (the DMDA gives (seq)MAIJ)."""
+    das, interps = [lat.da_node], []
+    for _ in range(levels - 1):
+        das.append(das[-1].coarsen())
+        maij, _scale = das[-1].createInterpolation(das[-2])
+        _scale.destroy()
+        aij = maij.convert("aij")                          # in place
+        if aij.getType() != PETSc.Mat.Type.MPIAIJ:        # one rank: seqaij
+            mpi = PETSc.Mat().create(comm=lat.comm)
+            mpi.setSizes(aij.getSizes())
+            mpi.setType(PETSc.Mat.Type.MPIAIJ)
+            mpi.setPreallocationCSR(aij.getValuesCSR())
+            mpi.assemble()
+            aij.destroy()
+            aij = mpi
+        interps.append(aij)
+    return das[1:], interps
+
+
 class MechanicsSolver:
     """One SNES (options prefix ``mech_``) for the node displacements, warm-started every step."""
 
@@ -110,13 +153,31 @@ class MechanicsSolver:
         # its measurements: docs/performance-notes.md, "Solver defaults").  Options still win.
         pc = ksp.getPC()
         self._chains = self.chain_solver = None
+        self._mg = ([], [])                # the multigrid's coarse DMDAs and interpolations
         defaults = {}
+        self.mg_levels = 0               #: levels of the geometric multigrid (0: not used)
         if net.shear:
-            # With tangential springs each component is a 2D (3D) problem, not chains: ML multigrid,
-            # its prolongator damped by a matrix norm so that a restart repeats the run (as for the
-            # pressure).  GAMG hung in its coarsening (MatCoarsenApply) on this matrix with PETSc
-            # 3.18; without ML, block Jacobi + ILU(0) (docs/performance-notes.md, "Solver defaults").
-            if PETSc.Sys.hasExternalPackage("ml"):
+            # With tangential springs each component is a 2D (3D) problem, not chains.  The
+            # default is geometric multigrid on the node lattice: the DMDA's own coarsening and
+            # bilinear interpolation, Galerkin coarse operators, one SOR sweep a level.  Against ML
+            # at N = 1024 on 2 ranks it needs half the CG iterations for a dearer V-cycle
+            # (docs/performance-notes.md, "Geometric multigrid for the mechanics").  It needs a
+            # lattice that halves to a small coarse grid; elsewhere ML, its prolongator damped by a
+            # matrix norm so that a restart repeats the run (as for the pressure).  GAMG hung in
+            # its coarsening (MatCoarsenApply) on this matrix with PETSc 3.18; without ML (and
+            # without the halving lattice), block Jacobi + ILU(0).
+            levels = mg_levels(lat) if cfg.solver.mech_shear_pc == "mg" or not PETSc.Sys.hasExternalPackage("ml") else 0
+            if levels > 1:
+                self.mg_levels = levels
+                pc.setType(PETSc.PC.Type.MG)
+                pc.setMGLevels(levels)
+                self._mg = mg_hierarchy(lat, levels)
+                for level, interp in enumerate(reversed(self._mg[1]), start=1):
+                    pc.setMGInterpolation(level, interp)
+                defaults = {"pc_mg_galerkin": "pmat",
+                            "mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
+                            "mg_levels_ksp_max_it": "1"}
+            elif PETSc.Sys.hasExternalPackage("ml"):
                 pc.setType("ml")
                 defaults = {"mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
                             "mg_levels_ksp_max_it": "1", "pc_ml_SpectralNormScheme_Anorm": "1",
@@ -169,7 +230,7 @@ class MechanicsSolver:
         self.network.destroy()
         if self.segment_search is not None:
             self.segment_search.destroy()
-        for obj in (self.snes, self.F) + ((self._chains,) if self._chains is not None else ()) + \
+        for obj in (self.snes, self.F) + tuple(self._mg[0]) + tuple(self._mg[1]) + ((self._chains,) if self._chains is not None else ()) + \
                 ((self._u_try,) if self._u_try is not None else ()):
             obj.destroy()
 
