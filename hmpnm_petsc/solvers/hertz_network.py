@@ -106,6 +106,7 @@ class HertzNetwork:
         self._p_pad = None
         self._forces_of = self._forces = None
         self._bond = self._ref = None             # padded, per contact axis / per tangential pair
+        self._tangential = None                   # the Jacobian's tangential part for these bonds
         self._u_start = None                      # padded displacement at the start of the solve
         self._h_start = None                      # springs() there
         self._energy_memo = []                    # [(padded displacement, this rank's share of W)]
@@ -129,6 +130,7 @@ class HertzNetwork:
         R = lat.padded(lat.node_da(len(self.pairs)), ref)
         self._energy_memo = []
         self._bond = [B[..., d][self._spring_lo(d)] for d in range(self.dim)]
+        self._tangential = None
         self._ref = {pair: R[..., k][self._spring_lo(pair[0])] for k, pair in enumerate(self.pairs)}
 
     def set_start(self, u: PETSc.Vec) -> None:
@@ -285,18 +287,18 @@ class HertzNetwork:
         U = self.padded(X)
         h = self.springs(U)
         fixed = lat.owned(lat.node_fixed)
-        nfix = lat.node_fixed
         if self.shear:
-            slots = self._shear_slots(h, fixed, nfix)
+            slots = self._shear_slots(h, fixed)
         else:
             # Slots lower, centre, upper of the pattern (see __init__), rows (node, dof) interleaved.
             slots = [np.empty(lat.node_shape + (self.dim,)) for _ in range(3)]
             for d in range(self.dim):
                 K = contact_stiffness(h[d], E, a, kf)                      # each spring once
                 k_lo, k_hi = K[lat.lower(d)], K[lat.upper(d)]
-                slots[0][..., d] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -k_lo)
+                no_lo, no_hi = self._no_coupling(d)
+                slots[0][..., d] = np.where(no_lo, 0.0, -k_lo)
                 slots[1][..., d] = np.where(fixed, self.k0, k_lo + k_hi)
-                slots[2][..., d] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -k_hi)
+                slots[2][..., d] = np.where(no_hi, 0.0, -k_hi)
         self.pattern.fill(slots, P)
         self.slots = slots
         if J != P:
@@ -304,19 +306,47 @@ class HertzNetwork:
         _EV_JAC.end()
         return True
 
-    def _shear_slots(self, h, fixed, nfix):
+    def _no_coupling(self, d: int) -> tuple:
+        """Owned nodes whose row has no entry for the lower (upper) neighbour along d: fixed nodes,
+        and nodes whose neighbour is fixed (its column is eliminated)."""
+        lat = self.lat
+
+        def make():
+            fixed, nfix = lat.owned(lat.node_fixed), lat.node_fixed
+            return fixed | nfix[lat.nb_lo(d, nodes=True)], fixed | nfix[lat.nb_hi(d, nodes=True)]
+        return lat.cached(("no_coupling", d), make)
+
+    def _tangential_slots(self):
+        """The tangential springs' part of the Jacobian, per (contact axis d, component c != d):
+        the lower and upper neighbour slots and the two stiffnesses on the diagonal.  They depend on
+        the bonds only, which are fixed within a solve: computed once per set of bonds."""
+        if self._tangential is None:
+            lat = self.lat
+            self._tangential = {}
+            for d, c in self.pairs:
+                S = self.k_t * self._bond[d]
+                s_lo, s_hi = S[lat.lower(d)], S[lat.upper(d)]
+                no_lo, no_hi = self._no_coupling(d)
+                self._tangential[(d, c)] = (np.where(no_lo, 0.0, -s_lo), np.where(no_hi, 0.0, -s_hi), s_lo, s_hi)
+        return self._tangential
+
+    def _shear_slots(self, h, fixed):
         """Jacobian slots with shear: centre, then lower and upper neighbour along each axis d; in
         the row of u_c the stiffness along c is Hertz's, along d != c the bonded k_t."""
         lat, dim = self.lat, self.dim
         slots = [np.empty(lat.node_shape + (dim,)) for _ in range(1 + 2 * dim)]
-        K = [contact_stiffness(h[d], self.E, self.a, self.k_floor) for d in range(dim)]   # each spring once
+        tangential = self._tangential_slots()
         for c in range(dim):
             diag = 0.0
             for d in range(dim):
-                S = K[d] if d == c else self.k_t * self._bond[d]
-                s_lo, s_hi = S[lat.lower(d)], S[lat.upper(d)]
-                slots[1 + 2 * d][..., c] = np.where(fixed | nfix[lat.nb_lo(d, nodes=True)], 0.0, -s_lo)
-                slots[2 + 2 * d][..., c] = np.where(fixed | nfix[lat.nb_hi(d, nodes=True)], 0.0, -s_hi)
+                if d == c:
+                    K = contact_stiffness(h[d], self.E, self.a, self.k_floor)      # each spring once
+                    s_lo, s_hi = K[lat.lower(d)], K[lat.upper(d)]
+                    no_lo, no_hi = self._no_coupling(d)
+                    slots[1 + 2 * d][..., c] = np.where(no_lo, 0.0, -s_lo)
+                    slots[2 + 2 * d][..., c] = np.where(no_hi, 0.0, -s_hi)
+                else:
+                    slots[1 + 2 * d][..., c], slots[2 + 2 * d][..., c], s_lo, s_hi = tangential[(d, c)]
                 diag = diag + s_lo + s_hi
             slots[0][..., c] = np.where(fixed, self.k0, diag)
         return slots
