@@ -235,17 +235,17 @@ def test_kept_preconditioner_gives_the_rebuilt_run(tmp_path):
     preconditioner kept across Newton iterations and steps (solver.mech_pc_rebuild = 1.2) gives
     the run of one rebuilt at every Newton iteration (0) to solver tolerance, with a few set-ups
     instead of one per Newton iteration (both inexact Newton, the default with shear); and the
-    geometric multigrid (the default, 4 levels here) gives the run of ML."""
+    geometric multigrid (4 levels here; the default from N = 256 up) gives the run of ML (the
+    default below)."""
     steps = ["--set", "run.max_steps=80"]
-    kept = run_cli(["run", REF, "--output", str(tmp_path / "kept"), *OPENING, *steps,
-                    "-mech_ksp_view"]).stdout
-    assert "levels=4" in kept                    # the geometric multigrid was used
+    kept = run_cli(["run", REF, "--output", str(tmp_path / "kept"), *OPENING, *steps]).stdout
     run_cli(["run", REF, "--output", str(tmp_path / "every"), *OPENING, *steps,
              "--set", "solver.mech_pc_rebuild=0"])
-    run_cli(["run", REF, "--output", str(tmp_path / "ml"), *OPENING, *steps,
-             "--set", "solver.mech_shear_pc=ml"])
+    mg = run_cli(["run", REF, "--output", str(tmp_path / "mg"), *OPENING, *steps,
+                  "--set", "solver.mech_shear_pc=mg", "-mech_ksp_view"]).stdout
+    assert "levels=4" in mg and "type: mg" in mg              # the geometric multigrid was used
     a, fa, _ = read_run(tmp_path / "kept")
-    for other in ("every", "ml"):
+    for other in ("every", "mg"):
         b, fb, _ = read_run(tmp_path / other)
         assert b["n_unbonded"].max() > 0 and b["n_open_contacts"].max() > 0
         for key in ("p_in", "saturation"):

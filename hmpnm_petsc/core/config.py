@@ -87,9 +87,9 @@ class SolverConfig:
     mech_atol: float = 1.0e-8       #: Newton stops when the rms force residual per unknown is below this fraction of F(h0)
     mech_pc: str = "chains"         #: mechanics preconditioner on > 1 rank: "chains" (parallel exact chain solve, traffic
                                     #: of the subdomain boundary) or "asm" (whole chains copied to one rank each); 1 rank: exact ILU(0)
-    mech_shear_pc: str = "mg"       #: with tangential springs (mechanics.shear_ratio > 0): "mg" (geometric multigrid on the
+    mech_shear_pc: str = "auto"     #: with tangential springs (mechanics.shear_ratio > 0): "mg" (geometric multigrid on the
                                     #: node lattice, Galerkin coarse operators; where N does not halve to a coarse grid of at most
-                                    #: 5000 unknowns, ML instead) or "ml" (algebraic multigrid); without ML in PETSc, "mg" as well
+                                    #: 5000 unknowns, ML instead), "ml" (algebraic multigrid), or "auto": "mg" from N = 256 up, "ml" below
     mech_pc_rebuild: float = 1.2    #: with tangential springs (mechanics.shear_ratio > 0): rebuild the kept mechanics
                                     #: preconditioner at the next step when a step needs this factor more CG iterations per
                                     #: Newton iteration (and 3 more) than the fewest since the last rebuild (and once more for a
@@ -342,7 +342,7 @@ def _validate(cfg: Config) -> None:
          "must be 0 (rebuild at every solve) or >= 1")
     need(0 < cfg.solver.mech_atol < 1, "solver.mech_atol", "must be in (0, 1)")
     need(cfg.solver.mech_pc in ("chains", "asm"), "solver.mech_pc", 'must be "chains" or "asm"')
-    need(cfg.solver.mech_shear_pc in ("mg", "ml"), "solver.mech_shear_pc", 'must be "mg" or "ml"')
+    need(cfg.solver.mech_shear_pc in ("auto", "mg", "ml"), "solver.mech_shear_pc", 'must be "auto", "mg" or "ml"')
     need(cfg.solver.mech_pc_rebuild == 0 or cfg.solver.mech_pc_rebuild >= 1, "solver.mech_pc_rebuild",
          "must be 0 (rebuild at every Newton iteration) or >= 1")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")

@@ -62,6 +62,12 @@ def chain_subdomain(lat: Lattice) -> PETSc.IS:
 #: Largest coarsest grid of the mechanics' geometric multigrid [unknowns]: it is solved by a
 #: factorisation on every rank (PCMG's redundant coarse solve).
 MG_MAX_COARSE = 5000
+#: Smallest lattice that ``solver.mech_shear_pc = "auto"`` gives the geometric multigrid.  With
+#: contacts closed it takes half ML's CG iterations at every N, but its V-cycle has more levels of
+#: fixed overhead; where many contacts are open (the fracturing corner) the iterations are the same
+#: and ML is faster at N = 64 (1.4x) and 128 (1.1x); from 256 up the multigrid is faster with
+#: contacts closed by 1.4-1.5x (docs/performance-notes.md, "Geometric multigrid for the mechanics").
+MG_FROM_N = 256
 
 
 def mg_levels(lat: Lattice) -> int:
@@ -157,16 +163,19 @@ class MechanicsSolver:
         defaults = {}
         self.mg_levels = 0               #: levels of the geometric multigrid (0: not used)
         if net.shear:
-            # With tangential springs each component is a 2D (3D) problem, not chains.  The
-            # default is geometric multigrid on the node lattice: the DMDA's own coarsening and
-            # bilinear interpolation, Galerkin coarse operators, one SOR sweep a level.  Against ML
-            # at N = 1024 on 2 ranks it needs half the CG iterations for a dearer V-cycle
+            # With tangential springs each component is a 2D (3D) problem, not chains.  From
+            # N = MG_FROM_N up the default is geometric multigrid on the node lattice: the DMDA's
+            # own coarsening and bilinear interpolation, Galerkin coarse operators, one SOR sweep a
+            # level.  With contacts closed it needs half ML's CG iterations for a dearer V-cycle
             # (docs/performance-notes.md, "Geometric multigrid for the mechanics").  It needs a
-            # lattice that halves to a small coarse grid; elsewhere ML, its prolongator damped by a
-            # matrix norm so that a restart repeats the run (as for the pressure).  GAMG hung in
+            # lattice that halves to a small coarse grid.  Elsewhere ML, its prolongator damped by
+            # a matrix norm so that a restart repeats the run (as for the pressure).  GAMG hung in
             # its coarsening (MatCoarsenApply) on this matrix with PETSc 3.18; without ML (and
             # without the halving lattice), block Jacobi + ILU(0).
-            levels = mg_levels(lat) if cfg.solver.mech_shear_pc == "mg" or not PETSc.Sys.hasExternalPackage("ml") else 0
+            choice = cfg.solver.mech_shear_pc
+            if choice == "auto":
+                choice = "mg" if lat.n >= MG_FROM_N else "ml"
+            levels = mg_levels(lat) if choice == "mg" or not PETSc.Sys.hasExternalPackage("ml") else 0
             if levels > 1:
                 self.mg_levels = levels
                 pc.setType(PETSc.PC.Type.MG)
@@ -194,8 +203,12 @@ class MechanicsSolver:
             # Inexact Newton (Eisenstat-Walker): each linear solve only as accurate as the Newton
             # step needs, not to 1e-10; the step still ends at solver.mech_atol.  At N = 1024 on
             # 2 ranks 9 CG iterations per step instead of 31, for one Newton iteration more
-            # (docs/performance-notes.md, "The kept mechanics preconditioner").
+            # (docs/performance-notes.md, "The kept mechanics preconditioner").  The first solve
+            # to 1e-2 instead of PETSc's 0.3: with multigrid that is one CG iteration more, and
+            # saves a Newton iteration (N = 1024: 2 Newton / 5 CG per step instead of 3 / 4, 0.79
+            # against 1.12 s; docs/performance-notes.md, "Geometric multigrid for the mechanics").
             defaults["snes_ksp_ew"] = "true"
+            defaults["snes_ksp_ew_rtol0"] = "0.01"
         elif lat.comm.getSize() == 1:
             pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
             defaults = {"sub_pc_type": "ilu"}
