@@ -159,9 +159,8 @@ class MechanicsSolver:
         # its measurements: docs/performance-notes.md, "Solver defaults").  Options still win.
         pc = ksp.getPC()
         self._chains = self.chain_solver = None
-        self._mg = ([], [])                # the multigrid's coarse DMDAs and interpolations
+        self._mg = []                      # the geometric multigrid's coarse DMDAs and interpolations
         defaults = {}
-        self.mg_levels = 0               #: levels of the geometric multigrid (0: not used)
         if net.shear:
             # With tangential springs each component is a 2D (3D) problem, not chains.  From
             # N = MG_FROM_N up the default is geometric multigrid on the node lattice: the DMDA's
@@ -177,11 +176,11 @@ class MechanicsSolver:
                 choice = "mg" if lat.n >= MG_FROM_N else "ml"
             levels = mg_levels(lat) if choice == "mg" or not PETSc.Sys.hasExternalPackage("ml") else 0
             if levels > 1:
-                self.mg_levels = levels
                 pc.setType(PETSc.PC.Type.MG)
                 pc.setMGLevels(levels)
-                self._mg = mg_hierarchy(lat, levels)
-                for level, interp in enumerate(reversed(self._mg[1]), start=1):
+                coarse, interps = mg_hierarchy(lat, levels)
+                self._mg = coarse + interps
+                for level, interp in enumerate(reversed(interps), start=1):     # level 0: the coarsest
                     pc.setMGInterpolation(level, interp)
                 defaults = {"pc_mg_galerkin": "pmat",
                             "mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
@@ -243,9 +242,9 @@ class MechanicsSolver:
         self.network.destroy()
         if self.segment_search is not None:
             self.segment_search.destroy()
-        for obj in (self.snes, self.F) + tuple(self._mg[0]) + tuple(self._mg[1]) + ((self._chains,) if self._chains is not None else ()) + \
-                ((self._u_try,) if self._u_try is not None else ()):
-            obj.destroy()
+        for obj in [self.snes, self.F, *self._mg, self._chains, self._u_try]:
+            if obj is not None:
+                obj.destroy()
 
     def _jacobian(self, snes, X, J, P):
         self.network.formJacobian(snes, X, J, P)
