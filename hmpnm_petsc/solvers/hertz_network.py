@@ -106,6 +106,7 @@ class HertzNetwork:
         self._p_pad = None
         self._forces_of = self._forces = None
         self._bond = self._ref = None             # padded, per contact axis / per tangential pair
+        self._bonds_of = None                     # the padded bond and reference fields they came from
         self._tangential = None                   # the Jacobian's tangential part for these bonds
         self._u_start = None                      # padded displacement at the start of the solve
         self._h_start = None                      # springs() there
@@ -129,14 +130,26 @@ class HertzNetwork:
         B = lat.padded(lat.node_da(self.dim), bond)
         R = lat.padded(lat.node_da(len(self.pairs)), ref)
         self._energy_memo = []
+        kept = self._bonds_of
+        if kept is not None and np.array_equal(kept[0], B) and np.array_equal(kept[1], R):
+            return                  # the bonds of the last solve: what is derived from them stays
+        self._bonds_of = (B, R)
         self._bond = [B[..., d][self._spring_lo(d)] for d in range(self.dim)]
+        # k_t b and (1/2) k_t b per contact axis: the factors of the tangential force and energy,
+        # in the order of operations of their formulas, so that the products are theirs bit for bit.
+        self._kb = [self.k_t * b for b in self._bond]
+        self._half_kb = [0.5 * self.k_t * b for b in self._bond]
         self._tangential = None
         self._ref = {pair: R[..., k][self._spring_lo(pair[0])] for k, pair in enumerate(self.pairs)}
 
     def set_start(self, u: PETSc.Vec) -> None:
         """The displacement the solve starts from: the energy is measured from it."""
-        self._u_start = self.padded(u)
-        self._h_start = self.springs(self._u_start)        # the contractions there, per axis
+        self._u_start = U0 = self.padded(u)
+        self._h_start = self.springs(U0)        # the contractions there, per axis
+        if self.shear:
+            # 2 (delta_c - delta_ref) at the start, per tangential pair: fixed within the solve.
+            self._twice_before = {(d, c): 2.0 * (U0[..., c][self._spring_hi(d)] - U0[..., c][self._spring_lo(d)]
+                                                 - self._ref[(d, c)]) for d, c in self.pairs}
         # W is measured from here: at the start itself it is 0 (every change term is a product with
         # a zero displacement change), which the first line search asks for.
         self._energy_memo = [(self._u_start, 0.0)]
@@ -178,7 +191,7 @@ class HertzNetwork:
         """Tangential force k_t b (delta_c - delta_ref) [N] of the contacts along d (shaped as springs())."""
         uc = U[..., c]
         delta = uc[self._spring_hi(d)] - uc[self._spring_lo(d)]
-        return self.k_t * self._bond[d] * (delta - self._ref[(d, c)])
+        return self._kb[d] * (delta - self._ref[(d, c)])
 
     # ------------------------------------------------------------ what SNES calls
     def formFunction(self, snes, X, F):
@@ -234,8 +247,9 @@ class HertzNetwork:
                 for c in range(self.dim):
                     if c != d:
                         step = V[..., c][hi] - V[..., c][lo]
-                        before = U0[..., c][hi] - U0[..., c][lo] - self._ref[(d, c)]
-                        de = 0.5 * self.k_t * self._bond[d] * step * (2.0 * before + step)
+                        # (1/2) k_t b step (2 before + step), before = delta_c - delta_ref at the start
+                        de = self._half_kb[d] * step
+                        de *= self._twice_before[(d, c)] + step
                         total += de[lat.upper(d)].sum()
         fixed = lat.owned(lat.node_fixed)
         f = self._pore_forces()
