@@ -10,6 +10,12 @@ start) at the full tolerance and checked again.  A set that the full-tolerance s
 back to loose solves (the changes are then a few throats, cheap to settle), and a loose set that
 recurs is a cycle: its union is solved at the full tolerance at once (a throat at the kink of
 max(0, .) toggles for ever).  A cycle among full-tolerance sets is ended the same way.
+
+Synchronisations: a solve's comparison of sets is its one reduction where it can be.  That
+reduction also sums P_in's shares (where no interface throat touches an inlet pore, the driving
+forces do not depend on P_in, so it can wait for them) and the super-node's external throats of
+the set found, which the next assembly needs if that set is the next one solved.  Every value so
+reduced is a sum of one rank's number and zeros, so the numbers are those of separate reductions.
 """
 from __future__ import annotations
 
@@ -46,9 +52,14 @@ class ActiveSetSearch:
     classes ``th``, boundary (``dirichlet``, ``value0``) and warm start ``p_guess``;
     ``driving(p)`` gives the driving force of every interface throat at the padded pressure p."""
 
-    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving):
+    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving, inlet_free=False):
         self.flow, self.lat, self.step = flow, flow.lat, step
         self.th, self.dirichlet, self.value0, self.p_guess, self.driving = th, dirichlet, value0, p_guess, driving
+        # No interface throat touches an inlet pore on any rank: P_in can wait for the comparison's
+        # reduction (the monitor prints it before that).
+        self.defer_p_in = bool(inlet_free) and not flow.monitor
+        self.system = flow.system
+        self._ext = None                 # (open set, its reduced external throats) for the next assembly
         self.loose = flow.cfg.solver.flow_inexact_rtol
         self.tight = not self.loose > 0             # solve to the full tolerance
         self.assemble = True                        # the set changed since the last assembly
@@ -66,20 +77,33 @@ class ActiveSetSearch:
         for it in range(1, self.flow.cfg.solver.max_active_set_iterations + 1):
             if not breakthrough:
                 if some_open is None:
-                    some_open = lat.any(owned_bits(lat, open_).any())
+                    # With the first assembly's external throats, in one reduction.
+                    share = self.system.ext_share(self.th, open_, self.dirichlet)
+                    ext, flag = lat.combined(sums=share, maxima=[owned_bits(lat, open_).any()])
+                    some_open, self._ext = bool(flag[0]), (open_, ext)
                 if not some_open:
                     # Before breakthrough the inlet reaches the outlet only through interface throats.
                     open_ = open_weakest(lat, self.th, self.step)
                     self.assemble = True
-            p, p_in, its = self._solve(open_)
+            deferred = self.defer_p_in and not self.cycled     # a comparison follows this solve
+            p, p_in, its = self._solve(open_, deferred)
             drive = self.driving(p)
             new = tuple(f > 0 for f in drive)
             done = self.cycled
             if not done:
                 cur, same = owned_bits(lat, new), owned_bits(lat, open_)
                 self._monitor(it, its, p_in, cur, same)
+                # Summed with the comparison: P_in's shares (deferred) and the external throats of new.
+                self._sums = np.concatenate([[p_in] if deferred else [],
+                                             self.system.ext_share(self.th, new, self.dirichlet)])
                 nxt = self._after_loose(cur, same, new, open_) if not self.tight else self._after_tight(cur, same, new)
                 done = nxt is None
+                sums = self._summed
+                if deferred:
+                    p_in, sums = float(sums[0]), sums[1:]
+                    self.system.set_p_in(p_in)
+                    p[lat.inlet] = p_in          # the padded block's inlet pores, halo included
+                self._ext = (new, sums)
             if done:
                 policy = self.first_tight if self.first_tight is not None else its
                 return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy)
@@ -87,18 +111,24 @@ class ActiveSetSearch:
         raise SolverError("flow active set", self.step, "DIVERGED_ITS",
                           f"no stable set of open interface throats after {it} iterations")
 
-    def _solve(self, open_):
-        """One pressure solve with the set ``open_``: (padded p [Pa], P_in [Pa], CG iterations)."""
+    def _solve(self, open_, deferred: bool):
+        """One pressure solve with the set ``open_``: (padded p [Pa], P_in [Pa], CG iterations);
+        ``deferred``: P_in is this rank's share instead, and the inlet pores of p hold the KSP's
+        values (the caller sets them once the shares are summed)."""
         flow, lat = self.flow, self.lat
         if self.assemble:
+            ext = self._ext[1] if self._ext is not None and self._ext[0] is open_ else None
             with EV_ASSEMBLY:
-                flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess)
+                flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess, ext)
         its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self.loose)
         self.ksp_its += its
         if self.tight and self.first_tight is None:
             # The policy compares like with like: a retried solve counts its last attempt only.
             self.first_tight, self.rebuilt = flow.solver.last_its, flow.solver.pc_setups > self.setups
-        p_in = flow.system.p_in(self.dirichlet, self.value0)
+        if deferred:
+            p_in = flow.system.p_in_share(self.dirichlet, self.value0)
+        else:
+            p_in = flow.system.p_in(self.dirichlet, self.value0)
         return lat.padded(lat.da_pore, flow.system.x), p_in, its
 
     def _after_loose(self, cur, same, new, open_):
@@ -147,8 +177,8 @@ class ActiveSetSearch:
         set found is the next one).  A set that is ``same`` or a union with sets of ``history``
         opens one before breakthrough: every set solved then did."""
         equal = [np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]
-        # All ranks equal: the largest of the negated flags is -1.
-        _, out = self.lat.combined(maxima=[-float(e) for e in equal] + [cur.any()])
+        # All ranks equal: the largest of the negated flags is -1.  The sums are the caller's (run()).
+        self._summed, out = self.lat.combined(sums=self._sums, maxima=[-float(e) for e in equal] + [cur.any()])
         self.next_open = bool(out[-1])
         return out[:-1] < 0
 

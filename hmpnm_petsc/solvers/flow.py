@@ -166,13 +166,16 @@ class PressureSolver:
         full = s >= 1.0
         last = self._last_full
         new = full & ~last if last is not None else np.zeros_like(full)
-        # Two flags in one reduction: did a pore fill since the last solve, and has the invader
-        # reached the outlet.
-        _, (filled, breakthrough) = lat.combined(
-            maxima=[lat.owned(new).any(), (lat.outlet & full).any()])
+        # Three flags in one reduction: did a pore fill since the last solve, has the invader
+        # reached the outlet, and does an interface throat touch an inlet pore (if none does, the
+        # driving forces do not depend on P_in: active_set.py).
+        at_inlet = any((lat.inlet[lat.lower(d)] | lat.inlet[lat.upper(d)])[th.orient[d] != 0].any()
+                       for d in range(dim))
+        _, (filled, breakthrough, inlet_touched) = lat.combined(
+            maxima=[lat.owned(new).any(), (lat.outlet & full).any(), at_inlet])
         open_ = tuple(f > 0 for f in driving(self._predict(p_guess, new) if filled else p_guess))
         self._last_full = full
-        search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving)
+        search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving, inlet_free=not inlet_touched)
         found = search.run(open_, breakthrough=bool(breakthrough))
         open_, p, p_in, drive = found.open_, found.p, found.p_in, found.drive
 

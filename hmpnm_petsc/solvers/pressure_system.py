@@ -134,10 +134,12 @@ class PressureSystem:
             self._ext_faces.append((sel, d, side, tuple(face.T)))
         self._ext_nb = tuple(nb.T)
 
-    def _ext_values(self, th, open_, dirichlet):
-        """Conductance, capillary source (at the inlet side) and Dirichlet flag of each external
-        throat, summed over ranks (each entry comes from exactly one rank, so the sum is exact)."""
-        lat = self.lat
+    def ext_share(self, th, open_, dirichlet) -> np.ndarray:
+        """This rank's entries of the super-node's external throats for the open set ``open_``:
+        conductance, capillary source (at the inlet side) and the Dirichlet flag of the outer
+        neighbour, packed, zero where another rank holds the throat.  Each entry comes from exactly
+        one rank, so their sum over the ranks is exact: a caller may sum them together with other
+        values in one reduction and give the sum to :meth:`assemble` (``ext``)."""
         m = len(self.ext)
         gv = np.zeros(len(self._ext_slot))
         cv = np.zeros(len(self._ext_slot))
@@ -148,13 +150,20 @@ class PressureSystem:
         out_g[self._ext_own] = gv
         out_c[self._ext_own] = cv
         out_d[self._ext_own] = dirichlet[self._ext_nb] if len(self._ext_slot) else []
-        packed = np.concatenate([out_g, out_c, out_d])
-        out = np.empty_like(packed)
-        lat.mpi.Allreduce(packed, out)
-        return out[:m], out[m:2 * m], out[2 * m:] > 0.5
+        return np.concatenate([out_g, out_c, out_d])
+
+    def _ext_values(self, th, open_, dirichlet, ext=None):
+        """Conductance, capillary source and Dirichlet flag of each external throat on every rank:
+        ``ext`` (the sum over ranks of :meth:`ext_share`) or one reduction of it here."""
+        if ext is None:
+            packed = self.ext_share(th, open_, dirichlet)
+            ext = np.empty_like(packed)
+            self.lat.mpi.Allreduce(packed, ext)
+        m = len(self.ext)
+        return ext[:m], ext[m:2 * m], ext[2 * m:] > 0.5
 
     # ------------------------------------------------------------ assembly
-    def assemble(self, th, open_, dirichlet, value0, p_guess) -> None:
+    def assemble(self, th, open_, dirichlet, value0, p_guess, ext=None) -> None:
         """Matrix and right-hand side for the throat data ``th`` (flow.Throats) and the open interface
         throats ``open_`` (one padded mask per axis); ``dirichlet`` and ``value0`` padded pore arrays
         (p fixed to value0 where dirichlet), ``p_guess`` the warm start of the inlet rows.
@@ -165,29 +174,31 @@ class PressureSystem:
         same order as a whole assembly, so the matrix and right-hand side are bit for bit those of
         one (tests/test_solvers.py).  At N = 1024 the whole one is ~0.15 s per active-set
         iteration on one rank, of 6-10 iterations per late batched step.  :meth:`forget` ends the
-        step (it drops the references to the step's arrays)."""
+        step (it drops the references to the step's arrays).  ``ext``: the super-node's external
+        throats for ``open_`` summed over ranks (:meth:`ext_share`), where the caller has reduced
+        them already; otherwise the assembly reduces them.  Collective."""
         key = (th, dirichlet, value0, p_guess)
         kept = self._kept
         if kept is not None and all(a is b for a, b in zip(kept[0], key)):
-            self._assemble_changed(th, open_, dirichlet, value0, p_guess, kept[1])
+            self._assemble_changed(th, open_, dirichlet, value0, p_guess, kept[1], ext)
         else:
-            self._assemble_all(th, open_, dirichlet, value0, p_guess)
+            self._assemble_all(th, open_, dirichlet, value0, p_guess, ext)
         self._kept = (key, open_)
 
     def forget(self) -> None:
         """The next assembly is a whole one (the end of a step's pressure solve)."""
         self._kept = None
 
-    def _assemble_all(self, th, open_, dirichlet, value0, p_guess) -> None:
+    def _assemble_all(self, th, open_, dirichlet, value0, p_guess, ext) -> None:
         vals, b = self._row_values(th, open_, dirichlet, value0, p_guess)
-        row, b_rep = self._super_node(th, open_, dirichlet)
+        row, b_rep = self._super_node(th, open_, dirichlet, ext)
         if b_rep is not None:
             b[self.rep_local] = b_rep
         self.pattern.fill(vals, long_values=row)
         self.b.getArray()[:] = b.ravel()
         self.b.assemble()
 
-    def _assemble_changed(self, th, open_, dirichlet, value0, p_guess, before) -> None:
+    def _assemble_changed(self, th, open_, dirichlet, value0, p_guess, before, ext) -> None:
         """Rows of the pores at the throats whose open state differs from ``before``."""
         lat = self.lat
         rows = []
@@ -203,7 +214,7 @@ class PressureSystem:
             vals, b = self._row_values(th, open_, dirichlet, value0, p_guess,
                                        np.unravel_index(flat, lat.shape))
             self.pattern.set_rows(flat, vals)
-        row, b_rep = self._super_node(th, open_, dirichlet)
+        row, b_rep = self._super_node(th, open_, dirichlet, ext)
         self.pattern.set_long(row)
         self.pattern.load(self.pattern.values)
         barr = self.b.getArray()
@@ -263,10 +274,11 @@ class PressureSystem:
                      np.where(inlet_own, self.g_ref * p_guess[own], cap))
         return vals, b
 
-    def _super_node(self, th, open_, dirichlet):
+    def _super_node(self, th, open_, dirichlet, ext=None):
         """The super-node row's values, in the column order of its long row ([P_in, external
-        neighbours]), and its right-hand side; () and None on ranks without it.  Collective."""
-        g_x, cap_x, dir_x = self._ext_values(th, open_, dirichlet)
+        neighbours]), and its right-hand side; () and None on ranks without it.  Collective
+        unless ``ext`` is given (see :meth:`assemble`)."""
+        g_x, cap_x, dir_x = self._ext_values(th, open_, dirichlet, ext)
         if self.rep_local is None:
             return (), None
         return (np.concatenate([[g_x.sum()], np.where(dir_x, 0.0, -g_x)]),
@@ -274,13 +286,25 @@ class PressureSystem:
 
     def p_in(self, dirichlet, value0) -> float:
         """P_in from the super-node; set inlet and Dirichlet pores to their exact values (the KSP
-        solves the decoupled rows only to tolerance).  Returns P_in on every rank."""
+        solves the decoupled rows only to tolerance).  Returns P_in on every rank.  Collective."""
+        p_in = self.lat.sum(self.p_in_share(dirichlet, value0))
+        self.set_p_in(p_in)
+        return p_in
+
+    def p_in_share(self, dirichlet, value0) -> float:
+        """:meth:`p_in` without its reduction: this rank's share of P_in (the super-node's value on
+        its rank, 0 elsewhere, so that the sum over ranks is exact), with the Dirichlet pores set.
+        The caller sums the shares in a reduction of its own and gives the sum to
+        :meth:`set_p_in`; until then the inlet pores hold the KSP's values."""
         lat = self.lat
         x = self.x.getArray()
-        p_in = x[np.ravel_multi_index(self.rep_local, lat.shape)] if self.rep_local is not None else 0.0
-        p_in = lat.sum(p_in)
+        share = x[np.ravel_multi_index(self.rep_local, lat.shape)] if self.rep_local is not None else 0.0
         d = lat.owned(dirichlet).ravel()
         x[d] = lat.owned(value0).ravel()[d]
-        x[lat.owned(lat.inlet).ravel()] = p_in
         self.x.assemble()
-        return p_in
+        return float(share)
+
+    def set_p_in(self, p_in: float) -> None:
+        """Every inlet pore to P_in [Pa] in the solution Vec."""
+        self.x.getArray()[self.lat.owned(self.lat.inlet).ravel()] = p_in
+        self.x.assemble()
