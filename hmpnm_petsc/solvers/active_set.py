@@ -11,11 +11,12 @@ back to loose solves (the changes are then a few throats, cheap to settle), and 
 recurs is a cycle: its union is solved at the full tolerance at once (a throat at the kink of
 max(0, .) toggles for ever).  A cycle among full-tolerance sets is ended the same way.
 
-Synchronisations: a solve's comparison of sets is its one reduction where it can be.  That
-reduction also sums P_in's shares (where no interface throat touches an inlet pore, the driving
-forces do not depend on P_in, so it can wait for them) and the super-node's external throats of
-the set found, which the next assembly needs if that set is the next one solved.  Every value so
-reduced is a sum of one rank's number and zeros, so the numbers are those of separate reductions.
+Synchronisations: once the front has left the inlet block (no interface throat touches an inlet
+pore on any rank, flow.py), a solve's comparison of sets is its one reduction.  The driving forces
+then do not depend on P_in, so its shares are summed in that comparison; and the super-node's
+external throats conduct alike in every set of the step, so one reduction of them, shared with
+the check that the guess opens a throat, serves every assembly of the step.  Every value so
+reduced is a sum of one rank's number and zeros: the numbers are those of separate reductions.
 """
 from __future__ import annotations
 
@@ -55,11 +56,13 @@ class ActiveSetSearch:
     def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving, inlet_free=False):
         self.flow, self.lat, self.step = flow, flow.lat, step
         self.th, self.dirichlet, self.value0, self.p_guess, self.driving = th, dirichlet, value0, p_guess, driving
-        # No interface throat touches an inlet pore on any rank: P_in can wait for the comparison's
-        # reduction (the monitor prints it before that).
-        self.defer_p_in = bool(inlet_free) and not flow.monitor
+        # No interface throat touches an inlet pore on any rank (see the module's docstring): P_in
+        # can wait for the comparison's reduction (but the monitor prints it before that), and the
+        # external throats, once reduced, serve every assembly of the step.
+        self.inlet_free = bool(inlet_free)
+        self.defer_p_in = self.inlet_free and not flow.monitor
         self.system = flow.system
-        self._ext = None                 # (open set, its reduced external throats) for the next assembly
+        self._ext = None                 # the reduced external throats (inlet_free)
         self.loose = flow.cfg.solver.flow_inexact_rtol
         self.tight = not self.loose > 0             # solve to the full tolerance
         self.assemble = True                        # the set changed since the last assembly
@@ -77,10 +80,12 @@ class ActiveSetSearch:
         for it in range(1, self.flow.cfg.solver.max_active_set_iterations + 1):
             if not breakthrough:
                 if some_open is None:
-                    # With the first assembly's external throats, in one reduction.
-                    share = self.system.ext_share(self.th, open_, self.dirichlet)
-                    ext, flag = lat.combined(sums=share, maxima=[owned_bits(lat, open_).any()])
-                    some_open, self._ext = bool(flag[0]), (open_, ext)
+                    local = owned_bits(lat, open_).any()
+                    if self.inlet_free:          # with the external throats, in one reduction
+                        self._ext, flag = lat.combined(sums=self._ext_share(open_), maxima=[local])
+                        some_open = bool(flag[0])
+                    else:
+                        some_open = lat.any(local)
                 if not some_open:
                     # Before breakthrough the inlet reaches the outlet only through interface throats.
                     open_ = open_weakest(lat, self.th, self.step)
@@ -93,17 +98,13 @@ class ActiveSetSearch:
             if not done:
                 cur, same = owned_bits(lat, new), owned_bits(lat, open_)
                 self._monitor(it, its, p_in, cur, same)
-                # Summed with the comparison: P_in's shares (deferred) and the external throats of new.
-                self._sums = np.concatenate([[p_in] if deferred else [],
-                                             self.system.ext_share(self.th, new, self.dirichlet)])
+                self._sums = [p_in] if deferred else []        # summed with the comparison
                 nxt = self._after_loose(cur, same, new, open_) if not self.tight else self._after_tight(cur, same, new)
                 done = nxt is None
-                sums = self._summed
                 if deferred:
-                    p_in, sums = float(sums[0]), sums[1:]
+                    p_in = float(self._summed[0])
                     self.system.set_p_in(p_in)
                     p[lat.inlet] = p_in          # the padded block's inlet pores, halo included
-                self._ext = (new, sums)
             if done:
                 policy = self.first_tight if self.first_tight is not None else its
                 return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy)
@@ -117,9 +118,10 @@ class ActiveSetSearch:
         values (the caller sets them once the shares are summed)."""
         flow, lat = self.flow, self.lat
         if self.assemble:
-            ext = self._ext[1] if self._ext is not None and self._ext[0] is open_ else None
+            if self.inlet_free and self._ext is None:
+                self._ext, _ = lat.combined(sums=self._ext_share(open_))
             with EV_ASSEMBLY:
-                flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess, ext)
+                flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess, self._ext)
         its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self.loose)
         self.ksp_its += its
         if self.tight and self.first_tight is None:
@@ -130,6 +132,9 @@ class ActiveSetSearch:
         else:
             p_in = flow.system.p_in(self.dirichlet, self.value0)
         return lat.padded(lat.da_pore, flow.system.x), p_in, its
+
+    def _ext_share(self, open_):
+        return self.system.ext_share(self.th, open_, self.dirichlet)
 
     def _after_loose(self, cur, same, new, open_):
         """The next set after a loose solve that gave the set ``new`` (owned bits ``cur``) from
