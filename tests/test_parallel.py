@@ -24,6 +24,25 @@ def test_combined_reduction(np_):
     assert all(out["ok"].values()), out["ok"]
 
 
+def test_one_reduction_per_pressure_solve():
+    """Once the front has left the inlet block, a pressure solve makes one project reduction per
+    active-set iteration (its comparison of sets, which also sums P_in) plus three per step (the
+    step's flags, the super-node's external throats with the check that the guess opens a throat,
+    the inflow sums), on 2 and 3 ranks alike; the code before made three per iteration.  The P_in of
+    every measured step agrees with the serial run's."""
+    out = {k: json.loads(run_mpi_script("flow_reductions_case.py", [24, 60, 20], k).stdout.strip().splitlines()[-1])
+           for k in (1, 2, 3)}
+    serial = out[1]["rows"]
+    assert len(serial) == 20 and all(r["collectives"] == 0 for r in serial)     # one rank: no MPI calls
+    for k in (2, 3):
+        rows = out[k]["rows"]
+        assert [r["solves"] for r in rows] == [r["solves"] for r in serial]
+        assert sum(r["solves"] for r in rows) > 40          # several iterations per step: the count is tested
+        for r, s in zip(rows, serial):
+            assert r["collectives"] == r["solves"] + 3, (k, r)
+            assert abs(r["p_in"] - s["p_in"]) <= 1e-8 * s["p_in"], (k, r, s)
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("par")
