@@ -13,30 +13,13 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 from hmpnm_petsc.core.config import Config  # noqa: E402
 from hmpnm_petsc.grid.lattice import Lattice  # noqa: E402
 from hmpnm_petsc.jobs.controller import Controller  # noqa: E402
 from hmpnm_petsc.solvers.simulation import Simulation  # noqa: E402
-
-COLLECTIVES = ("allreduce", "Allreduce", "allgather", "Allgather", "bcast", "Bcast", "Barrier", "gather")
-
-
-class Counting:
-    """An mpi4py communicator that counts its collective calls."""
-
-    def __init__(self, comm):
-        self._comm, self.n = comm, 0
-
-    def __getattr__(self, name):
-        attr = getattr(self._comm, name)
-        if name not in COLLECTIVES:
-            return attr
-
-        def counted(*args, **kw):
-            self.n += 1
-            return attr(*args, **kw)
-        return counted
+from scaling import CountingComm  # noqa: E402  (the counter scripts/scaling.py reports with)
 
 
 n, warm, steps = (int(a) for a in sys.argv[1:4])
@@ -45,16 +28,16 @@ lat = Lattice(cfg)
 sim = Simulation(cfg, lat)
 controller = Controller(sim)
 controller.run(steps=warm)
-counting = Counting(lat.mpi)
+counting = CountingComm(lat.mpi)
 lat.mpi = counting
 solve = sim.flow.solve
 rows = []
 
 
 def counted_solve(*args, **kw):
-    before = counting.n
+    before = sum(counting.counts.values())
     result = solve(*args, **kw)
-    rows.append({"collectives": counting.n - before, "solves": result.active_set_iterations,
+    rows.append({"collectives": sum(counting.counts.values()) - before, "solves": result.active_set_iterations,
                  "cycled": bool(result.cycled), "p_in": result.p_in})
     return result
 
