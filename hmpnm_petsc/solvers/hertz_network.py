@@ -110,6 +110,7 @@ class HertzNetwork:
         self._tangential = None                   # the Jacobian's tangential part for these bonds
         self._u_start = None                      # padded displacement at the start of the solve
         self._h_start = None                      # springs() there
+        self._twice_before = {}                   # with shear: 2 (delta - delta_ref) there, per pair
         self._energy_memo = []                    # [(padded displacement, this rank's share of W)]
 
     def destroy(self) -> None:
