@@ -10,7 +10,8 @@ from conftest import ENV, ROOT
 PACKAGE = os.path.join(ROOT, "hmpnm_petsc")
 LAYERS = ("core", "grid", "physics", "solvers", "io", "jobs")       # then the top: cli
 PETSC_FREE = ("core.config", "core.errors", "core.config_doc", "grid.disorder", "physics.pore_scale",
-              "physics.contact", "physics.patterns", "io.runfile", "io.plots", "io.export", "io.text_file", "jobs.sweep_file")
+              "physics.contact", "physics.patterns", "io.runfile", "io.plots", "io.export", "io.text_file", "jobs.sweep_file",
+              "solvers.forcing")
 
 
 def _layer(module: str) -> int:

@@ -307,3 +307,37 @@ def test_3d_shear_force_balance_and_ranks(tmp_path):
         np.testing.assert_allclose(b[key], a[key], rtol=1e-6, atol=1e-12, err_msg=key)
     assert fa["final"]["bond"].shape == (11, 11, 11, 3) and fa["final"]["shear_ref"].shape == (11, 11, 11, 6)
     assert a["mech_iterations"].min() >= 1
+
+
+def test_forcing_term_is_petsc_eisenstat_walker_with_a_floor():
+    """With shear the Newton steps are inexact (hmpnm_petsc/solvers/forcing.py). Without its floor
+    the forcing term is PETSc's own Eisenstat-Walker (version 2): the same Newton and CG
+    iterations and the same displacement, bit for bit, as SNES with -snes_ksp_ew.  With the floor
+    (the default) the last Newton iterations stop CG at a fraction of the Newton tolerance
+    instead: fewer CG iterations, no more Newton iterations, the same equilibrium to that
+    tolerance."""
+    n = 32
+    runs = {}
+    for label, floor in (("petsc", None), ("ours", 0.0), ("floored", 0.5)):
+        extra = [f"solver.mech_forcing_floor={floor or 0.0}"]
+        cfg, lat, st, mech = _setup(n, extra=extra)
+        if floor is None:                         # PETSc computes the tolerances itself
+            mech.snes.setUseEW(True)
+            mech.snes.setParamsEW(rtol_0=0.01)
+            mech.forcing = None
+        net = mech.network
+        x = [(lat.owned(c) + 0.5) * lat.l - n * cfg.a for c in lat.coords]
+        p = lat.pore_vec(np.where(np.hypot(*x) < n * cfg.a / 4, 0.3 * net.f0 / (cfg.a * cfg.t), 0.0))
+        newton = cg = 0
+        for step in (1, 2):                       # from rest, then a second load from the first
+            mech.solve(step, p, st.u, st.bond, st.shear_ref)
+            newton += mech.iterations
+            cg += mech.ksp_iterations
+            p.scale(1.5)
+        runs[label] = (newton, cg, lat.nodes(st.u).copy(), mech.snes.getTolerances()[1])
+    assert runs["petsc"][:2] == runs["ours"][:2], (runs["petsc"][:2], runs["ours"][:2])
+    np.testing.assert_array_equal(runs["petsc"][2], runs["ours"][2])
+    newton, cg = runs["ours"][:2]
+    assert newton >= 4 and runs["floored"][0] <= newton and runs["floored"][1] < cg, (runs["ours"][:2], runs["floored"][:2])
+    # Both stop at the Newton tolerance (rms force 1e-8 F(h0)): displacements within 1e-8 l.
+    np.testing.assert_allclose(runs["floored"][2], runs["ours"][2], rtol=0, atol=1e-8 * 2 * Config.load(None).a)

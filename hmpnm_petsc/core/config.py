@@ -94,6 +94,9 @@ class SolverConfig:
                                     #: preconditioner at the next step when a step needs this factor more CG iterations per
                                     #: Newton iteration (and 3 more) than the fewest since the last rebuild (and once more for a
                                     #: solve that failed with the kept one); 0 = every Newton iteration
+    mech_forcing_floor: float = 0.5  #: with tangential springs: each Newton iteration's CG solve stops at least at this
+                                    #: fraction of the Newton tolerance over the residual (Eisenstat-Walker's tolerance, floored
+                                    #: near convergence); 0 = Eisenstat-Walker alone
 
 
 @dataclass(frozen=True)
@@ -345,6 +348,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.solver.mech_shear_pc in ("auto", "mg", "ml"), "solver.mech_shear_pc", 'must be "auto", "mg" or "ml"')
     need(cfg.solver.mech_pc_rebuild == 0 or cfg.solver.mech_pc_rebuild >= 1, "solver.mech_pc_rebuild",
          "must be 0 (rebuild at every Newton iteration) or >= 1")
+    need(0 <= cfg.solver.mech_forcing_floor < 1, "solver.mech_forcing_floor", "must be in [0, 1)")
     need(cfg.solver.max_active_set_iterations >= 1, "solver.max_active_set_iterations", "must be >= 1")
     need(cfg.output.every >= 0, "output.every", "must be >= 0")
     need(cfg.output.precision in ("double", "single"), "output.precision", "must be 'double' or 'single'")

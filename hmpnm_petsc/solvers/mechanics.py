@@ -25,6 +25,7 @@ from ..core.config import Config
 from ..core.errors import SolverError, SolverSetupError, petsc_reason_name, solve_failed
 from ..grid.lattice import Lattice
 from .chain_solver import ChainSolver
+from .forcing import ForcingTerm
 from .hertz_network import HertzNetwork
 from .libpetsc import snes_lag_setter
 from .segment_search import SegmentSearch
@@ -229,6 +230,14 @@ class MechanicsSolver:
         except PETSc.Error as exc:              # -mech_ksp_type nosuchksp: the same on every rank
             self.destroy()
             raise SolverSetupError("mechanics solver", "mech_", exc) from None
+        # Inexact Newton with shear: Eisenstat-Walker's tolerances with PETSc's parameters, floored
+        # near convergence (forcing.py), set by this solver at each Jacobian in place of PETSc's.
+        # -mech_snes_ksp_ew false: every CG solve to 1e-10.
+        self.forcing = None
+        if net.shear and self.snes.getUseEW():
+            self.forcing = ForcingTerm(self.snes.getParamsEW(), cfg.solver.mech_forcing_floor,
+                                       self.snes.getTolerances()[1])
+            self.snes.setUseEW(False)
         self.step = 0
         self.iterations = 0
         self.ksp_iterations = 0
@@ -248,6 +257,8 @@ class MechanicsSolver:
 
     def _jacobian(self, snes, X, J, P):
         self.network.formJacobian(snes, X, J, P)
+        if self.forcing is not None:
+            snes.getKSP().setTolerances(rtol=self.forcing.rtol(snes.getIterationNumber(), snes.getFunctionNorm()))
         if self.chain_solver is not None:
             lower, centre, upper = self.network.slots
             self.chain_solver.set_rows(centre, lower, upper)
