@@ -88,7 +88,7 @@ def test_jacobian_and_residual_are_derivatives(dim, n):
     kept = [net.formObjective(None, x) for x in points + points[::-1]]
     fresh = []
     for x in points + points[::-1]:
-        net._energy_memo.clear()
+        net.forget_energies()
         fresh.append(net.formObjective(None, x))
     assert kept == fresh and fresh[2] == 0.0 and len(set(fresh)) == 4, fresh
 

@@ -112,6 +112,7 @@ class HertzNetwork:
         self._h_start = None                      # springs() there
         self._twice_before = {}                   # with shear: 2 (delta - delta_ref) there, per pair
         self._energy_memo = []                    # [(padded displacement, this rank's share of W)]
+        self._energy_known = []                   # [(Vec, its PETSc state, W)]: global values (formObjective)
 
     def destroy(self) -> None:
         self.J.destroy()
@@ -120,7 +121,7 @@ class HertzNetwork:
     def set_pressure(self, p: PETSc.Vec) -> None:
         """The pore pressure [Pa] (pore Vec) of the coming solve."""
         self._p_pad = self.lat.padded(self.lat.da_pore, p)
-        self._energy_memo = []
+        self.forget_energies()
 
     def set_bonds(self, bond: PETSc.Vec | None, ref: PETSc.Vec | None) -> None:
         """The bonds (node Vec, dof d: the contact leaving the node along +d) and tangential
@@ -130,7 +131,7 @@ class HertzNetwork:
         lat = self.lat
         B = lat.padded(lat.node_da(self.dim), bond)
         R = lat.padded(lat.node_da(len(self.pairs)), ref)
-        self._energy_memo = []
+        self.forget_energies()
         kept = self._bonds_of
         if kept is not None and np.array_equal(kept[0], B) and np.array_equal(kept[1], R):
             return                  # the bonds of the last solve: what is derived from them stays
@@ -153,6 +154,7 @@ class HertzNetwork:
                                                  - self._ref[(d, c)]) for d, c in self.pairs}
         # W is measured from here: at the start itself it is 0 (every change term is a product with
         # a zero displacement change), which the first line search asks for.
+        self.forget_energies()
         self._energy_memo = [(self._u_start, 0.0)]
 
     def _pore_forces(self):
@@ -223,16 +225,60 @@ class HertzNetwork:
         convergence where W itself is a sum of large terms.  Its gradient is :meth:`formFunction`.
 
         W is asked for four times per Newton iteration at two displacements: the line search's
-        pre-check (segment_search.py) at the trial step and at the iterate, and the line search at
-        the iterate (a copy of the last accepted trial) and at its trial (the same as the
-        pre-check's where it kept the direction).  So this rank's share is kept for the last two
-        padded displacements it was computed at, matched by content: a hit returns the same number
-        bit for bit, and costs a comparison instead of an evaluation.  Every rank still makes the
-        ghost exchange and the reduction, so a hit on one rank and a miss on another cannot hang."""
+        pre-check (segment_search.py, :meth:`objectives`) at the trial step and at the iterate,
+        then the line search at the iterate again and at its trial (the same as the pre-check's
+        where it kept the direction).  Two memories spare work:
+
+        - the global value per PETSc Vec and state (PETSc counts every change of a Vec's values
+          alike on every rank, so every rank finds the same entries): the line search's second
+          question at the iterate costs neither an evaluation nor a reduction;
+        - this rank's share for the last two padded displacements it was computed at, matched by
+          content (the iterate is a copy of the last accepted trial, in another Vec): a hit costs a
+          comparison instead of an evaluation, but still the reduction, since a hit on one rank and
+          a miss on another must not make them part ways."""
+        known = self._known_energy(X)
+        if known is not None:
+            return known
+        total = self.lat.sum(self._energy_share(X))
+        self._remember_energy(X, total)
+        return total
+
+    def objectives(self, *vecs) -> list[float]:
+        """W at several displacements (Vecs), as :meth:`formObjective` gives each, with one reduction
+        for all those not known yet."""
+        out = [self._known_energy(X) for X in vecs]
+        todo = [i for i, w in enumerate(out) if w is None]
+        if len(todo) == 1:
+            out[todo[0]] = self.formObjective(None, vecs[todo[0]])
+        elif todo:
+            sums, _ = self.lat.combined(sums=[self._energy_share(vecs[i]) for i in todo])
+            for i, w in zip(todo, sums):
+                out[i] = float(w)
+                self._remember_energy(vecs[i], out[i])
+        return out
+
+    def forget_energies(self) -> None:
+        """Drop every kept value of W (the pressure, the bonds or the start changed)."""
+        self._energy_memo = []
+        self._energy_known = []
+
+    def _known_energy(self, X: PETSc.Vec):
+        state = X.stateGet()
+        for vec, kept_state, total in self._energy_known:
+            if vec.handle == X.handle and kept_state == state:
+                return total
+        return None
+
+    def _remember_energy(self, X: PETSc.Vec, total: float) -> None:
+        # The Vec itself is kept, so that its address cannot pass to another Vec meanwhile.
+        self._energy_known = self._energy_known[-2:] + [(X, X.stateGet(), total)]
+
+    def _energy_share(self, X: PETSc.Vec) -> float:
+        """This rank's share of W(X) - W(start) [J]."""
         U = self.padded(X)
         for kept, share in self._energy_memo:
             if np.array_equal(kept, U):
-                return self.lat.sum(share)
+                return share
         _EV_OBJ.begin()
         lat, E, a, kf = self.lat, self.E, self.a, self.k_floor
         U0 = self._u_start
@@ -260,7 +306,7 @@ class HertzNetwork:
             total += np.where(fixed, 0.5 * self.k0 * v[..., d] * (u[..., d] + u0[..., d]), 0.0).sum()
         _EV_OBJ.end()
         self._energy_memo = self._energy_memo[-1:] + [(U, total)]
-        return lat.sum(total)
+        return total
 
     # ------------------------------------------------------------ step lengths per segment
     def segment_derivatives(self, U: np.ndarray, V: np.ndarray, segments, S: np.ndarray):

@@ -187,8 +187,7 @@ class SegmentSearch:
         net, lat, dim = self.net, self.lat, self.lat.dim
         slope = Y.dot(self.gradient)                   # -dW/dlambda at lambda = 0 [J]
         self.trial.waxpy(-1.0, Y, X)
-        full = net.formObjective(None, self.trial)
-        start = net.formObjective(None, X)
+        full, start = net.objectives(self.trial, X)      # one reduction for both
         if full - start <= -ARMIJO * slope:
             return False
         U, V = net.padded(X), net.padded(Y)
