@@ -106,14 +106,18 @@ def test_chain_solver_is_exact_across_ranks(np_, dim, n):
 @pytest.mark.mpi
 @pytest.mark.parametrize("np_", [2, 3])
 def test_chain_solver_failure_on_one_rank_stops_every_rank(np_):
-    """A stiffness that is not positive definite on one rank only: every rank raises the same
-    SolverError, naming the step being solved, instead of the others hanging in the transposes."""
+    """A stiffness that is not positive definite on one rank only: no rank stops alone in the
+    set-up (the others would hang in the transposes); the result is NaN in CG's global dot product
+    on every rank; and every rank raises the same SolverError, naming the step being solved, both
+    when asked after the set-up and at the end of a whole mechanics solve."""
     proc = run_mpi_script("chain_failure_case.py", [9], np_, timeout=120)
     lines = json.loads(proc.stdout.strip().splitlines()[-1])
     assert sorted(r["rank"] for r in lines) == list(range(np_))
-    assert all(r["raised"] and r["step"] == 7 for r in lines)
-    assert len({r["message"] for r in lines}) == 1
-    assert "step 7: stiffness not positive definite" in lines[0]["message"]
+    assert all(r["alone"]["nan"] for r in lines)
+    for way, step in (("alone", 7), ("solve", 3)):
+        assert all(r[way]["raised"] and r[way]["step"] == step for r in lines), lines
+        assert len({r[way]["message"] for r in lines}) == 1
+        assert f"step {step}: stiffness not positive definite" in lines[0][way]["message"], lines[0][way]
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("np_, dim, n", [(1, 2, 24), (2, 2, 24), (3, 2, 24), (1, 3, 10), (2, 3, 10)])

@@ -108,6 +108,9 @@ class _AxisChains:
         e[:, -1] = 0.0                                       # no coupling between chains, or across ranks
         self.df, self.ef, info = lapack.dpttrf(D.ravel(), e.ravel()[:-1])
         PETSc.Log.logFlops(3.0 * D.size)
+        if info != 0:
+            # Not positive definite: every solve of these segments gives NaN (see ChainSolver.setUp).
+            self.df = np.full_like(self.df, np.nan)
         return int(info)
 
     def segment_ends(self, field: np.ndarray, last: bool) -> np.ndarray:
@@ -141,7 +144,10 @@ class _AxisChains:
         R[:, 2 * lo + 1, 2 * lo - 1] = V[:, lo, 1]           # l_r: vm_r l_(r-1)
         R[:, 2 * hi, 2 * hi + 2] = W[:, hi, 0]               # f_r: w1_r f_(r+1)
         R[:, 2 * hi + 1, 2 * hi + 2] = W[:, hi, 1]           # l_r: wm_r f_(r+1)
-        self.R_inv = np.linalg.inv(R) if G else R
+        try:
+            self.R_inv = np.linalg.inv(R) if G else R
+        except np.linalg.LinAlgError:       # NaN from a failed factorisation on a rank of the line
+            self.R_inv = np.full_like(R, np.nan)
         PETSc.Log.logFlops(2.0 * G * (2 * P) ** 3)
 
     def apply(self, b_field: np.ndarray, out: np.ndarray) -> None:
@@ -174,6 +180,7 @@ class ChainSolver:
         self.lat = lat
         self.axes = [_AxisChains(lat, d) for d in range(lat.dim)]
         self.rows = None
+        self.infos = np.zeros(lat.dim, dtype=np.int64)   # LAPACK's info per axis at the last set-up
         self.step = 0                    #: the step being solved (MechanicsSolver sets it; for errors)
         self.pc = None
         _LIVE.add(self)
@@ -191,20 +198,28 @@ class ChainSolver:
 
     # PETSc's python-PC interface
     def setUp(self, pc) -> None:
+        """Factorise and couple the segments.  A segment whose stiffness is not positive definite
+        is not an error here: its factor is NaN, so every application gives NaN there, and CG's
+        next global dot product is NaN on every rank (KSP_DIVERGED_NANORINF, then the SNES fails
+        on every rank alike).  The mechanics solver then asks :meth:`check` why.  So no rank
+        stops alone (which would leave the others waiting in the transposes of couple()), and a
+        set-up costs no reduction."""
         if self.rows is None:
             raise SolverError("mechanics chain solver", self.step, "no stiffness", "set_rows() before the solve")
         diag, lower, upper = self.rows
-        infos = np.array([ax.factorise(diag, upper) for ax in self.axes], dtype=np.int64)
-        # All ranks decide together: one that stopped here alone would leave the others waiting in
-        # the transposes of couple() (a hang instead of an error).
-        worst = np.empty_like(infos)
-        self.lat.mpi.Allreduce(np.abs(infos), worst, op=MPI.MAX)
+        self.infos = np.array([ax.factorise(diag, upper) for ax in self.axes], dtype=np.int64)
+        for ax in self.axes:
+            ax.couple(lower, upper)
+
+    def check(self) -> None:
+        """After a failed solve, on every rank: raise the set-up's failure if a rank had one
+        (collective)."""
+        worst = np.empty_like(self.infos)
+        self.lat.mpi.Allreduce(np.abs(self.infos), worst, op=MPI.MAX)
         if worst.any():
             axes = ", ".join("xyz"[d] for d in np.flatnonzero(worst))
             raise SolverError("mechanics chain solver", self.step, "stiffness not positive definite",
                               f"LAPACK dpttrf on the chains along {axes}, largest |info| {int(worst.max())}")
-        for ax in self.axes:
-            ax.couple(lower, upper)
 
     def apply(self, pc, x: PETSc.Vec, y: PETSc.Vec) -> None:
         lat = self.lat

@@ -349,6 +349,8 @@ class MechanicsSolver:
         if self.keeps_pc:
             self._schedule_rebuild(self.pc_setups > setups)
         if reason < 0:
+            if self.chain_solver is not None:
+                self.chain_solver.check()         # a stiffness that was not positive definite
             raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
         self._n_open, self.n_wide_open, gap, self.max_contraction = self.network.contact_state(self.u)
