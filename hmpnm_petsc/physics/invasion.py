@@ -22,18 +22,34 @@ def fill_times(s, inflow, pore_volume: float):
         return np.where(inflow > 0, (1.0 - s) * pore_volume / np.where(inflow > 0, inflow, 1.0), np.inf)
 
 
-def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float = 0.0):
+def _earliest(lat: Lattice, tf) -> tuple[float, int]:
+    """This rank's first pore to fill: (its fill time [s], its natural index); (inf, -1) if none."""
+    k = int(np.argmin(tf)) if tf.size else 0
+    local_t = float(tf.ravel()[k]) if tf.size else np.inf
+    local_i = int(lat.owned(lat.natural_index).ravel()[k]) if tf.size else -1
+    return local_t, local_i
+
+
+def gather_fill_times(lat: Lattice, s, inflow) -> tuple[tuple[float, int], np.ndarray]:
+    """For the batched step, in one collective: the first pore to fill, ``(time [s], natural
+    index)`` as :meth:`Lattice.minloc` finds it (ties to the lower index), and every finite fill
+    time of every rank, sorted (:func:`batched_threshold` takes its quantile)."""
+    tf = fill_times(s, inflow, lat.pore_volume)
+    every = lat.mpi.allgather((_earliest(lat, tf), np.sort(tf[np.isfinite(tf)])))
+    return min(pair for pair, _ in every), np.sort(np.concatenate([times for _, times in every]))
+
+
+def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float = 0.0, earliest=None):
     """The event step: ``dt = min_j (1 - S_j) V / I_j`` over owned non-full pores, capped so that
-    ``max dS <= ds_max`` and ``dt <= dt_max`` (0: no cap).
+    ``max dS <= ds_max`` and ``dt <= dt_max`` (0: no cap).  ``earliest``: the global first fill,
+    where :func:`gather_fill_times` has found it already.
 
     Returns ``(dt, filled)``: the step [s] and the natural index of the pore that fills in it
     (ties broken by the lower index), or -1 when a cap made the step shorter than the next fill.
     """
-    tf = fill_times(s, inflow, lat.pore_volume)
-    k = int(np.argmin(tf)) if tf.size else 0
-    local_t = float(tf.ravel()[k]) if tf.size else np.inf
-    local_i = int(lat.owned(lat.natural_index).ravel()[k]) if tf.size else -1
-    dt, filled = lat.minloc(local_t, local_i)
+    if earliest is None:
+        earliest = lat.minloc(*_earliest(lat, fill_times(s, inflow, lat.pore_volume)))
+    dt, filled = earliest
     if not np.isfinite(dt):
         return dt, -1
     cap = np.inf
@@ -48,7 +64,7 @@ def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float 
     return dt, filled
 
 
-def batched_threshold(lat: Lattice, s, inflow, theta: float, max_pores: int = 0) -> float:
+def batched_threshold(lat: Lattice, s, inflow, theta: float, max_pores: int = 0, times=None) -> float:
     """The batched step's fill-time threshold [s]: the fill time of the pore at relative rank
     ``theta`` (0 = the first to fill, 1 = the last) among all pores that are filling, or that of
     the ``max_pores``-th to fill when that comes first (0: no cap).  The cap bounds the pores filled
@@ -56,11 +72,13 @@ def batched_threshold(lat: Lattice, s, inflow, theta: float, max_pores: int = 0)
     length of the front (docs/model.md section 4).
 
     The fill times of the filling pores (the invasion front, not a global field) are gathered on
-    every rank and sorted, so the choice is the same on any number of ranks.
+    every rank and sorted, so the choice is the same on any number of ranks; ``times``: those of
+    :func:`gather_fill_times`, where it has gathered them already.
     """
-    tf = fill_times(s, inflow, lat.pore_volume)
-    local = np.sort(tf[np.isfinite(tf)])
-    everything = np.sort(np.concatenate(lat.mpi.allgather(local)))
+    everything = times
+    if everything is None:
+        tf = fill_times(s, inflow, lat.pore_volume)
+        everything = np.sort(np.concatenate(lat.mpi.allgather(np.sort(tf[np.isfinite(tf)]))))
     if everything.size == 0:
         return np.inf
     rank = int(np.floor(theta * (everything.size - 1)))
@@ -71,8 +89,9 @@ def batched_threshold(lat: Lattice, s, inflow, theta: float, max_pores: int = 0)
 
 def fill_batch(lat: Lattice, s, inflow, threshold: float) -> tuple[float, int]:
     """Fill every pore whose fill time is <= ``threshold``; the others gain ``I_j threshold / V``.
-    Returns (invading volume placed [m^3], number of pores filled), both global.  Mass is exact: the
-    caller advances time by the placed volume over the inflow rate."""
+    Returns this rank's (invading volume placed [m^3], number of pores filled); the caller sums
+    them over ranks (with the step's other changes, in one reduction).  Mass is exact: the caller
+    advances time by the placed volume over the inflow rate."""
     V = lat.pore_volume
     tf = fill_times(s, inflow, V)
     fills = tf <= threshold
@@ -80,8 +99,7 @@ def fill_batch(lat: Lattice, s, inflow, threshold: float) -> tuple[float, int]:
     s += np.where(fills, 0.0, inflow * threshold / V)
     s[fills] = 1.0
     np.minimum(s, 1.0, out=s)
-    (placed, n_filled), _ = lat.combined(sums=[(s.sum() - before) * V, fills.sum()])
-    return placed, int(n_filled)
+    return float((s.sum() - before) * V), int(fills.sum())
 
 
 def advance_saturation(lat: Lattice, s, inflow, dt: float, filled: int) -> None:

@@ -15,7 +15,7 @@ from petsc4py import PETSc
 from ..core.config import Config
 from .flow import PressureSolver
 from ..physics.invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
-                       keeps_trapped_set, percolated, trapping_change)
+                                gather_fill_times, keeps_trapped_set, percolated, trapping_change)
 from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -122,15 +122,17 @@ class Simulation:
 
         with _EV_INVASION:
             s = lat.pores(st.s)
-            any_filled = self._advance(s, res)
+            any_filled, changes = self._advance(s, res, s_pad >= 1.0)
             st.s.assemble()
             lat.pores(st.p)[:] = lat.owned(res.p)
             st.p.assemble()
             full = s >= 1.0
         # What the step changed, in one reduction: how many pores filled, whether one of them cut
-        # the defending network (then the trapped set is labelled again), whether one is at the outlet.
-        change, (perc,) = lat.combined(sums=trapping_change(lat, s_pad >= 1.0, full) if any_filled else (0, 0),
-                                       maxima=[percolated(lat, full)])
+        # the defending network (then the trapped set is labelled again), whether one is at the
+        # outlet.  A batched step has reduced them with its placed volume already (_advance).
+        if changes is None:
+            changes, _ = self._step_changes(s_pad >= 1.0, full, any_filled)
+        change, perc = changes
         if any_filled and not keeps_trapped_set(change):
             lat.pores(st.trapped)[:] = find_trapped(lat, full)
             st.trapped.assemble()
@@ -189,10 +191,25 @@ class Simulation:
         if self._kept_mech is not None:
             self.mechanics.restore_memory(self._kept_mech)
 
-    def _advance(self, s, res) -> bool:
-        """Time step and saturation update (docs/model.md section 4); advances the clock.  True if a pore filled."""
+    def _step_changes(self, full_before_pad, full, any_filled, sums=()):
+        """The step's changes summed over ranks in one reduction: ``(trapping_change summed,
+        percolated)``, and the totals of this rank's ``sums`` put before them (a batched step's
+        placed volume and filled pores).  Without ``any_filled`` (known to every rank) no pore
+        filled and the trapping counts are zero."""
+        lat = self.lat
+        change = trapping_change(lat, full_before_pad, full) if any_filled else (0, 0)
+        total, (perc,) = self.lat.combined(sums=[*sums, *change], maxima=[percolated(lat, full)])
+        return (total[len(sums):], bool(perc)), total[:len(sums)]
+
+    def _advance(self, s, res, full_before_pad):
+        """Time step and saturation update (docs/model.md section 4); advances the clock.  Returns
+        whether a pore filled, and the step's changes where a batched step has reduced them
+        (see step()), else None."""
         lat, st, run = self.lat, self.state, self.cfg.run
-        dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max)
+        earliest = times = None
+        if run.step_rule == "batched":
+            earliest, times = gather_fill_times(lat, s, res.inflow)       # one collective for both
+        dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max, earliest)
         dt, filled = self._cap_to_end(dt, filled)
         if not np.isfinite(dt):
             # After breakthrough with every interface throat closed, all injected fluid leaves through
@@ -202,10 +219,14 @@ class Simulation:
         any_filled = filled >= 0
         batch = run.step_rule == "batched" and any_filled
         if batch:
-            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction, run.batch_max_pores)
+            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction, run.batch_max_pores, times)
             batch = self._cap_to_end(threshold, 0)[0] == threshold    # no end time/volume inside it
+        changes = None
         if batch:
             placed, n_filled = fill_batch(lat, s, res.inflow, threshold)
+            # The step's changes in the same reduction as the placed volume: every pore that
+            # filled is one of those counted, so the trapping counts need no "a pore filled" first.
+            changes, (placed, n_filled) = self._step_changes(full_before_pad, s >= 1.0, True, (placed, n_filled))
             # The inflows sum to q - Q_prod: the time that places exactly this volume.
             dt = placed / (self.cfg.injection.rate - res.production)
             any_filled = n_filled > 0
@@ -213,7 +234,7 @@ class Simulation:
             advance_saturation(lat, s, res.inflow, dt, filled)
         st.time += dt
         st.produced_volume += res.production * dt
-        return any_filled
+        return any_filled, changes
 
     def _cap_to_end(self, dt, filled):
         run, q, t = self.cfg.run, self.cfg.injection.rate, self.state.time
