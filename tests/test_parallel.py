@@ -79,6 +79,19 @@ def test_apertures_independent_of_ranks_and_reproducible(runs, k):
     np.testing.assert_array_equal(f1["initial"]["aperture_y"], r[n * (n - 1):].reshape(n - 1, n))
 
 
+@pytest.mark.parametrize("np_, n, dim", [(1, 40, 2), (2, 40, 2), (3, 40, 2), (4, 40, 2), (3, 12, 3)])
+def test_trapped_clusters_match_a_serial_labelling(np_, n, dim):
+    """find_trapped joins components across rank edges in one collective: on random masks near the
+    percolation threshold and along a serpentine channel that crosses every rank edge (open to the
+    outlet through one gap, then sealed), the gathered trapped set is that of scipy.ndimage's
+    labelling of the whole lattice, pore for pore."""
+    out = json.loads(run_mpi_script("trapped_clusters_case.py", [n, dim], np_).stdout.strip().splitlines()[-1])
+    assert all(case["differ"] == 0 for case in out), out
+    assert min(case["trapped"] for case in out[:5]) > 0
+    if dim == 2:
+        assert out[5]["trapped"] == 0 and out[6]["trapped"] > 0.4 * n * n, out[5:]
+
+
 @pytest.mark.parametrize("np_", [1, 3])
 def test_enclosed_cluster_is_trapped(np_):
     out = json.loads(run_mpi_script("trapping_case.py", [], np_).stdout.strip().splitlines()[-1])

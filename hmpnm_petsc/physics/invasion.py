@@ -153,9 +153,12 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     """Owned mask of non-full pores with no path of non-full pores (face neighbours) to the outlet.
 
     Connected components of the owned non-full pores are labelled locally (scipy); a component is
-    reached if it holds an outlet pore or touches a reached ghost neighbour.  Reach flags are
-    exchanged through the ghost layer until no rank changes, so the result is the same on any
-    number of ranks.  ``full`` is the owned full mask.
+    reached if it holds an outlet pore.  Components continue across rank edges: one ghost exchange
+    of the components' global numbers gives every rank the pairs of components that touch across
+    its edges, and one allgather of those pairs (with the reached components among them) lets
+    every rank join them into global clusters, reached when one of their components is.  The
+    result is the same on any number of ranks, and one collective whatever the path's number of
+    rank crossings.  ``full`` is the owned full mask.
     """
     _EV_TRAP.begin()
     shape = lat.shape
@@ -174,29 +177,45 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     labels = labels.reshape(shape)
     reached_comp = np.zeros(ncomp, dtype=bool)
     reached_comp[labels[wet & lat.owned(lat.outlet)]] = True
-
-    # Wet ghost neighbours are needed once; reach flags are exchanged until they settle.
-    wet_vec = lat.pore_vec(wet)
-    wet_pad = lat.padded(lat.da_pore, wet_vec) > 0.5
-    flag = lat.pore_vec()
-    sides = [(wet_pad[nb], nb) for d in range(lat.dim) for nb in (lat.nb_lo(d), lat.nb_hi(d))]
-    while True:
-        reached = wet & reached_comp[labels]
-        lat.pores(flag)[:] = reached
-        flag.assemble()
-        pad = lat.padded(lat.da_pore, flag) > 0.5
-        touch = np.zeros(shape, dtype=bool)
-        for nb_wet, sl in sides:
-            touch |= nb_wet & pad[sl]
-        new = np.unique(labels[wet & touch])
-        new = new[~reached_comp[new]]
-        reached_comp[new] = True
-        if not lat.any(new.size > 0):
-            break
-    wet_vec.destroy()
-    flag.destroy()
+    if not lat.serial:
+        _join_across_ranks(lat, wet, labels, reached_comp)
     _EV_TRAP.end()
-    return wet & ~(wet & reached_comp[labels])
+    return wet & ~reached_comp[labels]
+
+
+def _join_across_ranks(lat: Lattice, wet, labels, reached_comp) -> None:
+    """Mark in ``reached_comp`` (this rank's components) those joined to a reached component of
+    any rank through components that touch across rank edges (see :func:`find_trapped`)."""
+    # Global number of a component: its rank's offset (rank x pores of the lattice) + its label;
+    # exact in float64.  -1 for full pores and outside the lattice.
+    offset = lat.comm.getRank() * lat.n_pores
+    number = np.where(wet, labels.astype(np.int64) + offset, -1)
+    vec = lat.pore_vec(number.astype(float))
+    pad = lat.padded(lat.da_pore, vec, fill=-1.0)
+    vec.destroy()
+    pairs = []
+    for d in range(lat.dim):
+        for nb in (lat.nb_lo(d), lat.nb_hi(d)):
+            other = pad[nb]
+            across = wet & (other >= 0) & (other != number)       # a neighbour of another rank
+            pairs.append(np.stack([number[across], other[across].astype(np.int64)], axis=1))
+    pairs = np.unique(np.concatenate(pairs), axis=0)
+    mine = np.unique(pairs[:, 0]) if pairs.size else np.zeros(0, dtype=np.int64)
+    reached_here = mine[reached_comp[mine - offset]]
+    every = lat.mpi.allgather((pairs, reached_here))
+    edges = np.concatenate([e for e, _ in every])
+    if edges.size == 0:
+        return
+    nodes, inverse = np.unique(edges, return_inverse=True)
+    inverse = inverse.reshape(edges.shape)
+    k = nodes.size
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (inverse[:, 0], inverse[:, 1])), shape=(k, k))
+    _, cluster = connected_components(graph, directed=False)
+    seeds = np.concatenate([r for _, r in every])
+    hit = np.zeros(cluster.max() + 1, dtype=bool)
+    hit[cluster[np.searchsorted(nodes, seeds)]] = True
+    ours = (nodes >= offset) & (nodes < offset + lat.n_pores)
+    reached_comp[nodes[ours & hit[cluster]] - offset] = True
 
 
 def percolated(lat: Lattice, full: np.ndarray) -> bool:
