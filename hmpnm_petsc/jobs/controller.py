@@ -49,6 +49,8 @@ class Controller:
         self.series = empty_series(series)
         now = time.perf_counter()
         self._t0 = now - wall_offset
+        # The series row's wall time, read by the step where it reduces the row (Simulation.clock).
+        sim.clock = lambda: time.perf_counter() - self._t0
         # The front the progress line measures from: the inlet block's, or a restarted run's last.
         radius = self.series["front_radius"][-1] if self.series["front_radius"] else sim.front_radius()
         self._last_print = (now, sim.state.step, radius)

@@ -452,14 +452,18 @@ class HertzNetwork:
         """(open contacts, open contacts gaping wider than ``mechanics.warn_gap`` l, widest gap [m]
         (negative: the least contracted when none is open), largest contraction [m]) over the whole
         lattice at ``u``, in one reduction.  The gap is inf where a contraction is not finite."""
+        counts, widest = self.lat.combined(*self.contact_shares(u))
+        return int(counts[0]), int(counts[1]), float(widest[0]), float(widest[1])
+
+    def contact_shares(self, u: PETSc.Vec) -> tuple[list, list]:
+        """This rank's shares of :meth:`contact_state`, to be reduced (``Lattice.combined``) alone
+        or with other values: (sums: open, wide open; maxima: widest gap, largest contraction)."""
         fields = self.spring_fields(u)
         mins = [h.min() for h in fields if h.size]
         maxs = [h.max() for h in fields if h.size]
         local = -np.min(mins) if mins else 0.0          # np.min keeps a NaN, Python's max would not
-        counts, widest = self.lat.combined(
-            sums=[sum(int((h <= 0).sum()) for h in fields), sum(int((-h > self.warn_gap).sum()) for h in fields)],
-            maxima=[local if np.isfinite(local) else np.inf, max(maxs) if maxs else 0.0])
-        return int(counts[0]), int(counts[1]), float(widest[0]), float(widest[1])
+        return ([sum(int((h <= 0).sum()) for h in fields), sum(int((-h > self.warn_gap).sum()) for h in fields)],
+                [local if np.isfinite(local) else np.inf, max(maxs) if maxs else 0.0])
 
     def spring_fields(self, u: PETSc.Vec):
         """Owned blocks of the contractions per axis: the spring along d from each owned node, where

@@ -319,10 +319,15 @@ class MechanicsSolver:
         self._rebuild = per > max(g * self._ref_its, self._ref_its + 3)
 
     # ------------------------------------------------------------ one step
-    def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec, bond=None, ref=None) -> None:
+    def solve(self, step: int, p: PETSc.Vec, u: PETSc.Vec, bond=None, ref=None, state_later: bool = False) -> None:
         """Equilibrium under the pore pressure ``p`` (pore Vec) [Pa]; ``u`` (node Vec) [m] is the
         warm start and receives the solution; ``bond`` and ``ref`` the state's bonds and tangential
-        references (with shear)."""
+        references (with shear).
+
+        The contacts' state at the solution (:meth:`n_open`, ``n_wide_open``, ``max_gap``,
+        ``max_contraction``) is reduced here, or with ``state_later`` left to the caller, who
+        reduces :attr:`contact_shares` with its own values and hands the result to
+        :meth:`take_contact_state` (the simulation's step does so with its series row)."""
         self.step = step
         if self.chain_solver is not None:
             self.chain_solver.step = step
@@ -353,11 +358,20 @@ class MechanicsSolver:
                 self.chain_solver.check()         # a stiffness that was not positive definite
             raise SolverError("mechanics SNES", step, petsc_reason_name(PETSc.SNES.ConvergedReason, reason),
                               f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
-        self._n_open, self.n_wide_open, gap, self.max_contraction = self.network.contact_state(self.u)
+        self.contact_shares = self.network.contact_shares(self.u)
+        if not state_later:
+            self.take_contact_state(*self.lat.combined(*self.contact_shares))
+
+    def take_contact_state(self, counts, widest) -> None:
+        """The contact state of the last solve from the reduced :attr:`contact_shares`: ``counts``
+        (open, wide open), ``widest`` (widest gap [m], largest contraction [m]).  A contraction that
+        is not finite fails the step here, on every rank alike."""
+        gap = float(widest[0])
         if not np.isfinite(gap):
-            raise SolverError("mechanics SNES", step, "contraction not finite",
-                              f"{its} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
-        self.max_gap = max(gap, 0.0)
+            raise SolverError("mechanics SNES", self.step, "contraction not finite",
+                              f"{self.iterations} Newton iterations, residual {self.snes.getFunctionNorm():.3e} N")
+        self._n_open, self.n_wide_open = int(counts[0]), int(counts[1])
+        self.max_contraction, self.max_gap = float(widest[1]), max(gap, 0.0)
 
     def _solve_from(self, u: PETSc.Vec) -> None:
         """One SNES solve from the warm start ``u`` (its energy measured from there)."""

@@ -84,6 +84,10 @@ class Simulation:
         self.steady = False
         self.last_flow = None                   #: the FlowResult of the last step
         self._warned: set[str] = set()
+        #: seconds of this rank's run clock (the controller's), read where a step reduces its series
+        #: row with the mechanics' contact state (_deform); None: the row has no wall time then
+        self.clock = None
+        self._reduced_row = None                # (step, sums, maxima) reduced by _deform
 
     def destroy(self, state_too: bool = True) -> None:
         """Free the PETSc objects of the solvers (and of the state, unless ``state_too`` is False)."""
@@ -150,16 +154,25 @@ class Simulation:
             # updated here rather than after the solve, so that a saved state holds the bonds its
             # displacement is in equilibrium with.
             mech.update_bonds(st.u, st.bond, st.shear_ref)
-        mech.solve(k, st.p, st.u, st.bond, st.shear_ref)
-        target = np.stack(mech.throat_apertures(lat.throats(st.r0)), axis=-1)
-        self.n_open = mech.n_open()
+        mech.solve(k, st.p, st.u, st.bond, st.shear_ref, state_later=True)
+        targets = [np.stack(mech.throat_apertures(lat.throats(st.r0)), axis=-1)]
         limit = self.cfg.mechanics.max_aperture_step
         r = lat.throats(st.r)
-        if limit > 0 and self.n_open > 0:
+        if limit > 0:
             # Open contacts make the one-pass coupling chatter (docs/model.md section 10, chatter): let each aperture move
             # by at most `limit` of itself per step, so it follows the mechanics over a few steps.
-            target = r + np.clip(target - r, -limit * r, limit * r)
-        r[:] = target
+            targets.append(r + np.clip(targets[0] - r, -limit * r, limit * r))
+        # The contact state and the series row of this step in one reduction.  Whether the apertures
+        # are limited depends on the open contacts of the whole lattice, known only after it: the
+        # row's aperture measures are reduced for both candidates, and the one taken is kept.
+        c_sums, c_maxima = mech.contact_shares
+        row_sums, row_maxima = self._row_shares(targets, None if self.clock is None else self.clock())
+        sums, maxima = lat.combined(sums=c_sums + row_sums, maxima=c_maxima + row_maxima)
+        mech.take_contact_state(sums[:2], maxima[:2])
+        self.n_open = mech.n_open()
+        pick = 1 if limit > 0 and self.n_open > 0 else 0
+        self._reduced_row = (k, *self._row_of(sums[2:], maxima[2:], len(targets), pick))
+        r[:] = targets[pick]
         st.r.assemble()
 
     # r is not kept: it changes only after the mechanics of the step has succeeded.
@@ -256,14 +269,12 @@ class Simulation:
         The deformation measures: max |u| [m], and the signed mean and largest absolute aperture
         change [m] against the initial apertures, over the throats that exist."""
         st, lat, res, mech = self.state, self.lat, self.last_flow, self.mechanics
-        s, trapped = lat.pores(st.s), lat.pores(st.trapped)
-        u = st.u.getArray().reshape(-1, lat.dim)
-        r, r0 = lat.throats(st.r), lat.throats(st.r0)
-        dr = (r - r0) * (r0 > 0)
-        sums, maxima = lat.combined(
-            sums=[s.sum(), (s >= 1.0).sum(), trapped.sum(), dr.sum()],
-            maxima=[self._front_distance(), np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0,
-                    np.abs(dr).max() if dr.size else 0.0] + ([wall_time] if wall_time is not None else []))
+        kept = self._reduced_row
+        if kept is not None and kept[0] == st.step and (wall_time is None or self.clock is not None):
+            # Reduced by this step's mechanics already (_deform); its wall time is the one read then.
+            _, sums, maxima = kept
+        else:
+            sums, maxima = self._row_of(*lat.combined(*self._row_shares([lat.throats(st.r)], wall_time)), 1, 0)
         invaded = sums[0] * lat.pore_volume
         row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
                    produced_volume=st.produced_volume,
@@ -284,6 +295,28 @@ class Simulation:
         if wall_time is not None:
             row["wall_time"] = maxima[3]
         return row
+
+    def _row_shares(self, radii: list, wall_time: float | None) -> tuple[list, list]:
+        """This rank's shares of the series row's reduced values (see :meth:`measures`), for each
+        candidate of the owned throat radii in ``radii`` [m]: sums (saturation, full and trapped
+        pores, then the aperture change of each candidate) and maxima (front distance,
+        displacement, then the largest aperture change of each candidate[, wall time])."""
+        st, lat = self.state, self.lat
+        s, trapped = lat.pores(st.s), lat.pores(st.trapped)
+        u = st.u.getArray().reshape(-1, lat.dim)
+        r0 = lat.throats(st.r0)
+        dr = [(r - r0) * (r0 > 0) for r in radii]
+        return ([s.sum(), (s >= 1.0).sum(), trapped.sum()] + [d.sum() for d in dr],
+                [self._front_distance(), np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0]
+                + [np.abs(d).max() if d.size else 0.0 for d in dr] + ([wall_time] if wall_time is not None else []))
+
+    @staticmethod
+    def _row_of(sums, maxima, candidates: int, pick: int) -> tuple[list, list]:
+        """The reduced values of :meth:`_row_shares` for candidate ``pick`` of ``candidates``, in
+        the order :meth:`measures` reads: sums (saturation, full, trapped, aperture change), maxima
+        (front, displacement, aperture change[, wall time])."""
+        return ([*sums[:3], sums[3 + pick]],
+                [*maxima[:2], maxima[2 + pick], *maxima[2 + candidates:]])
 
     def flags(self) -> dict:
         """What, besides the state and the series, decides how the run goes on (a checkpoint keeps it):

@@ -13,8 +13,8 @@ fail_step = int(sys.argv[1])
 
 
 def failing(solve):
-    def wrapped(self, step, *args):
-        solve(self, step, *args)
+    def wrapped(self, step, *args, **kwargs):
+        solve(self, step, *args, **kwargs)
         if step == fail_step:
             raise SolverError("mechanics SNES", step, "DIVERGED_INJECTED_BY_TEST")
     return wrapped
