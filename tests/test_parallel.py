@@ -26,9 +26,11 @@ def test_combined_reduction(np_):
 
 def test_one_reduction_per_pressure_solve():
     """Once the front has left the inlet block, a pressure solve makes one project reduction per
-    active-set iteration (its comparison of sets, which also sums P_in) plus three per step (the
-    step's flags, the super-node's external throats with the check that the guess opens a throat,
-    the inflow sums), on 2 and 3 ranks alike; the code before made three per iteration.  The P_in of
+    active-set iteration (its comparison of sets, which also sums P_in, and the last one the inflows)
+    plus one per step (the super-node's external throats with the check that the guess opens a
+    throat), on 2 and 3 ranks alike: the step's flags come from the step before, which filled a
+    pore (every event step does).  The code before made three per iteration.  A step ended by a
+    cycle's union (no comparison after its last solve) sums the inflows on their own.  The P_in of
     every measured step agrees with the serial run's."""
     out = {k: json.loads(run_mpi_script("flow_reductions_case.py", [24, 60, 20], k).stdout.strip().splitlines()[-1])
            for k in (1, 2, 3)}
@@ -39,8 +41,21 @@ def test_one_reduction_per_pressure_solve():
         assert [r["solves"] for r in rows] == [r["solves"] for r in serial]
         assert sum(r["solves"] for r in rows) > 40          # several iterations per step: the count is tested
         for r, s in zip(rows, serial):
-            assert r["collectives"] == r["solves"] + 3, (k, r)
+            assert r["collectives"] == r["solves"] + 1 + r["cycled"], (k, r)
             assert abs(r["p_in"] - s["p_in"]) <= 1e-8 * s["p_in"], (k, r, s)
+
+
+@pytest.mark.parametrize("np_", [2, 3])
+def test_line_search_reuses_the_pre_checks_energy(np_):
+    """Where the segment search (the line search's pre-check) keeps the Newton direction, PETSc's
+    bt line search tries the same X - Y first: its energy there is the pre-check's, so each kept
+    direction spares one reduction, and the run is the same bit for bit as with the reduction."""
+    out = json.loads(run_mpi_script("energy_reductions_case.py", [24, 60], np_).stdout.strip().splitlines()[-1])
+    reuse, reduce = out["reuse"], out["reduce"]
+    assert out["same"]
+    assert reuse["newton"] == reduce["newton"] and reuse["max_open"] > 0
+    assert 0 < reuse["kept"] < reuse["newton"]      # both paths of the pre-check were taken
+    assert reduce["collectives"] - reuse["collectives"] == reuse["kept"]
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,12 @@ Synchronisations: once the front has left the inlet block (no interface throat t
 pore on any rank, flow.py), a solve's comparison of sets is its one reduction.  The driving forces
 then do not depend on P_in, so its shares are summed in that comparison; and the super-node's
 external throats conduct alike in every set of the step, so one reduction of them, shared with
-the check that the guess opens a throat, serves every assembly of the step.  Every value so
-reduced is a sum of one rank's number and zeros: the numbers are those of separate reductions.
+the check that the guess opens a throat, serves every assembly of the step.  Before breakthrough
+a full-tolerance comparison also sums the inflows of the set it compares, so that the set it
+accepts needs no reduction of its inflows afterwards.  P_in and the external throats are sums
+of one rank's number and zeros; the inflows are summed by the same packed operation as on their
+own (grid/reductions.py).  Whole runs gave the same numbers as with separate reductions, on 2 and
+3 ranks (docs/performance-notes.md).
 """
 from __future__ import annotations
 
@@ -46,15 +50,22 @@ class ConvergedSet:
     cycled: bool                    #: ended by the union of a cycle of sets
     rebuilt: bool                   #: the first full-tolerance solve rebuilt the preconditioner
     policy_its: int                 #: its CG iterations (the rebuild policy compares these)
+    #: (owned inflows [m^3/s], their global sum) of the set found, where the last comparison summed
+    #: them (``inflow_of``); else None
+    inflow: tuple | None = None
 
 
 class ActiveSetSearch:
     """One search on the pressure problem of ``flow`` (a PressureSolver) for this step's throat
     classes ``th``, boundary (``dirichlet``, ``value0``) and warm start ``p_guess``;
-    ``driving(p)`` gives the driving force of every interface throat at the padded pressure p."""
+    ``driving(p)`` gives the driving force of every interface throat at the padded pressure p.
+    ``inflow_of(open_, drive)``, where given, gives this rank's inflows of a set at its driving
+    forces: each full-tolerance comparison then sums them too, so that the set it accepts comes
+    with their total and the caller needs no reduction of its own for it."""
 
-    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving, inlet_free=False):
+    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving, inlet_free=False, inflow_of=None):
         self.flow, self.lat, self.step = flow, flow.lat, step
+        self.inflow_of = inflow_of
         self.th, self.dirichlet, self.value0, self.p_guess, self.driving = th, dirichlet, value0, p_guess, driving
         # No interface throat touches an inlet pore on any rank (see the module's docstring): P_in
         # can wait for the comparison's reduction (but the monitor prints it before that), and the
@@ -95,19 +106,27 @@ class ActiveSetSearch:
             drive = self.driving(p)
             new = tuple(f > 0 for f in drive)
             done = self.cycled
+            inflow = None
             if not done:
                 cur, same = owned_bits(lat, new), owned_bits(lat, open_)
                 self._monitor(it, its, p_in, cur, same)
                 self._sums = [p_in] if deferred else []        # summed with the comparison
+                if self.tight and self.inflow_of is not None:
+                    # The inflows of this set, in case the comparison accepts it.
+                    inflow = self.inflow_of(open_, drive)
+                    self._sums.append(inflow.sum())
                 nxt = self._after_loose(cur, same, new, open_) if not self.tight else self._after_tight(cur, same, new)
                 done = nxt is None
+                if inflow is not None:
+                    inflow = (inflow, float(self._summed[len(self._sums) - 1]))
                 if deferred:
                     p_in = float(self._summed[0])
                     self.system.set_p_in(p_in)
                     p[lat.inlet] = p_in          # the padded block's inlet pores, halo included
             if done:
                 policy = self.first_tight if self.first_tight is not None else its
-                return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy)
+                return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy,
+                                    inflow if done else None)
             open_, some_open = nxt, self.next_open
         raise SolverError("flow active set", self.step, "DIVERGED_ITS",
                           f"no stable set of open interface throats after {it} iterations")

@@ -106,6 +106,9 @@ class PressureSolver:
         #: -flow_active_set_monitor: one line per active-set iteration (its set changes), PETSc-style
         self.monitor = PETSc.Options().getBool("flow_active_set_monitor", False)
         self._last_full = None                    # padded full mask of the previous solve
+        # No interface throat has touched an inlet pore since the last solve that reduced the
+        # step's flags: true from then on (see solve()), so that the flag needs no reduction.
+        self._inlet_left = False
         self.step = 0
 
     # The parts other modules and scripts reach through the solver.
@@ -126,6 +129,7 @@ class PressureSolver:
         """Start over with a new KSP and no memory of earlier steps."""
         self.solver.reset()
         self._last_full = None
+        self._inlet_left = False
 
     # ------------------------------------------------------------ what the next solve remembers
     def memory(self) -> dict:
@@ -141,12 +145,14 @@ class PressureSolver:
         self._last_full = memory["last_full"]
 
     # ------------------------------------------------------------ the step's pressure problem
-    def solve(self, step: int, s, trapped, frozen_p, radii, p_guess) -> FlowResult:
+    def solve(self, step: int, s, trapped, frozen_p, radii, p_guess, known=None) -> FlowResult:
         """Pressure, P_in and interface inflows for the padded state arrays of this step.
 
         ``radii`` holds the padded throat radii per axis; ``frozen_p`` (padded) the pressure of
         trapped pores; ``p_guess`` (padded) the previous pressure, used to guess the open
-        interface throats.
+        interface throats.  ``known``: ``(filled, breakthrough)`` where the caller knows them on
+        every rank alike (the last step filled a pore; whether a full pore is at the outlet),
+        else None.
         """
         self.step = self.solver.step = step
         lat, cfg = self.lat, self.cfg
@@ -169,29 +175,36 @@ class PressureSolver:
         # Three flags in one reduction: did a pore fill since the last solve, has the invader
         # reached the outlet, and does an interface throat touch an inlet pore (if none does, the
         # driving forces do not depend on P_in: active_set.py).
-        at_inlet = any((lat.inlet[lat.lower(d)] | lat.inlet[lat.upper(d)])[th.orient[d] != 0].any()
-                       for d in range(dim))
-        _, (filled, breakthrough, inlet_touched) = lat.combined(
-            maxima=[lat.owned(new).any(), (lat.outlet & full).any(), at_inlet])
+        # Once no interface throat touches an inlet pore, none does again: the inlet pores stay
+        # full, a pore next to them only fills or is trapped, and a throat that exists keeps a
+        # radius >= r_min.  With the other two flags known, the reduction is then spared.
+        if known is not None and self._inlet_left:
+            (filled, breakthrough), inlet_touched = known, False
+        else:
+            at_inlet = any((lat.inlet[lat.lower(d)] | lat.inlet[lat.upper(d)])[th.orient[d] != 0].any()
+                           for d in range(dim))
+            _, (filled, breakthrough, inlet_touched) = lat.combined(
+                maxima=[lat.owned(new).any(), (lat.outlet & full).any(), at_inlet])
+            self._inlet_left = not inlet_touched
         open_ = tuple(f > 0 for f in driving(self._predict(p_guess, new) if filled else p_guess))
         self._last_full = full
-        search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving, inlet_free=not inlet_touched)
+        search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving, inlet_free=not inlet_touched,
+                                 inflow_of=None if breakthrough else (lambda o, f: self._inflow(th, o, f)))
         found = search.run(open_, breakthrough=bool(breakthrough))
         open_, p, p_in, drive = found.open_, found.p, found.p_in, found.drive
 
         self.system.forget()
         self.solver.schedule_rebuild(found.rebuilt, found.policy_its)
-        # Interface inflows into non-full pores at the converged set (one-sided: max(0, .)), summed
-        # per axis over the lower then the upper face.
-        inflow = None
-        for d in range(dim):
-            f = np.where(open_[d], th.g[d] * np.maximum(drive[d], 0.0), 0.0)
-            lo, hi = lat.face_lo(d), lat.face_hi(d)
-            for term in (np.where(th.orient[d][lo] == 1, f[lo], 0.0), np.where(th.orient[d][hi] == -1, f[hi], 0.0)):
-                inflow = term if inflow is None else inflow + term
-        # The total inflow and the production in one reduction.
-        (total, produced), _ = lat.combined(
-            sums=[inflow.sum(), self._production(th, p, full) if breakthrough else 0.0])
+        if found.inflow is not None:
+            # Before breakthrough the search's last comparison has summed the converged set's
+            # inflows already, and nothing leaves through the outlet.
+            inflow, total = found.inflow
+            produced = 0.0
+        else:
+            inflow = self._inflow(th, open_, drive)
+            # The total inflow and the production in one reduction.
+            (total, produced), _ = lat.combined(
+                sums=[inflow.sum(), self._production(th, p, full) if breakthrough else 0.0])
         if total > 0:
             rescale = (q - produced) / total
         elif produced > 0:
@@ -201,6 +214,19 @@ class PressureSolver:
         return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_=open_,
                           ksp_iterations=found.ksp_iterations, active_set_iterations=found.iterations,
                           flux_rescale=rescale, cycled=found.cycled, production=produced, pc_setups=self.solver.pc_setups - setups)
+
+    def _inflow(self, th, open_, drive) -> np.ndarray:
+        """Owned interface inflows [m^3/s] into non-full pores through the open throats ``open_`` at
+        the driving forces ``drive`` (one-sided: max(0, .)), summed per axis over the lower then the
+        upper face; not yet rescaled."""
+        lat = self.lat
+        inflow = None
+        for d in range(lat.dim):
+            f = np.where(open_[d], th.g[d] * np.maximum(drive[d], 0.0), 0.0)
+            lo, hi = lat.face_lo(d), lat.face_hi(d)
+            for term in (np.where(th.orient[d][lo] == 1, f[lo], 0.0), np.where(th.orient[d][hi] == -1, f[hi], 0.0)):
+                inflow = term if inflow is None else inflow + term
+        return inflow
 
     def _production(self, th, p, full):
         """This rank's share of the invading fluid leaving through full outlet pores [m^3/s] (after

@@ -113,6 +113,11 @@ class HertzNetwork:
         self._twice_before = {}                   # with shear: 2 (delta - delta_ref) there, per pair
         self._energy_memo = []                    # [(padded displacement, this rank's share of W)]
         self._energy_known = []                   # [(Vec, its PETSc state, W)]: global values (formObjective)
+        self._expected = None                     # the line search's first trial, announced (expect_trial)
+        self.step = 0                             #: the step being solved (for messages)
+        #: () -> (type, lambda) of the SNES's line search (libpetsc.line_search_probe), where every
+        #: rank can ask it; set by the mechanics solver
+        self.line_search = None
 
     def destroy(self) -> None:
         self.J.destroy()
@@ -227,20 +232,49 @@ class HertzNetwork:
         W is asked for four times per Newton iteration at two displacements: the line search's
         pre-check (segment_search.py, :meth:`objectives`) at the trial step and at the iterate,
         then the line search at the iterate again and at its trial (the same as the pre-check's
-        where it kept the direction).  Two memories spare work:
+        where it kept the direction).  Three memories spare work:
 
         - the global value per PETSc Vec and state (PETSc counts every change of a Vec's values
           alike on every rank, so every rank finds the same entries): the line search's second
           question at the iterate costs neither an evaluation nor a reduction;
+        - the pre-check's trial, announced where it kept the direction (:meth:`expect_trial`):
+          the line search's first trial is then the same on every rank, and costs neither;
         - this rank's share for the last two padded displacements it was computed at, matched by
           content (the iterate is a copy of the last accepted trial, in another Vec): a hit costs a
           comparison instead of an evaluation, but still the reduction, since a hit on one rank and
           a miss on another must not make them part ways."""
         known = self._known_energy(X)
+        if known is None:
+            known = self._expected_energy(X)
         if known is not None:
             return known
         total = self.lat.sum(self._energy_share(X))
         self._remember_energy(X, total)
+        return total
+
+    def expect_trial(self, X: PETSc.Vec, Y: PETSc.Vec, trial: PETSc.Vec, total: float) -> None:
+        """The pre-check left the direction ``Y`` as it was at the iterate ``X``, having reduced W
+        (``total``) at ``trial`` = X - Y (``VecWAXPY(trial, -1, Y, X)``).  PETSc's bt line search
+        computes its first trial with the same call where its first step length is 1 and it did
+        not scale ``Y`` down to its maxstep (which changes Y's state): then the two agree bit for
+        bit on every rank, and the line search's first question about a new displacement is
+        answered with ``total``, without a reduction (:meth:`_expected_energy`).  Every condition
+        is the same on every rank, so all ranks take the reduction or none."""
+        self._expected = (X, X.stateGet(), Y, Y.stateGet(), trial, total)
+
+    def _expected_energy(self, W: PETSc.Vec):
+        expected, self._expected = self._expected, None
+        if expected is None or self.line_search is None:
+            return None
+        X, x_state, Y, y_state, trial, total = expected
+        if X.stateGet() != x_state or Y.stateGet() != y_state or self.line_search() != ("bt", 1.0):
+            return None
+        # The same values by construction; a difference here is a broken assumption about PETSc's
+        # line search, not a state of the run, and must not pass unnoticed.
+        if not np.array_equal(W.getArray(readonly=True), trial.getArray(readonly=True)):
+            raise SolverError("mechanics SNES", self.step, "internal",
+                              "the line search's first trial is not the pre-check's X - Y")
+        self._remember_energy(W, total)
         return total
 
     def objectives(self, *vecs) -> list[float]:
@@ -261,6 +295,7 @@ class HertzNetwork:
         """Drop every kept value of W (the pressure, the bonds or the start changed)."""
         self._energy_memo = []
         self._energy_known = []
+        self._expected = None
 
     def _known_energy(self, X: PETSc.Vec):
         state = X.stateGet()

@@ -27,7 +27,7 @@ from ..grid.lattice import Lattice
 from .chain_solver import ChainSolver
 from .forcing import ForcingTerm
 from .hertz_network import HertzNetwork
-from .libpetsc import snes_lag_setter
+from .libpetsc import line_search_probe, snes_lag_setter
 from .segment_search import SegmentSearch
 from .solver_options import SolverOptions
 
@@ -148,6 +148,11 @@ class MechanicsSolver:
         self.segment_search = None if net.shear else SegmentSearch(lat, net, self.F)
         if self.segment_search is not None:
             self.snes.setLineSearchPreCheck(self.segment_search)
+            # The line search's first trial then reuses the pre-check's energy (HertzNetwork.expect_trial),
+            # on every rank or none.
+            probe = line_search_probe(self.snes)
+            if lat.mpi.allreduce(probe is not None, op=MPI.LAND):
+                net.line_search = probe
         # Residuals are forces [N]: converged when their rms is below solver.mech_atol of F(h0), a
         # tolerance that does not tighten with the lattice size (docs/performance-notes.md).
         self.snes.setTolerances(rtol=1e-12, atol=cfg.solver.mech_atol * self.f0 * math.sqrt(self.n_unknowns),
@@ -328,7 +333,7 @@ class MechanicsSolver:
         ``max_contraction``) is reduced here, or with ``state_later`` left to the caller, who
         reduces :attr:`contact_shares` with its own values and hands the result to
         :meth:`take_contact_state` (the simulation's step does so with its series row)."""
-        self.step = step
+        self.step = self.network.step = step
         if self.chain_solver is not None:
             self.chain_solver.step = step
         self.u = u

@@ -189,6 +189,7 @@ class SegmentSearch:
         self.trial.waxpy(-1.0, Y, X)
         full, start = net.objectives(self.trial, X)      # one reduction for both
         if full - start <= -ARMIJO * slope:
+            net.expect_trial(X, Y, self.trial, full)     # the line search's first trial is this one
             return False
         U, V = net.padded(X), net.padded(Y)
         h = net.springs(U)

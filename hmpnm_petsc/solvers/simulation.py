@@ -88,6 +88,9 @@ class Simulation:
         #: row with the mechanics' contact state (_deform); None: the row has no wall time then
         self.clock = None
         self._reduced_row = None                # (step, sums, maxima) reduced by _deform
+        # The next pressure solve's flags (pore filled, breakthrough) where this process's last step
+        # reduced them already: (True, percolated) after a step that filled a pore, else None.
+        self._flow_flags = None
 
     def destroy(self, state_too: bool = True) -> None:
         """Free the PETSc objects of the solvers (and of the state, unless ``state_too`` is False)."""
@@ -121,7 +124,9 @@ class Simulation:
         trapped_pad = lat.padded(lat.da_pore, st.trapped) > 0.5
         p_pad = lat.padded(lat.da_pore, st.p)
         r_pad = lat.padded(lat.da_throat, st.r)
-        res = self.flow.solve(k, s_pad, trapped_pad, p_pad, tuple(r_pad[..., d] for d in range(lat.dim)), p_pad)
+        known, self._flow_flags = self._flow_flags, None
+        res = self.flow.solve(k, s_pad, trapped_pad, p_pad, tuple(r_pad[..., d] for d in range(lat.dim)), p_pad,
+                              known=known)
         self.last_flow = res
 
         with _EV_INVASION:
@@ -143,8 +148,11 @@ class Simulation:
         st.step = k
         st.p_in = res.p_in
         st.percolated = bool(perc)
+        # The pore that filled is new to the next solve; percolated is its breakthrough flag.
+        next_flags = (True, st.percolated) if any_filled else None
         if self.mechanics is not None:
             self._deform(k)
+        self._flow_flags = next_flags
 
     def _deform(self, k: int) -> None:
         """Mechanics with this step's pressure, then the apertures the next step will see."""
@@ -192,6 +200,7 @@ class Simulation:
 
     def restore_step_start(self) -> None:
         """Back to the state at the start of the step being taken (after a solver failure)."""
+        self._flow_flags = None
         if not hasattr(self, "_kept"):
             return
         for name in self._KEPT:
