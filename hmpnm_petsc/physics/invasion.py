@@ -35,7 +35,8 @@ def gather_fill_times(lat: Lattice, s, inflow) -> tuple[tuple[float, int], np.nd
     index)`` as :meth:`Lattice.minloc` finds it (ties to the lower index), and every finite fill
     time of every rank, sorted (:func:`batched_threshold` takes its quantile)."""
     tf = fill_times(s, inflow, lat.pore_volume)
-    every = lat.mpi.allgather((_earliest(lat, tf), np.sort(tf[np.isfinite(tf)])))
+    mine = (_earliest(lat, tf), np.sort(tf[np.isfinite(tf)]))
+    every = [mine] if lat.serial else lat.mpi.allgather(mine)       # one rank: no MPI call
     return min(pair for pair, _ in every), np.sort(np.concatenate([times for _, times in every]))
 
 
