@@ -5,7 +5,8 @@ Per step, in this order: the solver step; the series row (kept here, appended to
 the writer); the deformation warnings; giving freed heap back (heap.py); a snapshot every
 ``output.every`` steps; the progress line; then the batch-job decisions, taken by all ranks
 together: stop on a signal (signals.py) or before the wall-time limit, after a checkpoint, and
-the periodic checkpoints.  None of this changes what the solver computes: a run's numbers depend
+the periodic checkpoints.  Their flags are read near the step's end and reduced with its series
+row, in the step's last reduction (``Simulation.at_row``).  None of this changes what the solver computes: a run's numbers depend
 only on its configuration, its ranks and its PETSc options.
 
 The same object runs a job (``hmpnm run``, a sweep's case), a script or a benchmark: without a
@@ -34,7 +35,7 @@ class Controller:
     ``writer``: the run.h5 writer (io/writer.py) or None.  ``directory``: the run directory, whose
     ``checkpoints/`` receives the checkpoints (None: no checkpoints, signals not handled).
     ``walltime`` ("HH:MM:SS", default ``run.walltime``) counts from ``start`` (``time.perf_counter``;
-    default now; a sweep passes its own start).  ``tick()`` is called after every step (a sweep's
+    default now; a sweep passes its own start).  ``tick()`` is called once per step, near its end (a sweep's
     progress line); when it returns True on any rank, the run stops at that step as for a signal,
     after a checkpoint (a sweep whose disk filled: :attr:`tick_reason` says why).  ``say(text)``
     prints (default: rank 0 of the lattice's communicator).
@@ -49,8 +50,9 @@ class Controller:
         self.series = empty_series(series)
         now = time.perf_counter()
         self._t0 = now - wall_offset
-        # The series row's wall time, read by the step where it reduces the row (Simulation.clock).
-        sim.clock = lambda: time.perf_counter() - self._t0
+        # The series row's wall time and the batch-job flags, read by the step where it reduces the
+        # row (Simulation.at_row), so that they need no reduction of their own.
+        sim.at_row = self._at_row
         # The front the progress line measures from: the inlet block's, or a restarted run's last.
         radius = self.series["front_radius"][-1] if self.series["front_radius"] else sim.front_radius()
         self._last_print = (now, sim.state.step, radius)
@@ -116,25 +118,38 @@ class Controller:
         self._last_ckpt = time.perf_counter()
         return self.last_path
 
-    def _stop_or_checkpoint(self) -> bool:
-        """After a step: True to stop the run (a checkpoint written); periodic checkpoints."""
+    def _at_row(self) -> list:
+        """This rank's values for the reduction of the step's series row (once per step, near its
+        end): its wall time [s] since the run started, then the batch-job flags of
+        :meth:`_stop_or_checkpoint`.  The tick is called here."""
+        now = time.perf_counter()
         asked = bool(self.tick()) if self.tick is not None else False
         if self.checkpoint_dir is None:
-            return False
+            return [now - self._t0]
         self._steps += 1
-        lat = self.sim.lat
-        now = time.perf_counter()
         elapsed = now - self.start
         # elapsed + 2 x mean step time would cross the limit: stop while there is time to write.
         mean_step = (now - self._case_start) / self._steps
         late = self.limit > 0 and elapsed + 2.0 * mean_step > self.limit
-        c = self.cfg.checkpoint
-        # The three reasons to stop, and whether a timed checkpoint is due, in one reduction: the
-        # largest stop code over ranks, in their order of precedence (a signal, the wall time, the
-        # tick's request), so that every rank gives the same one; a checkpoint due on some rank.
+        every = self.cfg.checkpoint.every_seconds
+        # The three reasons to stop in their order of precedence (a signal, the wall time, the
+        # tick's request): the largest code over ranks is the same on every rank.  Then whether a
+        # timed checkpoint is due on some rank.
         code = _SIGNAL if Signals.name is not None else _LATE if late else _ASKED if asked else 0
-        _, (why, seconds_due) = lat.combined(
-            maxima=[code, c.every_seconds > 0 and now - self._last_ckpt >= c.every_seconds])
+        return [now - self._t0, code, float(every > 0 and now - self._last_ckpt >= every)]
+
+    def _stop_or_checkpoint(self) -> bool:
+        """After a step: True to stop the run (a checkpoint written); periodic checkpoints.  The
+        decision is taken by all ranks alike, on the flags reduced with the step's series row."""
+        if self.checkpoint_dir is None:
+            return False
+        kept = self.sim.row_extras
+        if kept is None or kept[0] != self.sim.state.step:
+            # The row was not reduced with them (a step without its row): reduce them here.
+            _, reduced = self.sim.lat.combined(maxima=self._at_row())
+            kept = (self.sim.state.step, list(reduced))
+        why, seconds_due = kept[1][1], kept[1][2]
+        c = self.cfg.checkpoint
         if why:
             self.stop_reason = {_SIGNAL: "signal", _LATE: "wall-time limit", _ASKED: self.tick_reason}[int(why)]
             self.checkpoint()

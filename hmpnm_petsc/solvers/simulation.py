@@ -84,9 +84,12 @@ class Simulation:
         self.steady = False
         self.last_flow = None                   #: the FlowResult of the last step
         self._warned: set[str] = set()
-        #: seconds of this rank's run clock (the controller's), read where a step reduces its series
-        #: row with the mechanics' contact state (_deform); None: the row has no wall time then
-        self.clock = None
+        #: the controller's values for the step's last reduction, the series row's: a callable that
+        #: returns this rank's [wall time [s], further maxima...], asked once per step where the row
+        #: is reduced (_deform, or measures() without mechanics); None: the row has no wall time
+        self.at_row = None
+        #: (step, the reduced values of at_row()) of the last row reduced with them
+        self.row_extras = None
         self._reduced_row = None                # (step, sums, maxima) reduced by _deform
         # The next pressure solve's flags (pore filled, breakthrough) where this process's last step
         # reduced them already: (True, percolated) after a step that filled a pore, else None.
@@ -174,12 +177,13 @@ class Simulation:
         # are limited depends on the open contacts of the whole lattice, known only after it: the
         # row's aperture measures are reduced for both candidates, and the one taken is kept.
         c_sums, c_maxima = mech.contact_shares
-        row_sums, row_maxima = self._row_shares(targets, None if self.clock is None else self.clock())
+        row_sums, row_maxima = self._row_shares(targets, self._extras())
         sums, maxima = lat.combined(sums=c_sums + row_sums, maxima=c_maxima + row_maxima)
         mech.take_contact_state(sums[:2], maxima[:2])
         self.n_open = mech.n_open()
         pick = 1 if limit > 0 and self.n_open > 0 else 0
         self._reduced_row = (k, *self._row_of(sums[2:], maxima[2:], len(targets), pick))
+        self._keep_extras(k, self._reduced_row[2])
         r[:] = targets[pick]
         st.r.assemble()
 
@@ -271,19 +275,22 @@ class Simulation:
         return dt, filled
 
     def measures(self, wall_time: float | None = None) -> dict:
-        """The series row of the last step (io/series.py); collective, in one reduction.  With
-        ``wall_time`` (this rank's seconds since the run started) the row holds the largest over
-        ranks; without it, no ``wall_time``.
+        """The series row of the last step (io/series.py); collective, in one reduction (made by the
+        step already where the mechanics ran).  With ``wall_time`` (this rank's seconds since the
+        run started; ignored where :attr:`at_row` gives it) the row holds the largest over ranks;
+        without it, no ``wall_time``.
 
         The deformation measures: max |u| [m], and the signed mean and largest absolute aperture
         change [m] against the initial apertures, over the throats that exist."""
         st, lat, res, mech = self.state, self.lat, self.last_flow, self.mechanics
         kept = self._reduced_row
-        if kept is not None and kept[0] == st.step and (wall_time is None or self.clock is not None):
+        if kept is not None and kept[0] == st.step and (wall_time is None or self.at_row is not None):
             # Reduced by this step's mechanics already (_deform); its wall time is the one read then.
             _, sums, maxima = kept
         else:
-            sums, maxima = self._row_of(*lat.combined(*self._row_shares([lat.throats(st.r)], wall_time)), 1, 0)
+            extras = self._extras() if self.at_row is not None else [wall_time] if wall_time is not None else []
+            sums, maxima = self._row_of(*lat.combined(*self._row_shares([lat.throats(st.r)], extras)), 1, 0)
+            self._keep_extras(st.step, maxima)
         invaded = sums[0] * lat.pore_volume
         row = dict(step=st.step, time=st.time, p_in=st.p_in, invaded_volume=invaded,
                    produced_volume=st.produced_volume,
@@ -305,11 +312,19 @@ class Simulation:
             row["wall_time"] = maxima[3]
         return row
 
-    def _row_shares(self, radii: list, wall_time: float | None) -> tuple[list, list]:
+    def _extras(self) -> list:
+        return [float(v) for v in self.at_row()] if self.at_row is not None else []
+
+    def _keep_extras(self, step: int, maxima) -> None:
+        if self.at_row is not None:
+            self.row_extras = (step, [float(v) for v in maxima[3:]])
+
+    def _row_shares(self, radii: list, extras: list) -> tuple[list, list]:
         """This rank's shares of the series row's reduced values (see :meth:`measures`), for each
         candidate of the owned throat radii in ``radii`` [m]: sums (saturation, full and trapped
         pores, then the aperture change of each candidate) and maxima (front distance,
-        displacement, then the largest aperture change of each candidate[, wall time])."""
+        displacement, then the largest aperture change of each candidate, then ``extras``: the
+        wall time and the controller's values, see :attr:`at_row`)."""
         st, lat = self.state, self.lat
         s, trapped = lat.pores(st.s), lat.pores(st.trapped)
         u = st.u.getArray().reshape(-1, lat.dim)
@@ -317,13 +332,13 @@ class Simulation:
         dr = [(r - r0) * (r0 > 0) for r in radii]
         return ([s.sum(), (s >= 1.0).sum(), trapped.sum()] + [d.sum() for d in dr],
                 [self._front_distance(), np.sqrt((u ** 2).sum(axis=1)).max() if u.size else 0.0]
-                + [np.abs(d).max() if d.size else 0.0 for d in dr] + ([wall_time] if wall_time is not None else []))
+                + [np.abs(d).max() if d.size else 0.0 for d in dr] + list(extras))
 
     @staticmethod
     def _row_of(sums, maxima, candidates: int, pick: int) -> tuple[list, list]:
         """The reduced values of :meth:`_row_shares` for candidate ``pick`` of ``candidates``, in
         the order :meth:`measures` reads: sums (saturation, full, trapped, aperture change), maxima
-        (front, displacement, aperture change[, wall time])."""
+        (front, displacement, aperture change, then the extras: wall time, ...)."""
         return ([*sums[:3], sums[3 + pick]],
                 [*maxima[:2], maxima[2 + pick], *maxima[2 + candidates:]])
 
