@@ -270,10 +270,12 @@ class HertzNetwork:
         if X.stateGet() != x_state or Y.stateGet() != y_state or self.line_search() != ("bt", 1.0):
             return None
         # The same values by construction; a difference here is a broken assumption about PETSc's
-        # line search, not a state of the run, and must not pass unnoticed.
+        # line search, not a state of the run, and must not pass unnoticed.  It may hold on one
+        # rank only, so it is no SolverError (whose handling is collective): a bug, which ends the
+        # whole job (cli._abort_on_uncaught).
         if not np.array_equal(W.getArray(readonly=True), trial.getArray(readonly=True)):
-            raise SolverError("mechanics SNES", self.step, "internal",
-                              "the line search's first trial is not the pre-check's X - Y")
+            raise RuntimeError(f"mechanics SNES at step {self.step}: the line search's first trial "
+                               "is not the pre-check's X - Y (hertz_network.expect_trial)")
         self._remember_energy(W, total)
         return total
 

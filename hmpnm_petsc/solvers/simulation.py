@@ -284,8 +284,9 @@ class Simulation:
         change [m] against the initial apertures, over the throats that exist."""
         st, lat, res, mech = self.state, self.lat, self.last_flow, self.mechanics
         kept = self._reduced_row
-        if kept is not None and kept[0] == st.step and (wall_time is None or self.at_row is not None):
-            # Reduced by this step's mechanics already (_deform); its wall time is the one read then.
+        if kept is not None and kept[0] == st.step and (wall_time is None or len(kept[2]) > 3):
+            # Reduced by this step's mechanics already (_deform), with the wall time read then where
+            # one is asked for.
             _, sums, maxima = kept
         else:
             extras = self._extras() if self.at_row is not None else [wall_time] if wall_time is not None else []
