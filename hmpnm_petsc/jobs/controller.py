@@ -6,8 +6,8 @@ the writer); the deformation warnings; giving freed heap back (heap.py); a snaps
 ``output.every`` steps; the progress line; then the batch-job decisions, taken by all ranks
 together: stop on a signal (signals.py) or before the wall-time limit, after a checkpoint, and
 the periodic checkpoints.  Their flags are read near the step's end and reduced with its series
-row, in the step's last reduction (``Simulation.at_row``).  None of this changes what the solver computes: a run's numbers depend
-only on its configuration, its ranks and its PETSc options.
+row, in the step's last reduction (``Simulation.at_row``).  None of this changes what the solver
+computes: a run's numbers depend only on its configuration, its ranks and its PETSc options.
 
 The same object runs a job (``hmpnm run``, a sweep's case), a script or a benchmark: without a
 writer and a checkpoint directory it only steps, records and prints.
@@ -35,8 +35,8 @@ class Controller:
     ``writer``: the run.h5 writer (io/writer.py) or None.  ``directory``: the run directory, whose
     ``checkpoints/`` receives the checkpoints (None: no checkpoints, signals not handled).
     ``walltime`` ("HH:MM:SS", default ``run.walltime``) counts from ``start`` (``time.perf_counter``;
-    default now; a sweep passes its own start).  ``tick()`` is called once per step, near its end (a sweep's
-    progress line); when it returns True on any rank, the run stops at that step as for a signal,
+    default now; a sweep passes its own start).  ``tick()`` is called once per step, near its end
+    (a sweep's progress line); when it returns True on any rank, the run stops at that step as for a signal,
     after a checkpoint (a sweep whose disk filled: :attr:`tick_reason` says why).  ``say(text)``
     prints (default: rank 0 of the lattice's communicator).
     ``series`` and ``wall_offset`` [s] continue a restarted run's history and clock.

@@ -126,7 +126,7 @@ class ActiveSetSearch:
             if done:
                 policy = self.first_tight if self.first_tight is not None else its
                 return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy,
-                                    inflow if done else None)
+                                    inflow)
             open_, some_open = nxt, self.next_open
         raise SolverError("flow active set", self.step, "DIVERGED_ITS",
                           f"no stable set of open interface throats after {it} iterations")

@@ -485,16 +485,11 @@ class HertzNetwork:
         """An array shaped as springs()[d] -> the contacts leaving the owned nodes along +d."""
         return per_spring[self.lat.upper(d)][self._owned_region(d)]
 
-    def contact_state(self, u: PETSc.Vec) -> tuple[int, int, float, float]:
-        """(open contacts, open contacts gaping wider than ``mechanics.warn_gap`` l, widest gap [m]
-        (negative: the least contracted when none is open), largest contraction [m]) over the whole
-        lattice at ``u``, in one reduction.  The gap is inf where a contraction is not finite."""
-        counts, widest = self.lat.combined(*self.contact_shares(u))
-        return int(counts[0]), int(counts[1]), float(widest[0]), float(widest[1])
-
     def contact_shares(self, u: PETSc.Vec) -> tuple[list, list]:
-        """This rank's shares of :meth:`contact_state`, to be reduced (``Lattice.combined``) alone
-        or with other values: (sums: open, wide open; maxima: widest gap, largest contraction)."""
+        """This rank's shares of the contact state at ``u``, to be reduced (``Lattice.combined``)
+        alone or with other values: sums (open contacts, open contacts gaping wider than
+        ``mechanics.warn_gap`` l) and maxima (widest gap [m], negative: the least contracted when
+        none is open, inf where a contraction is not finite; largest contraction [m])."""
         fields = self.spring_fields(u)
         mins = [h.min() for h in fields if h.size]
         maxs = [h.max() for h in fields if h.size]

@@ -1,7 +1,8 @@
 """PETSc functions that petsc4py 3.18 does not wrap, called in the libpetsc petsc4py itself runs on
 (ctypes): the in-place value writes of aij_values.py, the preconditioner lag of the mechanics
-SNES (mechanics.py) and what its line search will try first (hertz_network.py).  Everything here is optional: where the library cannot be reached, the
-callers fall back to what petsc4py offers (``None`` is returned)."""
+SNES (mechanics.py) and what its line search will try first (hertz_network.py).  Everything here
+is optional: where the library cannot be reached, the callers fall back to what petsc4py offers
+(``None`` is returned)."""
 from __future__ import annotations
 
 import ctypes

@@ -123,6 +123,8 @@ class MechanicsSolver:
         self.F = lat.da_node.createGlobalVec()
         self._n_open = 0
         self.max_contraction = self.h0      #: largest contraction h [m] of the last solve
+        #: this rank's shares of the last solution's contact state (HertzNetwork.contact_shares)
+        self.contact_shares = None
         self.snes = PETSc.SNES().create(comm=lat.comm)
         self.snes.setOptionsPrefix("mech_")
         self.snes.setType(PETSc.SNES.Type.NEWTONLS)
