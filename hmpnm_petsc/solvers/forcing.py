@@ -12,9 +12,10 @@ residual plus a term of second order in the step.  Near convergence that term is
 Eisenstat-Walker's exponent then asks for a linear residual far below what the convergence test
 needs: at N = 1024 a step's last Newton iteration solved to 4e-4 and ended 75x below the
 tolerance.  A linear residual of ``floor`` (< 1) times the tolerance leaves the rest of it to the
-second-order term.  CG measures its residual in the preconditioned norm, the test in the plain
-one; ``floor = 0.5`` held in the measurements (docs/performance-notes.md, "A floor under the
-mechanics' forcing term"), and a miss costs one more Newton iteration, not a wrong answer.
+second-order term.  CG measures its residual in the plain norm too (``-mech_ksp_norm_type
+unpreconditioned``, the default with shear); ``floor = 0.5`` held in the measurements
+(docs/performance-notes.md, "A floor under the mechanics' forcing term"), and a miss costs one more
+Newton iteration, not a wrong answer.
 
 Nothing here outlives a solve: iteration 0 starts it afresh, so a restart repeats the run.
 """

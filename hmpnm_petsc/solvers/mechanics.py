@@ -216,6 +216,12 @@ class MechanicsSolver:
             # against 1.12 s; docs/performance-notes.md, "Geometric multigrid for the mechanics").
             defaults["snes_ksp_ew"] = "true"
             defaults["snes_ksp_ew_rtol0"] = "0.01"
+            # CG tests the plain residual |J s + F|, the norm Eisenstat-Walker's forcing term and
+            # its floor are stated in.  PETSc's CG in its default (preconditioned) norm applies the
+            # preconditioner once more per solve, for the test only: with multigrid at N = 1024
+            # that was a third of the V-cycles (docs/performance-notes.md, "The mechanics' CG in
+            # the plain norm").
+            defaults["ksp_norm_type"] = "unpreconditioned"
         elif lat.comm.getSize() == 1:
             pc.setType(PETSc.PC.Type.BJACOBI)       # one block, the whole matrix: no copy
             defaults = {"sub_pc_type": "ilu"}
