@@ -107,6 +107,20 @@ def test_trapped_clusters_match_a_serial_labelling(np_, n, dim):
         assert out[5]["trapped"] == 0 and out[6]["trapped"] > 0.4 * n * n, out[5:]
 
 
+@pytest.mark.parametrize("np_", [1, 2, 3])
+def test_batch_totals_from_the_gathered_pores(np_):
+    """A batched step that fills more than one pore needs no reduction of its own: the volume it
+    places, the pores it fills and whether it reaches the outlet follow from the pores gathered for
+    the fill-time threshold.  Against the whole lattice filled serially: the same counts and outlet
+    flags, the volume to round-off, bit for bit the same on every rank."""
+    out = json.loads(run_mpi_script("batch_totals_case.py", [40], np_).stdout.strip().splitlines()[-1])
+    for case in out:
+        assert case["count"] == case["ref_count"] and case["outlet"] == case["ref_outlet"], case
+        assert case["rel"] < 1e-14 and case["ranks_agree"], case
+    assert [case["outlet"] for case in out] == [False] * 4 + [True] * 2
+    assert out[3]["count"] > 100
+
+
 @pytest.mark.parametrize("np_", [1, 3])
 def test_enclosed_cluster_is_trapped(np_):
     out = json.loads(run_mpi_script("trapping_case.py", [], np_).stdout.strip().splitlines()[-1])

@@ -1,9 +1,13 @@
 """Invasion: saturation update, time step, trapping and percolation (docs/model.md sections 4-6).
 
-Everything works on owned numpy blocks plus global reductions; the only exchange is the ghost
-layer of the reachability flags in :func:`find_trapped`.
+Everything works on owned numpy blocks plus a few collectives: global reductions, the batched
+step's gather of the filling pores (:func:`gather_fill_times`), and :func:`find_trapped`'s ghost
+exchange of component numbers and its allgather.
 """
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 from petsc4py import PETSc
@@ -30,14 +34,40 @@ def _earliest(lat: Lattice, tf) -> tuple[float, int]:
     return local_t, local_i
 
 
-def gather_fill_times(lat: Lattice, s, inflow) -> tuple[tuple[float, int], np.ndarray]:
+@dataclass
+class FillingPores:
+    """Every pore that is filling (finite fill time), on every rank, in the order of their fill
+    times (:func:`gather_fill_times`)."""
+    times: np.ndarray               #: fill times [s], sorted
+    deficit: np.ndarray             #: (1 - S) V [m^3] of the same pores
+    inflow: np.ndarray              #: their inflows I [m^3/s]
+    outlet: np.ndarray              #: whether each is an outlet pore
+
+
+def gather_fill_times(lat: Lattice, s, inflow) -> tuple[tuple[float, int], FillingPores]:
     """For the batched step, in one collective: the first pore to fill, ``(time [s], natural
-    index)`` as :meth:`Lattice.minloc` finds it (ties to the lower index), and every finite fill
-    time of every rank, sorted (:func:`batched_threshold` takes its quantile)."""
-    tf = fill_times(s, inflow, lat.pore_volume)
-    mine = (_earliest(lat, tf), np.sort(tf[np.isfinite(tf)]))
+    index)`` as :meth:`Lattice.minloc` finds it (ties to the lower index), and every filling pore
+    of every rank (:func:`batched_threshold` takes the quantile of their times, :func:`batch_totals`
+    what a threshold fills)."""
+    V = lat.pore_volume
+    tf = fill_times(s, inflow, V)
+    at = np.flatnonzero(np.isfinite(tf))
+    mine = (_earliest(lat, tf), tf.ravel()[at], (1.0 - np.ravel(s)[at]) * V, np.ravel(inflow)[at],
+            lat.owned(lat.outlet).ravel()[at])
     every = [mine] if lat.serial else lat.mpi.allgather(mine)       # one rank: no MPI call
-    return min(pair for pair, _ in every), np.sort(np.concatenate([times for _, times in every]))
+    parts = [np.concatenate([e[k] for e in every]) for k in range(1, 5)]
+    order = np.argsort(parts[0], kind="stable")
+    return min(e[0] for e in every), FillingPores(*(part[order] for part in parts))
+
+
+def batch_totals(pores: FillingPores, threshold: float) -> tuple[float, int, bool]:
+    """What the batched step of ``threshold`` [s] does over all ranks, from the gathered pores
+    alone (no collective): the invading volume it places [m^3] (each pore it fills takes its
+    deficit, each other filling pore I threshold), the pores it fills, and whether one of them is an
+    outlet pore.  The volume is summed exactly (math.fsum), so every rank has the same number."""
+    fills = pores.times <= threshold
+    placed = math.fsum(np.concatenate([pores.deficit[fills], pores.inflow[~fills] * threshold]))
+    return placed, int(fills.sum()), bool(pores.outlet[fills].any())
 
 
 def event_time_step(lat: Lattice, s, inflow, ds_max: float = 1.0, dt_max: float = 0.0, earliest=None):
@@ -90,9 +120,9 @@ def batched_threshold(lat: Lattice, s, inflow, theta: float, max_pores: int = 0,
 
 def fill_batch(lat: Lattice, s, inflow, threshold: float) -> tuple[float, int]:
     """Fill every pore whose fill time is <= ``threshold``; the others gain ``I_j threshold / V``.
-    Returns this rank's (invading volume placed [m^3], number of pores filled); the caller sums
-    them over ranks (with the step's other changes, in one reduction).  Mass is exact: the caller
-    advances time by the placed volume over the inflow rate."""
+    Returns this rank's (invading volume placed [m^3], number of pores filled); their totals over
+    the ranks are :func:`batch_totals`' (or, for a step of one pore, the caller's reduction).  Mass
+    is exact: the caller advances time by the placed volume over the inflow rate."""
     V = lat.pore_volume
     tf = fill_times(s, inflow, V)
     fills = tf <= threshold

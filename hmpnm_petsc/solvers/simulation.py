@@ -14,8 +14,8 @@ from petsc4py import PETSc
 
 from ..core.config import Config
 from .flow import PressureSolver
-from ..physics.invasion import (advance_saturation, batched_threshold, event_time_step, fill_batch, find_trapped,
-                                gather_fill_times, keeps_trapped_set, percolated, trapping_change)
+from ..physics.invasion import (advance_saturation, batch_totals, batched_threshold, event_time_step, fill_batch,
+                                find_trapped, gather_fill_times, keeps_trapped_set, percolated, trapping_change)
 from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -141,7 +141,8 @@ class Simulation:
             full = s >= 1.0
         # What the step changed, in one reduction: how many pores filled, whether one of them cut
         # the defending network (then the trapped set is labelled again), whether one is at the
-        # outlet.  A batched step has reduced them with its placed volume already (_advance).
+        # outlet.  A batched step has them already (_advance): from its gathered pores, or reduced
+        # with its placed volume where it filled one pore.
         if changes is None:
             changes, _ = self._step_changes(s_pad >= 1.0, full, any_filled)
         change, perc = changes
@@ -229,12 +230,12 @@ class Simulation:
 
     def _advance(self, s, res, full_before_pad):
         """Time step and saturation update (docs/model.md section 4); advances the clock.  Returns
-        whether a pore filled, and the step's changes where a batched step has reduced them
-        (see step()), else None."""
+        whether a pore filled, and the step's changes where a batched step has them already (see
+        step()), else None."""
         lat, st, run = self.lat, self.state, self.cfg.run
-        earliest = times = None
+        earliest = filling = None
         if run.step_rule == "batched":
-            earliest, times = gather_fill_times(lat, s, res.inflow)       # one collective for both
+            earliest, filling = gather_fill_times(lat, s, res.inflow)     # one collective for both
         dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max, earliest)
         dt, filled = self._cap_to_end(dt, filled)
         if not np.isfinite(dt):
@@ -245,14 +246,22 @@ class Simulation:
         any_filled = filled >= 0
         batch = run.step_rule == "batched" and any_filled
         if batch:
-            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction, run.batch_max_pores, times)
+            threshold = batched_threshold(lat, s, res.inflow, run.batch_fraction, run.batch_max_pores, filling.times)
             batch = self._cap_to_end(threshold, 0)[0] == threshold    # no end time/volume inside it
         changes = None
         if batch:
             placed, n_filled = fill_batch(lat, s, res.inflow, threshold)
-            # The step's changes in the same reduction as the placed volume: every pore that
-            # filled is one of those counted, so the trapping counts need no "a pore filled" first.
-            changes, (placed, n_filled) = self._step_changes(full_before_pad, s >= 1.0, True, (placed, n_filled))
+            placed_all, n_all, at_outlet = batch_totals(filling, threshold)
+            if n_all > 1:
+                # The gathered pores say it all: the volume placed, and breakthrough.  With more
+                # than one pore filled the trapped set is labelled again whatever the trapping
+                # test would say (keeps_trapped_set), so the step needs no reduction of its own.
+                changes, placed, n_filled = ((n_all, 0), self.state.percolated or at_outlet), placed_all, n_all
+            else:
+                # One pore: whether it cut the defending network is known to its owner only.  The
+                # step's changes in the same reduction as the placed volume.
+                changes, (placed, n_filled) = self._step_changes(full_before_pad, s >= 1.0, True,
+                                                                 (placed, n_filled))
             # The inflows sum to q - Q_prod: the time that places exactly this volume.
             dt = placed / (self.cfg.injection.rate - res.production)
             any_filled = n_filled > 0

@@ -1,0 +1,59 @@
+"""The batched step's totals from the gathered filling pores (run under mpirun by test_parallel.py).
+
+Every rank draws the same global saturation and inflow fields (a random front: a quarter of the
+pores filling).  For thresholds at several fill-time quantiles, :func:`batch_totals` on the pores
+:func:`gather_fill_times` gathered is compared with the whole lattice filled serially by
+:func:`fill_batch` on rank 0 (one rank holding every pore, independently of the gathering): the
+volume placed (the saturation gained, times V), the pores filled, whether an outlet pore filled.
+Prints one JSON line: per threshold, the relative volume difference, the counts, the outlet flags,
+and whether every rank computed bit for bit the same volume.
+"""
+import json
+import sys
+
+import numpy as np
+
+from hmpnm_petsc.core.config import Config
+from hmpnm_petsc.grid.lattice import Lattice
+from hmpnm_petsc.physics.invasion import batch_totals, batched_threshold, fill_batch, gather_fill_times
+
+n = int(sys.argv[1])
+cfg = Config.load(None, [f"lattice.n={n}"])
+lat = Lattice(cfg)
+V = lat.pore_volume
+rng = np.random.default_rng(5)
+shape = (n, n)
+s_all = rng.uniform(0.0, 0.999, size=shape)
+inflow_all = np.where(rng.uniform(size=shape) < 0.25, rng.uniform(1e-9, 1e-7, size=shape), 0.0)
+outlet = np.zeros(shape, dtype=bool)
+outlet[0, :] = outlet[-1, :] = outlet[:, 0] = outlet[:, -1] = True
+inflow_all[outlet] = 0.0
+own = tuple(slice(s, e) for s, e in reversed(lat.da_pore.getRanges()))
+serial = Lattice.__new__(Lattice)                    # the whole lattice as one block, for fill_batch
+serial.pore_volume = V
+
+
+def totals(theta):
+    """batch_totals at the theta-quantile threshold, and the serial reference (rank 0)."""
+    s = s_all[own].copy()
+    _, filling = gather_fill_times(lat, s, inflow_all[own])
+    threshold = batched_threshold(lat, s, inflow_all[own], theta, 0, filling.times)
+    placed, count, at_outlet = batch_totals(filling, threshold)
+    same = lat.mpi.allgather(placed)
+    if lat.mpi.Get_rank() != 0:
+        return None
+    s_ref = s_all.copy()
+    _, ref_count = fill_batch(serial, s_ref, inflow_all, threshold)
+    ref_placed = float(((s_ref - s_all) * V).sum())
+    filled = (s_ref >= 1.0) & (s_all < 1.0)
+    return {"theta": theta, "rel": abs(placed - ref_placed) / ref_placed, "count": count,
+            "ref_count": int(ref_count), "outlet": at_outlet, "ref_outlet": bool((filled & outlet).any()),
+            "ranks_agree": all(v == placed for v in same)}
+
+
+out = [totals(theta) for theta in (0.0, 0.1, 0.5, 1.0)]
+# An outlet pore that fills first: every step of these thresholds reaches the outlet.
+inflow_all[0, n // 2], s_all[0, n // 2] = 1e-6, 0.99
+out += [totals(theta) for theta in (0.0, 0.5)]
+if lat.mpi.Get_rank() == 0:
+    print(json.dumps(out), flush=True)
