@@ -264,7 +264,8 @@ def section(m: dict, rel, n_def: int, seeds) -> list[str]:
                                                        "status.json)." if failed else "; none failed."),
         "",
     ]
-    lines += markdown_table(HEADER, cell_rows(entries, m["rigid_late"]))
+    rigid_late = {int(k): v for k, v in m["rigid_late"].items()}     # seeds: strings once through JSON
+    lines += markdown_table(HEADER, cell_rows(entries, rigid_late))
     lines += ["", f"![fluid and open contacts over sigma0]({rel('phase_fracturing.png')})", "",
               f"![order parameters against P_c / sigma0]({rel('phase_order.png')})", "",
               "Where each line of the map crosses over from fingering to fracturing:", ""]
