@@ -10,6 +10,7 @@ and whether every rank computed bit for bit the same volume.
 """
 import json
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -29,8 +30,7 @@ outlet = np.zeros(shape, dtype=bool)
 outlet[0, :] = outlet[-1, :] = outlet[:, 0] = outlet[:, -1] = True
 inflow_all[outlet] = 0.0
 own = tuple(slice(s, e) for s, e in reversed(lat.da_pore.getRanges()))
-serial = Lattice.__new__(Lattice)                    # the whole lattice as one block, for fill_batch
-serial.pore_volume = V
+serial = SimpleNamespace(pore_volume=V)             # the whole lattice as one block: all fill_batch reads
 
 
 def totals(theta):
