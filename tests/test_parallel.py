@@ -99,9 +99,11 @@ def test_trapped_clusters_match_a_serial_labelling(np_, n, dim):
     """find_trapped joins components across rank edges in one collective: on random masks near the
     percolation threshold and along a serpentine channel that crosses every rank edge (open to the
     outlet through one gap, then sealed), the gathered trapped set is that of scipy.ndimage's
-    labelling of the whole lattice, pore for pore."""
+    labelling of the whole lattice, pore for pore.  Labelled from shares gathered with a reduction
+    (the series row's), the same set, and every rank has the global count of trapped pores."""
     out = json.loads(run_mpi_script("trapped_clusters_case.py", [n, dim], np_).stdout.strip().splitlines()[-1])
     assert all(case["differ"] == 0 for case in out), out
+    assert all(case["shares_agree"] and case["counts"] == [case["trapped"]] * np_ for case in out), out
     assert min(case["trapped"] for case in out[:5]) > 0
     if dim == 2:
         assert out[5]["trapped"] == 0 and out[6]["trapped"] > 0.4 * n * n, out[5:]

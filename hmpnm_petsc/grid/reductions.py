@@ -7,6 +7,8 @@ that are ready together are reduced together: :meth:`Reductions.combined` takes 
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from mpi4py import MPI
 
@@ -64,6 +66,21 @@ class Reductions:
         out = np.empty_like(packed)
         self.mpi.Allreduce([packed, 1, kind], [out, 1, kind], op=_SUMS_THEN_MAXIMA)
         return out[1:1 + len(sums)], out[1 + len(sums):]
+
+    def gathered(self, payload, sums=(), maxima=()) -> tuple[np.ndarray, np.ndarray, list]:
+        """:meth:`combined` and an allgather of ``payload`` (any picklable object) in one
+        collective, for values that are ready together with data every rank needs whole: the
+        global sums and maxima, and every rank's payload in rank order.  Each sum is exactly
+        rounded (math.fsum over the ranks), so it does not depend on the order of the ranks; on one
+        and two ranks it is the number :meth:`combined` gives."""
+        sums = np.asarray(sums, dtype=np.float64).ravel()
+        maxima = np.asarray(maxima, dtype=np.float64).ravel()
+        if self.serial:
+            return sums.copy(), maxima.copy(), [payload]
+        every = self.mpi.allgather((sums, maxima, payload))
+        total = np.array([math.fsum(column) for column in zip(*(e[0] for e in every))], dtype=np.float64)
+        largest = np.max(np.stack([e[1] for e in every]), axis=0) if maxima.size else maxima.copy()
+        return total.reshape(sums.shape), largest, [e[2] for e in every]
 
     def minloc(self, value: float, index: int) -> tuple[float, int]:
         """Global minimum of ``(value, index)`` pairs, ties broken by the lower index."""

@@ -189,8 +189,45 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     its edges, and one allgather of those pairs (with the reached components among them) lets
     every rank join them into global clusters, reached when one of their components is.  The
     result is the same on any number of ranks, and one collective whatever the path's number of
-    rank crossings.  ``full`` is the owned full mask.
+    rank crossings.  ``full`` is the owned full mask.  A caller with other values to reduce at the
+    same time gathers :attr:`TrappingShare.payload` with them instead (:func:`trapping_share`).
     """
+    share = trapping_share(lat, full)
+    every = [share.payload] if lat.serial else lat.mpi.allgather(share.payload)
+    return share.finish(every)[0]
+
+
+@dataclass
+class TrappingShare:
+    """One rank's part of :func:`find_trapped` up to its collective: the owned components of the
+    defending pores, and ``payload``, what every rank must receive from this one.  :meth:`finish`
+    takes the list of every rank's payload (in rank order).
+
+    The payload is ``(pairs, reached, mine, sizes, alone)``: the pairs of global component numbers
+    that touch across this rank's edges, those of its components there that are reached here, its
+    components on such pairs (``mine``) with their pore counts, and the trapped pores of its other
+    components (decided here alone).  With the sizes every rank also knows the global number of
+    trapped pores, so that the series row needs no reduction of it."""
+    wet: np.ndarray                 #: owned non-full mask
+    labels: np.ndarray              #: owned component labels
+    reached_comp: np.ndarray        #: per local component: holds an outlet pore (here)
+    offset: int                     #: this rank's first global component number
+    payload: tuple
+
+    def finish(self, every: list) -> tuple[np.ndarray, int]:
+        """The owned trapped mask and the global number of trapped pores, from every rank's payload."""
+        reached = _join_across_ranks(every, self.offset, self.reached_comp)
+        alone = sum(int(e[4]) for e in every)
+        across = 0
+        if reached is not None:
+            nodes, hit = reached
+            across = int(sum(int(e[3][~hit[np.searchsorted(nodes, e[2])]].sum()) for e in every))
+        return self.wet & ~self.reached_comp[self.labels], alone + across
+
+
+def trapping_share(lat: Lattice, full: np.ndarray) -> TrappingShare:
+    """The local part of :func:`find_trapped` (labelling and the ghost exchange of the components'
+    global numbers, no collective), for the owned full mask ``full``."""
     _EV_TRAP.begin()
     shape = lat.shape
     size = int(np.prod(shape))
@@ -208,45 +245,53 @@ def find_trapped(lat: Lattice, full: np.ndarray) -> np.ndarray:
     labels = labels.reshape(shape)
     reached_comp = np.zeros(ncomp, dtype=bool)
     reached_comp[labels[wet & lat.owned(lat.outlet)]] = True
-    if not lat.serial:
-        _join_across_ranks(lat, wet, labels, reached_comp)
-    _EV_TRAP.end()
-    return wet & ~reached_comp[labels]
-
-
-def _join_across_ranks(lat: Lattice, wet, labels, reached_comp) -> None:
-    """Mark in ``reached_comp`` (this rank's components) those joined to a reached component of
-    any rank through components that touch across rank edges (see :func:`find_trapped`)."""
     # Global number of a component: its rank's offset (rank x pores of the lattice) + its label;
     # exact in float64.  -1 for full pores and outside the lattice.
     offset = lat.comm.getRank() * lat.n_pores
-    number = np.where(wet, labels.astype(np.int64) + offset, -1)
-    vec = lat.pore_vec(number.astype(float))
-    pad = lat.padded(lat.da_pore, vec, fill=-1.0)
-    vec.destroy()
-    pairs = []
-    for d in range(lat.dim):
-        for nb in (lat.nb_lo(d), lat.nb_hi(d)):
-            other = pad[nb]
-            across = wet & (other >= 0) & (other != number)       # a neighbour of another rank
-            pairs.append(np.stack([number[across], other[across].astype(np.int64)], axis=1))
-    pairs = np.unique(np.concatenate(pairs), axis=0)
-    mine = np.unique(pairs[:, 0]) if pairs.size else np.zeros(0, dtype=np.int64)
+    none = np.zeros(0, dtype=np.int64)
+    pairs, mine = np.zeros((0, 2), dtype=np.int64), none
+    if not lat.serial:
+        number = np.where(wet, labels.astype(np.int64) + offset, -1)
+        vec = lat.pore_vec(number.astype(float))
+        pad = lat.padded(lat.da_pore, vec, fill=-1.0)
+        vec.destroy()
+        pairs = []
+        for d in range(lat.dim):
+            for nb in (lat.nb_lo(d), lat.nb_hi(d)):
+                other = pad[nb]
+                across = wet & (other >= 0) & (other != number)       # a neighbour of another rank
+                pairs.append(np.stack([number[across], other[across].astype(np.int64)], axis=1))
+        pairs = np.unique(np.concatenate(pairs), axis=0)
+        mine = np.unique(pairs[:, 0]) if pairs.size else none
     reached_here = mine[reached_comp[mine - offset]]
-    every = lat.mpi.allgather((pairs, reached_here))
-    edges = np.concatenate([e for e, _ in every])
+    on_edge = np.zeros(ncomp, dtype=bool)
+    on_edge[mine - offset] = True
+    sizes = np.bincount(labels[wet], minlength=ncomp)[mine - offset]
+    alone = int((wet & ~reached_comp[labels] & ~on_edge[labels]).sum())
+    _EV_TRAP.end()
+    return TrappingShare(wet, labels, reached_comp, offset, (pairs, reached_here, mine, sizes, alone))
+
+
+def _join_across_ranks(every: list, offset: int, reached_comp) -> tuple | None:
+    """Mark in ``reached_comp`` (this rank's components, numbered from ``offset``) those joined to
+    a reached component of any rank through components that touch across rank edges, from every
+    rank's :class:`TrappingShare` payload.  Returns the components on the edges (sorted global
+    numbers) and whether each is reached, or None where no component touches another rank's."""
+    edges = np.concatenate([e[0] for e in every])
     if edges.size == 0:
-        return
+        return None
     nodes, inverse = np.unique(edges, return_inverse=True)
     inverse = inverse.reshape(edges.shape)
     k = nodes.size
     graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (inverse[:, 0], inverse[:, 1])), shape=(k, k))
     _, cluster = connected_components(graph, directed=False)
-    seeds = np.concatenate([r for _, r in every])
+    seeds = np.concatenate([e[1] for e in every])
     hit = np.zeros(cluster.max() + 1, dtype=bool)
     hit[cluster[np.searchsorted(nodes, seeds)]] = True
-    ours = (nodes >= offset) & (nodes < offset + lat.n_pores)
+    n_local = len(reached_comp)
+    ours = (nodes >= offset) & (nodes < offset + n_local)
     reached_comp[nodes[ours & hit[cluster]] - offset] = True
+    return nodes, hit[cluster]
 
 
 def percolated(lat: Lattice, full: np.ndarray) -> bool:

@@ -15,7 +15,8 @@ from petsc4py import PETSc
 from ..core.config import Config
 from .flow import PressureSolver
 from ..physics.invasion import (advance_saturation, batch_totals, batched_threshold, event_time_step, fill_batch,
-                                find_trapped, gather_fill_times, keeps_trapped_set, percolated, trapping_change)
+                                find_trapped, gather_fill_times, keeps_trapped_set, percolated, trapping_change,
+                                trapping_share)
 from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -91,6 +92,7 @@ class Simulation:
         #: (step, the reduced values of at_row()) of the last row reduced with them
         self.row_extras = None
         self._reduced_row = None                # (step, sums, maxima) reduced by _deform
+        self._relabel = None                    # the owned full mask whose trapped set _deform labels
         # The next pressure solve's flags (pore filled, breakthrough) where this process's last step
         # reduced them already: (True, percolated) after a step that filled a pore, else None.
         self._flow_flags = None
@@ -146,9 +148,15 @@ class Simulation:
         if changes is None:
             changes, _ = self._step_changes(s_pad >= 1.0, full, any_filled)
         change, perc = changes
+        self._relabel = None
         if any_filled and not keeps_trapped_set(change):
-            lat.pores(st.trapped)[:] = find_trapped(lat, full)
-            st.trapped.assemble()
+            if self.mechanics is not None:
+                # Labelled after the mechanics, whose solve does not read it, so that its collective
+                # is the series row's (_deform).
+                self._relabel = full
+            else:
+                lat.pores(st.trapped)[:] = find_trapped(lat, full)
+                st.trapped.assemble()
         st.step = k
         st.p_in = res.p_in
         st.percolated = bool(perc)
@@ -177,9 +185,21 @@ class Simulation:
         # The contact state and the series row of this step in one reduction.  Whether the apertures
         # are limited depends on the open contacts of the whole lattice, known only after it: the
         # row's aperture measures are reduced for both candidates, and the one taken is kept.
+        # Where the step relabels the trapped set (step()), its allgather carries the reduction too:
+        # every rank learns the global number of trapped pores from it (invasion.TrappingShare).
         c_sums, c_maxima = mech.contact_shares
+        trapping = trapping_share(lat, self._relabel) if self._relabel is not None else None
+        self._relabel = None
+        if trapping is not None and lat.serial:
+            self._take_trapped(trapping, [trapping.payload])       # before the row counts it
+            trapping = None
         row_sums, row_maxima = self._row_shares(targets, self._extras())
-        sums, maxima = lat.combined(sums=c_sums + row_sums, maxima=c_maxima + row_maxima)
+        if trapping is None:
+            sums, maxima = lat.combined(sums=c_sums + row_sums, maxima=c_maxima + row_maxima)
+        else:
+            sums, maxima, every = lat.gathered(trapping.payload, sums=c_sums + row_sums,
+                                               maxima=c_maxima + row_maxima)
+            sums[len(c_sums) + 2] = self._take_trapped(trapping, every)    # the row's trapped pores
         mech.take_contact_state(sums[:2], maxima[:2])
         self.n_open = mech.n_open()
         pick = 1 if limit > 0 and self.n_open > 0 else 0
@@ -187,6 +207,13 @@ class Simulation:
         self._keep_extras(k, self._reduced_row[2])
         r[:] = targets[pick]
         st.r.assemble()
+
+    def _take_trapped(self, trapping, every) -> int:
+        """The trapped set from every rank's share of its labelling; returns the global count."""
+        mask, count = trapping.finish(every)
+        self.lat.pores(self.state.trapped)[:] = mask
+        self.state.trapped.assemble()
+        return count
 
     # r is not kept: it changes only after the mechanics of the step has succeeded.
     _KEPT = ("s", "trapped", "p", "u")

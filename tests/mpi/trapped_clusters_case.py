@@ -5,7 +5,9 @@ are long and wind across the rank edges many times, and a serpentine wall whose 
 crosses every rank edge on its way to the outlet).  Rank 0 labels the whole lattice with
 scipy.ndimage (face connectivity), independently of the code under test, and marks as trapped the
 non-full clusters that hold no outlet pore.  Prints one JSON line: per mask, the pores where the
-gathered result differs from that reference, and the reference's trapped count.
+gathered result differs from that reference, the reference's trapped count, and the global count
+that each rank took from the shares gathered with a reduction (invasion.TrappingShare, as the
+series row has it).
 """
 import json
 import sys
@@ -15,7 +17,7 @@ from scipy import ndimage
 
 from hmpnm_petsc.core.config import Config
 from hmpnm_petsc.grid.lattice import Lattice
-from hmpnm_petsc.physics.invasion import find_trapped
+from hmpnm_petsc.physics.invasion import find_trapped, trapping_share
 
 n, dim = int(sys.argv[1]), int(sys.argv[2])
 cfg = Config.load(None, [f"lattice.n={n}", f"lattice.dim={dim}"])
@@ -41,10 +43,13 @@ own = tuple(slice(s, e) for s, e in reversed(lat.da_pore.getRanges()))
 out = []
 for full in masks:
     trapped = find_trapped(lat, full[own])
-    pieces = lat.mpi.gather((own, trapped), root=0)
+    share = trapping_share(lat, full[own])
+    _, _, every = lat.gathered(share.payload, sums=[1.0])
+    mask, count = share.finish(every)
+    pieces = lat.mpi.gather((own, trapped, bool((mask == trapped).all()), count), root=0)
     if lat.mpi.Get_rank() == 0:
         got = np.zeros(shape, dtype=bool)
-        for where, part in pieces:
+        for where, part, _, _ in pieces:
             got[where] = part
         wet = ~full
         labels, _ = ndimage.label(wet, structure=ndimage.generate_binary_structure(dim, 1))
@@ -52,6 +57,7 @@ for full in masks:
         ring[(slice(1, -1),) * dim] = False
         reached = np.unique(labels[wet & ring])
         expected = wet & ~np.isin(labels, reached)
-        out.append({"differ": int((got != expected).sum()), "trapped": int(expected.sum())})
+        out.append({"differ": int((got != expected).sum()), "trapped": int(expected.sum()),
+                    "shares_agree": all(p[2] for p in pieces), "counts": [p[3] for p in pieces]})
 if lat.mpi.Get_rank() == 0:
     print(json.dumps(out), flush=True)
