@@ -114,11 +114,14 @@ def test_batch_totals_from_the_gathered_pores(np_):
     """A batched step that fills more than one pore needs no reduction of its own: the volume it
     places, the pores it fills and whether it reaches the outlet follow from the pores gathered for
     the fill-time threshold.  Against the whole lattice filled serially: the same counts and outlet
-    flags, the volume to round-off, bit for bit the same on every rank."""
+    flags, the volume to round-off, bit for bit the same on every rank.  The pores gathered from the
+    inflows before their rescaling (by the pressure solve's last comparison) are bit for bit those
+    gathered after it, the first to fill included."""
     out = json.loads(run_mpi_script("batch_totals_case.py", [40], np_).stdout.strip().splitlines()[-1])
     for case in out:
         assert case["count"] == case["ref_count"] and case["outlet"] == case["ref_outlet"], case
         assert case["rel"] < 1e-14 and case["ranks_agree"], case
+        assert case["shares_equal"] and case["first"][1] >= 0, case
     assert [case["outlet"] for case in out] == [False] * 4 + [True] * 2
     assert out[3]["count"] > 100
 

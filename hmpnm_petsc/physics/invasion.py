@@ -48,16 +48,41 @@ def gather_fill_times(lat: Lattice, s, inflow) -> tuple[tuple[float, int], Filli
     """For the batched step, in one collective: the first pore to fill, ``(time [s], natural
     index)`` as :meth:`Lattice.minloc` finds it (ties to the lower index), and every filling pore
     of every rank (:func:`batched_threshold` takes the quantile of their times, :func:`batch_totals`
-    what a threshold fills)."""
-    V = lat.pore_volume
-    tf = fill_times(s, inflow, V)
-    at = np.flatnonzero(np.isfinite(tf))
-    mine = (_earliest(lat, tf), tf.ravel()[at], (1.0 - np.ravel(s)[at]) * V, np.ravel(inflow)[at],
-            lat.owned(lat.outlet).ravel()[at])
-    every = [mine] if lat.serial else lat.mpi.allgather(mine)       # one rank: no MPI call
-    parts = [np.concatenate([e[k] for e in every]) for k in range(1, 5)]
-    order = np.argsort(parts[0], kind="stable")
-    return min(e[0] for e in every), FillingPores(*(part[order] for part in parts))
+    what a threshold fills).  A caller with a reduction of its own at the same time gathers
+    :func:`filling_share` with it instead, and gives every rank's to :func:`filling_pores`."""
+    mine = filling_share(lat, s, inflow)
+    return filling_pores([mine] if lat.serial else lat.mpi.allgather(mine))   # one rank: no MPI call
+
+
+def filling_share(lat: Lattice, s, inflow) -> tuple:
+    """This rank's part of :func:`gather_fill_times`: of each owned pore with inflow ``inflow``
+    > 0, its deficit (1 - S) V [m^3], inflow [m^3/s], natural index and outlet flag, with the
+    natural index of the first owned pore (where none is filling, the first to fill is that one,
+    at an infinite time, as :func:`event_time_step` expects)."""
+    at = np.flatnonzero(np.ravel(inflow) > 0)
+    natural = lat.owned(lat.natural_index).ravel()
+    return ((1.0 - np.ravel(s)[at]) * lat.pore_volume, np.ravel(inflow)[at], natural[at],
+            lat.owned(lat.outlet).ravel()[at], int(natural[0]) if natural.size else -1)
+
+
+def filling_pores(every: list, scale: float = 1.0) -> tuple[tuple[float, int], FillingPores]:
+    """:func:`gather_fill_times`' answer from every rank's :func:`filling_share` (in rank order),
+    their inflows taken times ``scale`` (a rescaling known only once the shares were summed; the
+    same products as the rescaled inflows, so the same fill times to the bit)."""
+    parts, firsts = [], []
+    for deficit, inflow, natural, outlet, first in every:
+        if scale != 1.0:
+            inflow = inflow * scale
+        with np.errstate(divide="ignore", over="ignore"):
+            times = deficit / inflow                  # fill_times' (1 - S) V / I
+        keep = np.isfinite(times)
+        parts.append((times[keep], deficit[keep], inflow[keep], outlet[keep]))
+        # The rank's first pore to fill (_earliest): its first smallest time in its own order.
+        k = int(np.argmin(times[keep])) if keep.any() else -1
+        firsts.append((float(times[keep][k]), int(natural[keep][k])) if k >= 0 else (np.inf, first))
+    gathered = [np.concatenate([part[k] for part in parts]) for k in range(4)]
+    order = np.argsort(gathered[0], kind="stable")
+    return min(firsts), FillingPores(*(part[order] for part in gathered))
 
 
 def batch_totals(pores: FillingPores, threshold: float) -> tuple[float, int, bool]:

@@ -17,7 +17,9 @@ then do not depend on P_in, so its shares are summed in that comparison; and the
 external throats conduct alike in every set of the step, so one reduction of them, shared with
 the check that the guess opens a throat, serves every assembly of the step.  Before breakthrough
 a full-tolerance comparison also sums the inflows of the set it compares, so that the set it
-accepts needs no reduction of its inflows afterwards.  P_in and the external throats are sums
+accepts needs no reduction of its inflows afterwards, and for the batched step it is an allgather
+that also carries each rank's filling pores (invasion.filling_share), so that the step's gather of
+fill times is spared.  P_in and the external throats are sums
 of one rank's number and zeros; the inflows are summed by the same packed operation as on their
 own (grid/reductions.py).  Whole runs gave the same numbers as with separate reductions, on 2 and
 3 ranks (docs/performance-notes.md).
@@ -53,6 +55,8 @@ class ConvergedSet:
     #: (owned inflows [m^3/s], their global sum) of the set found, where the last comparison summed
     #: them (``inflow_of``); else None
     inflow: tuple | None = None
+    #: every rank's ``filling_of`` of those inflows, gathered by the same comparison; else None
+    filling: list | None = None
 
 
 class ActiveSetSearch:
@@ -61,11 +65,17 @@ class ActiveSetSearch:
     ``driving(p)`` gives the driving force of every interface throat at the padded pressure p.
     ``inflow_of(open_, drive)``, where given, gives this rank's inflows of a set at its driving
     forces: each full-tolerance comparison then sums them too, so that the set it accepts comes
-    with their total and the caller needs no reduction of its own for it."""
+    with their total and the caller needs no reduction of its own for it.  ``filling_of(inflow)``,
+    where given with it, gives what every rank needs of this rank's inflows (the batched step's
+    filling pores): such a comparison is then an allgather that carries it, and the set accepted
+    comes with every rank's."""
 
-    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving, inlet_free=False, inflow_of=None):
+    def __init__(self, flow, step: int, th, dirichlet, value0, p_guess, driving, inlet_free=False, inflow_of=None,
+                 filling_of=None):
         self.flow, self.lat, self.step = flow, flow.lat, step
         self.inflow_of = inflow_of
+        self.filling_of = filling_of if inflow_of is not None else None
+        self._payload = self._every = None
         self.th, self.dirichlet, self.value0, self.p_guess, self.driving = th, dirichlet, value0, p_guess, driving
         # No interface throat touches an inlet pore on any rank (see the module's docstring): P_in
         # can wait for the comparison's reduction (but the monitor prints it before that), and the
@@ -115,6 +125,8 @@ class ActiveSetSearch:
                     # The inflows of this set, in case the comparison accepts it.
                     inflow = self.inflow_of(open_, drive)
                     self._sums.append(inflow.sum())
+                    if self.filling_of is not None:
+                        self._payload = self.filling_of(inflow)
                 nxt = self._after_loose(cur, same, new, open_) if not self.tight else self._after_tight(cur, same, new)
                 done = nxt is None
                 if inflow is not None:
@@ -126,7 +138,7 @@ class ActiveSetSearch:
             if done:
                 policy = self.first_tight if self.first_tight is not None else its
                 return ConvergedSet(open_, p, p_in, drive, it, self.ksp_its, self.cycled, self.rebuilt, policy,
-                                    inflow)
+                                    inflow, self._every if inflow is not None else None)
             open_, some_open = nxt, self.next_open
         raise SolverError("flow active set", self.step, "DIVERGED_ITS",
                           f"no stable set of open interface throats after {it} iterations")
@@ -202,7 +214,13 @@ class ActiveSetSearch:
         opens one before breakthrough: every set solved then did."""
         equal = [np.array_equal(cur, same)] + [np.array_equal(cur, h) for h in history]
         # All ranks equal: the largest of the negated flags is -1.  The sums are the caller's (run()).
-        self._summed, out = self.lat.combined(sums=self._sums, maxima=[-float(e) for e in equal] + [cur.any()])
+        maxima = [-float(e) for e in equal] + [cur.any()]
+        if self._payload is not None:
+            self._summed, out, self._every = self.lat.gathered(self._payload, sums=self._sums, maxima=maxima)
+            self._payload = None
+        else:
+            self._summed, out = self.lat.combined(sums=self._sums, maxima=maxima)
+            self._every = None
         self.next_open = bool(out[-1])
         return out[:-1] < 0
 

@@ -28,6 +28,7 @@ from petsc4py import PETSc
 from ..core.config import Config
 from ..core.errors import SolverError
 from ..grid.lattice import Lattice
+from ..physics.invasion import filling_share
 from ..physics.pore_scale import conductance, effective_viscosity, entry_pressure
 from .active_set import ActiveSetSearch
 from .pressure_ksp import PressureKSP, resolve_pc  # noqa: F401  (resolve_pc: part of this module's API)
@@ -89,6 +90,9 @@ class FlowResult:
     cycled: bool
     production: float = 0.0       #: invading outflow through full outlet pores [m^3/s]
     pc_setups: int = 0            #: preconditioner set-ups in this solve
+    #: every rank's invasion.filling_share of the inflows before their rescaling, gathered with the
+    #: search's last comparison (solve's ``gather_filling``), or None where it was not
+    filling: list | None = None
 
 
 class PressureSolver:
@@ -145,14 +149,15 @@ class PressureSolver:
         self._last_full = memory["last_full"]
 
     # ------------------------------------------------------------ the step's pressure problem
-    def solve(self, step: int, s, trapped, frozen_p, radii, p_guess, known=None) -> FlowResult:
+    def solve(self, step: int, s, trapped, frozen_p, radii, p_guess, known=None, gather_filling=False) -> FlowResult:
         """Pressure, P_in and interface inflows for the padded state arrays of this step.
 
         ``radii`` holds the padded throat radii per axis; ``frozen_p`` (padded) the pressure of
         trapped pores; ``p_guess`` (padded) the previous pressure, used to guess the open
         interface throats.  ``known``: ``(filled, breakthrough)`` where the caller knows them on
         every rank alike (the last step filled a pore; whether a full pore is at the outlet),
-        else None.
+        else None.  ``gather_filling``: the caller needs every rank's filling pores (the batched
+        step); before breakthrough the search's last comparison gathers them (FlowResult.filling).
         """
         self.step = self.solver.step = step
         lat, cfg = self.lat, self.cfg
@@ -188,8 +193,11 @@ class PressureSolver:
             self._inlet_left = not inlet_touched
         open_ = tuple(f > 0 for f in driving(self._predict(p_guess, new) if filled else p_guess))
         self._last_full = full
+        owned_s = lat.owned(s)
         search = ActiveSetSearch(self, step, th, dirichlet, value0, p_guess, driving, inlet_free=not inlet_touched,
-                                 inflow_of=None if breakthrough else (lambda o, f: self._inflow(th, o, f)))
+                                 inflow_of=None if breakthrough else (lambda o, f: self._inflow(th, o, f)),
+                                 filling_of=(lambda inflow: filling_share(lat, owned_s, inflow)) if gather_filling
+                                 else None)
         found = search.run(open_, breakthrough=bool(breakthrough))
         open_, p, p_in, drive = found.open_, found.p, found.p_in, found.drive
 
@@ -213,7 +221,8 @@ class PressureSolver:
             raise SolverError("flow active set", step, "no invading inflow", f"total {total:.3e}")
         return FlowResult(p=p, p_in=float(p_in), inflow=inflow * rescale, open_=open_,
                           ksp_iterations=found.ksp_iterations, active_set_iterations=found.iterations,
-                          flux_rescale=rescale, cycled=found.cycled, production=produced, pc_setups=self.solver.pc_setups - setups)
+                          flux_rescale=rescale, cycled=found.cycled, production=produced,
+                          pc_setups=self.solver.pc_setups - setups, filling=found.filling)
 
     def _inflow(self, th, open_, drive) -> np.ndarray:
         """Owned interface inflows [m^3/s] into non-full pores through the open throats ``open_`` at

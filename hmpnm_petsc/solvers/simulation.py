@@ -15,8 +15,8 @@ from petsc4py import PETSc
 from ..core.config import Config
 from .flow import PressureSolver
 from ..physics.invasion import (advance_saturation, batch_totals, batched_threshold, event_time_step, fill_batch,
-                                find_trapped, gather_fill_times, keeps_trapped_set, percolated, trapping_change,
-                                trapping_share)
+                                filling_pores, find_trapped, gather_fill_times, keeps_trapped_set, percolated,
+                                trapping_change, trapping_share)
 from ..grid.lattice import Lattice
 
 _EV_INVASION = PETSc.Log.Event("hmpnm.invasion")
@@ -131,7 +131,7 @@ class Simulation:
         r_pad = lat.padded(lat.da_throat, st.r)
         known, self._flow_flags = self._flow_flags, None
         res = self.flow.solve(k, s_pad, trapped_pad, p_pad, tuple(r_pad[..., d] for d in range(lat.dim)), p_pad,
-                              known=known)
+                              known=known, gather_filling=self.cfg.run.step_rule == "batched")
         self.last_flow = res
 
         with _EV_INVASION:
@@ -262,7 +262,12 @@ class Simulation:
         lat, st, run = self.lat, self.state, self.cfg.run
         earliest = filling = None
         if run.step_rule == "batched":
-            earliest, filling = gather_fill_times(lat, s, res.inflow)     # one collective for both
+            if res.filling is not None:
+                # Gathered by the pressure solve's last comparison (flow.py), before the inflows'
+                # rescaling, which every rank now knows.
+                earliest, filling = filling_pores(res.filling, res.flux_rescale)
+            else:
+                earliest, filling = gather_fill_times(lat, s, res.inflow)     # one collective for both
         dt, filled = event_time_step(lat, s, res.inflow, run.ds_max, run.dt_max, earliest)
         dt, filled = self._cap_to_end(dt, filled)
         if not np.isfinite(dt):
