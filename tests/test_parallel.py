@@ -58,6 +58,19 @@ def test_line_search_reuses_the_pre_checks_energy(np_):
     assert reduce["collectives"] - reuse["collectives"] == reuse["kept"]
 
 
+@pytest.mark.parametrize("np_", [2, 3])
+def test_batched_step_synchronises_only_with_its_solvers(np_):
+    """A batched step with mechanics makes no gather of fill times of its own (the pressure solve's
+    last comparison carries them; only a search ended by a cycle's union gathers them apart), labels
+    the trapped set with the series row's reduction, and its invasion, trapping and pressure
+    assembly make no PETSc reduction (about 10 per step before)."""
+    out = json.loads(run_mpi_script("step_collectives_case.py", [32, 40, 30], np_).stdout.strip().splitlines()[-1])
+    assert not out["percolated"] and out["multi_pore_steps"] >= 20, out
+    assert out["calls"]["gather_fill_times"] == out["cycled"], out
+    assert out["calls"]["find_trapped"] == 0, out
+    assert all(v == 0 for v in out["reductions"].values()), out
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("par")

@@ -140,6 +140,8 @@ class Lattice(Reductions):
         """Free the PETSc objects (a process that runs many cases, e.g. a sweep, must)."""
         for vec in self._lvec.values():
             vec.destroy()
+        for vec in self.__dict__.get("_scratch", {}).values():
+            vec.destroy()
         for da in self.__dict__.get("_node_das", {}).values():
             da.destroy()
         for da in (self.da_node, self.da_throat, self.da_pore):
@@ -233,8 +235,23 @@ class Lattice(Reductions):
         return (self.n * self.a,) * self.dim
 
     # ---------------------------------------------------------------- vectors
+    @staticmethod
+    def global_vec(da: PETSc.DMDA) -> PETSc.Vec:
+        """A global Vec of ``da`` that every rank writes through its own local array only (the
+        project never sets another rank's entries): its assembly then only advances the Vec's state,
+        so that PETSc's cached norms see the change, without the reduction over the ranks that an
+        assembly makes otherwise (VEC_IGNORE_OFF_PROC_ENTRIES; measured, one per assembly, ~10
+        per step).  A duplicate does not inherit this: make one with :meth:`local_writes`."""
+        return Lattice.local_writes(da.createGlobalVec())
+
+    @staticmethod
+    def local_writes(vec: PETSc.Vec) -> PETSc.Vec:
+        """``vec``, told that its entries are only written by their own rank (see :meth:`global_vec`)."""
+        vec.setOption(PETSc.Vec.Option.IGNORE_OFF_PROC_ENTRIES, True)
+        return vec
+
     def pore_vec(self, owned: np.ndarray | None = None) -> PETSc.Vec:
-        vec = self.da_pore.createGlobalVec()
+        vec = self.global_vec(self.da_pore)
         if owned is not None:
             vec.getArray()[:] = np.asarray(owned, dtype=float).ravel()
             vec.assemble()
@@ -242,7 +259,7 @@ class Lattice(Reductions):
 
     def throat_vec(self, *per_axis: np.ndarray) -> PETSc.Vec:
         """A throat Vec from one owned array per axis (x first)."""
-        vec = self.da_throat.createGlobalVec()
+        vec = self.global_vec(self.da_throat)
         arr = vec.getArray().reshape(self.shape + (self.dim,))
         for d, values in enumerate(per_axis):
             arr[..., d] = values
@@ -272,6 +289,18 @@ class Lattice(Reductions):
         out = np.full(shape, fill, dtype=float)
         out[where] = lvec.getArray(readonly=True).reshape(local_shape)
         return out[..., 0] if dof == 1 else out
+
+    def padded_array(self, da: PETSc.DMDA, owned: np.ndarray, fill: float = 0.0) -> np.ndarray:
+        """:meth:`padded` of an owned array (the halo from the owners), through a global Vec of
+        ``da`` kept for it: making a Vec costs two reductions over the ranks (measured), and halos
+        of owned arrays are asked for in most steps (the guessed pressure, the trapped components)."""
+        scratch = self.__dict__.setdefault("_scratch", {})
+        vec = scratch.get(id(da))
+        if vec is None:
+            vec = scratch[id(da)] = self.global_vec(da)
+        vec.getArray()[:] = np.asarray(owned, dtype=float).ravel()
+        vec.assemble()
+        return self.padded(da, vec, fill)
 
     @staticmethod
     def _padded_layout(da: PETSc.DMDA):

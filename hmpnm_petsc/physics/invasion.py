@@ -277,9 +277,7 @@ def trapping_share(lat: Lattice, full: np.ndarray) -> TrappingShare:
     pairs, mine = np.zeros((0, 2), dtype=np.int64), none
     if not lat.serial:
         number = np.where(wet, labels.astype(np.int64) + offset, -1)
-        vec = lat.pore_vec(number.astype(float))
-        pad = lat.padded(lat.da_pore, vec, fill=-1.0)
-        vec.destroy()
+        pad = lat.padded_array(lat.da_pore, number.astype(float), fill=-1.0)
         pairs = []
         for d in range(lat.dim):
             for nb in (lat.nb_lo(d), lat.nb_hi(d)):

@@ -253,9 +253,7 @@ def union(lat, new, sets, th) -> tuple:
 
 def exchange_open(lat, owned, th) -> tuple:
     """Padded open masks from the owned ones (halo from the owners), interface throats only."""
-    vec = lat.throat_vec(*[o.astype(float) for o in owned])
-    pad = lat.padded(lat.da_throat, vec) > 0.5
-    vec.destroy()
+    pad = lat.padded_array(lat.da_throat, np.stack(owned, axis=-1).astype(float)) > 0.5
     return tuple(pad[lat.lower(d) + (d,)] & (th.orient[d] != 0) for d in range(lat.dim))
 
 

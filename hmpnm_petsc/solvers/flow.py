@@ -271,7 +271,4 @@ class PressureSolver:
         pred = np.where(new & np.isfinite(nb), nb, p_guess)
         # The halo cells lack some neighbours here: take their values from their owners, so that
         # every rank guesses a shared throat alike.
-        vec = lat.pore_vec(lat.owned(pred))
-        pred = lat.padded(lat.da_pore, vec)
-        vec.destroy()
-        return pred
+        return lat.padded_array(lat.da_pore, lat.owned(pred))

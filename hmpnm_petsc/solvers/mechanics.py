@@ -120,7 +120,7 @@ class MechanicsSolver:
         self.n_unknowns = net.n_unknowns
         self.J = net.J
         self.u = None                     # the state's displacement Vec, set by solve()
-        self.F = lat.da_node.createGlobalVec()
+        self.F = lat.global_vec(lat.da_node)
         self._n_open = 0
         self.max_contraction = self.h0      #: largest contraction h [m] of the last solve
         #: this rank's shares of the last solution's contact state (HertzNetwork.contact_shares)

@@ -76,7 +76,7 @@ class PressureSystem:
         self.pattern = FixedPattern(lat.comm, cols.reshape(nloc, len(stencil) + 1), lat.n_pores, long_row)
         self.mat = self.pattern.mat
         self.g_ref = reference_conductance(cfg)
-        self.b = self.mat.createVecLeft()
+        self.b = lat.local_writes(self.mat.createVecLeft())
         self.x = lat.pore_vec()
         self._kept = None                       # (inputs, open set) of the last assembly in this step
 

@@ -161,8 +161,8 @@ class SegmentSearch:
 
     def __init__(self, lat: Lattice, network: HertzNetwork, gradient: PETSc.Vec):
         self.lat, self.net, self.gradient = lat, network, gradient
-        self.scale = lat.da_node.createGlobalVec()      # step length per node, for its halo
-        self.trial = lat.da_node.createGlobalVec()
+        self.scale = lat.global_vec(lat.da_node)      # step length per node, for its halo
+        self.trial = lat.global_vec(lat.da_node)
         self.lines = []
         for d in range(lat.dim):
             if lat.procs[d] == 1:

@@ -50,14 +50,14 @@ class State:
     def initial(cls, lat: Lattice) -> "State":
         s = lat.pore_vec(lat.owned(lat.inlet).astype(float))
         radii = lat.initial_apertures()
-        u = lat.da_node.createGlobalVec()
+        u = lat.global_vec(lat.da_node)
         u.set(0.0)
         bond = ref = None
         m = lat.cfg.mechanics
         if m.enabled and m.shear_ratio > 0:       # every contact starts bonded, without tangential force
-            bond = lat.node_da(lat.dim).createGlobalVec()
+            bond = lat.global_vec(lat.node_da(lat.dim))
             bond.set(1.0)
-            ref = lat.node_da(lat.dim * (lat.dim - 1)).createGlobalVec()
+            ref = lat.global_vec(lat.node_da(lat.dim * (lat.dim - 1)))
             ref.set(0.0)
         return cls(s=s, trapped=lat.pore_vec(), p=lat.pore_vec(), r=lat.throat_vec(*radii),
                    r0=lat.throat_vec(*radii), u=u, bond=bond, shear_ref=ref)
