@@ -241,7 +241,8 @@ class Lattice(Reductions):
         project never sets another rank's entries): its assembly then only advances the Vec's state,
         so that PETSc's cached norms see the change, without the reduction over the ranks that an
         assembly makes otherwise (VEC_IGNORE_OFF_PROC_ENTRIES; measured, one per assembly, ~10
-        per step).  A duplicate does not inherit this: make one with :meth:`local_writes`."""
+        per step).  A duplicate drops other ranks' entries too, but its assembly reduces again
+        (both measured on PETSc 3.18): give it :meth:`local_writes` where it is assembled."""
         return Lattice.local_writes(da.createGlobalVec())
 
     @staticmethod

@@ -73,7 +73,7 @@ def filling_pores(every: list, scale: float = 1.0) -> tuple[tuple[float, int], F
     for deficit, inflow, natural, outlet, first in every:
         if scale != 1.0:
             inflow = inflow * scale
-        with np.errstate(divide="ignore", over="ignore"):
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
             times = deficit / inflow                  # fill_times' (1 - S) V / I
         keep = np.isfinite(times)
         parts.append((times[keep], deficit[keep], inflow[keep], outlet[keep]))

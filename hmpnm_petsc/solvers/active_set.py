@@ -20,9 +20,11 @@ a full-tolerance comparison also sums the inflows of the set it compares, so tha
 accepts needs no reduction of its inflows afterwards, and for the batched step it is an allgather
 that also carries each rank's filling pores (invasion.filling_share), so that the step's gather of
 fill times is spared.  P_in and the external throats are sums
-of one rank's number and zeros; the inflows are summed by the same packed operation as on their
-own (grid/reductions.py).  Whole runs gave the same numbers as with separate reductions, on 2 and
-3 ranks (docs/performance-notes.md).
+of one rank's number and zeros.  The inflows are summed by the same packed operation as on their
+own (grid/reductions.py); whole runs gave the same numbers as with separate reductions, on 2 and
+3 ranks (docs/performance-notes.md).  Where the comparison is an allgather, every rank sums them
+exactly rounded instead (Reductions.gathered): on 1 and 2 ranks the same number, on more it may
+differ from the packed operation's in the last digit.
 """
 from __future__ import annotations
 

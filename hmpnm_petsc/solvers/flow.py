@@ -157,7 +157,8 @@ class PressureSolver:
         interface throats.  ``known``: ``(filled, breakthrough)`` where the caller knows them on
         every rank alike (the last step filled a pore; whether a full pore is at the outlet),
         else None.  ``gather_filling``: the caller needs every rank's filling pores (the batched
-        step); before breakthrough the search's last comparison gathers them (FlowResult.filling).
+        step); before breakthrough the search's last comparison gathers them (FlowResult.filling),
+        unless a cycle's union ended the search.
         """
         self.step = self.solver.step = step
         lat, cfg = self.lat, self.cfg
