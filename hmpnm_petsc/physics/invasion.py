@@ -289,7 +289,7 @@ def trapping_share(lat: Lattice, full: np.ndarray) -> TrappingShare:
     reached_here = mine[reached_comp[mine - offset]]
     on_edge = np.zeros(ncomp, dtype=bool)
     on_edge[mine - offset] = True
-    sizes = np.bincount(labels[wet], minlength=ncomp)[mine - offset]
+    sizes = np.bincount(labels[wet], minlength=ncomp)[mine - offset] if mine.size else none
     alone = int((wet & ~reached_comp[labels] & ~on_edge[labels]).sum())
     _EV_TRAP.end()
     return TrappingShare(wet, labels, reached_comp, offset, (pairs, reached_here, mine, sizes, alone))

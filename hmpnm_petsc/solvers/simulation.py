@@ -190,9 +190,6 @@ class Simulation:
         c_sums, c_maxima = mech.contact_shares
         trapping = trapping_share(lat, self._relabel) if self._relabel is not None else None
         self._relabel = None
-        if trapping is not None and lat.serial:
-            self._take_trapped(trapping, [trapping.payload])       # before the row counts it
-            trapping = None
         row_sums, row_maxima = self._row_shares(targets, self._extras())
         if trapping is None:
             sums, maxima = lat.combined(sums=c_sums + row_sums, maxima=c_maxima + row_maxima)
