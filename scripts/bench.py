@@ -27,6 +27,8 @@ Run from the repository root::
     /usr/bin/python3 scripts/bench.py            # full report (~15-20 min on 2 cores)
     /usr/bin/python3 scripts/bench.py --quick    # smaller sizes (~3 min)
     /usr/bin/python3 scripts/bench.py --from-json output/bench/performance.json   # the document again
+    /usr/bin/python3 scripts/bench.py --from-json output/bench/performance.json --reread-large \
+        --large-run output/large/n512      # again, with the large run read anew (it percolated since)
 """
 from __future__ import annotations
 
@@ -780,6 +782,9 @@ def main() -> None:
     p.add_argument("--json", default=os.path.join(ROOT, "output", "bench", "performance.json"),
                    help="where the measurements are saved (after every part)")
     p.add_argument("--from-json", metavar="FILE", help="write --out from saved measurements instead of measuring")
+    p.add_argument("--reread-large", action="store_true",
+                   help="with --from-json: read the large runs (--large-run, --mid-run, --small-run) again and "
+                        "save them into FILE, e.g. once the large run that was in progress has percolated")
     p.add_argument("--large-run", default=os.path.join(ROOT, "output", "large", "n512"),
                    help="run directory of the large batched run of scripts/large_domain.py (read, not rerun)")
     p.add_argument("--mid-run", default=os.path.join(ROOT, "output", "large", "n1024"),
@@ -799,6 +804,10 @@ def main() -> None:
         solver_worker(*args.solver_worker, args.pyamg_path)
         return
     m = load_json(args.from_json) if args.from_json else measure(args)
+    if args.from_json and args.reread_large:
+        # The large runs are only read (they take hours), so a report measured while one was under
+        # way can be brought up to date without measuring the rest again.
+        measure_large(m, args, lambda: save_json(args.from_json, m))
     lines = render(m, os.path.join(os.path.dirname(os.path.abspath(args.out)), "figures"))
     print("\n".join(lines))
     write_doc(args.out, lines)
