@@ -235,7 +235,10 @@ def phase_table(by: dict, n: int, ps: list[int]) -> tuple[list[str], list[tuple]
                          f"{e['reductions']:.0f}"])
             if p > 1 and f1 > 0:
                 checks.append((n, ev, p, eff, ratio_b, eff_all))
-    lines = [f"## N = {n} (checkpoint at step {base['step']}: {base['filled_per_step']:.1f} pores filled, "
+    # 'step' is where the measurement ended: the checkpoint's step, one untimed step, the measured ones.
+    ckpt_step = base["step"] - base["steps"] - 1
+    lines = [f"## N = {n} (checkpoint at step {ckpt_step}, steps {ckpt_step + 2}-{base['step']} measured: "
+             f"{base['filled_per_step']:.1f} pores filled, "
              f"{base['solves_per_step']:.1f} pressure solves and {base['cg_per_step']:.0f} CG iterations per step "
              f"on {ps[0]} rank)", "",
              *markdown_table(["phase", "P", "process grid", "max flops per rank", "flops max x P / flops(1)",
