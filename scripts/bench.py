@@ -797,6 +797,8 @@ def main() -> None:
     p.add_argument("--dim3-sizes", type=int, nargs="*", help="3D step-split sizes (default 64 128)")
     p.add_argument("--solver-worker", type=int, nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.reread_large and not args.from_json:
+        p.error("--reread-large goes with --from-json (a full measurement reads the large runs anyway)")
     if args.step_worker:
         step_worker(*args.step_worker, rule=args.rule, dim=args.dim)
         return
