@@ -6,7 +6,10 @@ docs/large-domain.md from them.
     /usr/bin/python3 scripts/large_domain.py --doc-only      # redo the document from the runs or their records
 
 Every run is `hmpnm run runs/reference.toml --set lattice.n=N --set run.step_rule=batched` (the
-batched step of docs/model.md section 4, the reference physics otherwise).  The largest one is run
+batched step of docs/model.md section 4, the reference physics otherwise), with the loose pressure
+solves that suit the batched step (`solver.flow_inexact_rtol = 5e-4`, `solver.flow_inexact_factor =
+0.4`, as in runs/large_1024.toml; docs/model.md section 3).  Each record holds the configuration it
+ran with.  The largest one is run
 as a batch job would be: started with `--walltime` (`--first-part`, default 00:30:00) so that it
 stops at least once, then continued with `hmpnm run --restart DIR` until it percolates; the
 document reports the parts.  Finished runs in the work folder are reused, and an unfinished one is
@@ -42,11 +45,15 @@ def name(n: int, kappa: float = 0.0) -> str:
     return f"n{n}" if kappa == 0 else f"n{n}_kappa{kappa:g}"
 
 
+#: The loose pressure solves of the batched step (docs/model.md section 3, "Inexact active set").
+BATCHED_SOLVER = ["--set", "solver.flow_inexact_rtol=5e-4", "--set", "solver.flow_inexact_factor=0.4"]
+
+
 def run(n: int, np_: int, work: str, first_part: str | None, kappa: float = 0.0) -> dict:
     """Run (or continue) the N x N case to percolation; returns the parts' exit codes and times."""
     directory = os.path.join(work, name(n, kappa))
     parts = []
-    case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched", "--set", "output.progress_seconds=60",
+    case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched", *BATCHED_SOLVER, "--set", "output.progress_seconds=60",
             "--set", "checkpoint.every_seconds=600"] + (["--set", f"mechanics.shear_ratio={kappa:g}"] if kappa else [])
     while not percolated(directory):
         started = os.path.isdir(os.path.join(directory, "checkpoints"))

@@ -157,6 +157,29 @@ def test_reused_preconditioner_gives_the_same_run(pc):
         np.testing.assert_allclose(kept.series[key], fresh.series[key], rtol=1e-8, err_msg=key)
 
 
+@pytest.mark.parametrize("rule", ["event", "batched"])
+def test_loose_tolerance_schedule_changes_the_path_not_the_answer(rule):
+    """The loose solves only find the open set; the accepted one is solved and checked at the full
+    tolerance (docs/model.md section 3, Inexact active set).  So the batched step's schedule (a first
+    loose rtol that tightens with each loose solve), the default fixed loose rtol and no loose solves
+    at all give the same run, along different paths."""
+    runs = {name: _run([f"run.step_rule={rule}"] + sets, 120) for name, sets in (
+        ("schedule", ["solver.flow_inexact_rtol=5e-4", "solver.flow_inexact_factor=0.4"]),
+        ("fixed", []),
+        ("exact", ["solver.flow_inexact_rtol=0"]))}
+    ref = runs["exact"][0].series
+    for name in ("schedule", "fixed"):
+        series = runs[name][0].series
+        for key in ("n_full", "n_trapped"):
+            np.testing.assert_array_equal(series[key], ref[key], err_msg=f"{name} {key}")
+        for key in ("p_in", "time", "max_displacement"):
+            np.testing.assert_allclose(series[key], ref[key], rtol=1e-8, err_msg=f"{name} {key}")
+        assert max(abs(np.asarray(series["flux_rescale"]) - 1)) < 1e-9
+    # The three took different paths: the options reach the search.
+    cg = {name: sum(c.series["flow_iterations"]) for name, (c, _) in runs.items()}
+    assert len(set(cg.values())) == 3, cg
+
+
 def test_flow_pc_choice(monkeypatch):
     from hmpnm_petsc.solvers import pressure_ksp
     assert flow.resolve_pc("gamg") == "gamg"

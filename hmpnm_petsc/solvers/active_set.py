@@ -5,8 +5,11 @@ Each iteration solves the pressure system (pressure_system.py, pressure_ksp.py) 
 set and opens exactly the interface throats whose driving force ``orient (p_lo - p_hi) - Pc`` is
 positive, until the set reproduces itself.  Inexact active set: while the set is being found only
 the signs of the driving forces matter, so those solves stop at a loose tolerance
-(``solver.flow_inexact_rtol``); once a set reproduces itself it is re-solved (same matrix, warm
-start) at the full tolerance and checked again.  A set that the full-tolerance solve changes goes
+(``solver.flow_inexact_rtol``), which tightens by ``solver.flow_inexact_factor`` with each loose
+solve of the step: the first solve after the step's fills only has to find the coarse shape of the
+change, and the later ones settle the throats whose driving forces are the smallest, which the
+first one's error would flip (docs/model.md section 3).  Once a set reproduces itself it is
+re-solved (same matrix, warm start) at the full tolerance and checked again.  A set that the full-tolerance solve changes goes
 back to loose solves (the changes are then a few throats, cheap to settle), and a loose set that
 recurs is a cycle: its union is solved at the full tolerance at once (a throat at the kink of
 max(0, .) toggles for ever).  A cycle among full-tolerance sets is ended the same way.
@@ -86,7 +89,8 @@ class ActiveSetSearch:
         self.defer_p_in = self.inlet_free and not flow.monitor
         self.system = flow.system
         self._ext = None                 # the reduced external throats (inlet_free)
-        self.loose = flow.cfg.solver.flow_inexact_rtol
+        self.loose = flow.cfg.solver.flow_inexact_rtol         # the step's first loose solve's rtol
+        self.factor = flow.cfg.solver.flow_inexact_factor      # ... and each later one's, relative to the one before
         self.tight = not self.loose > 0             # solve to the full tolerance
         self.assemble = True                        # the set changed since the last assembly
         self.n_loose = 0
@@ -155,7 +159,7 @@ class ActiveSetSearch:
                 self._ext, _ = lat.combined(sums=self._ext_share(open_))
             with EV_ASSEMBLY:
                 flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess, self._ext)
-        its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self.loose)
+        its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self.loose * self.factor ** self.n_loose)
         self.ksp_its += its
         if self.tight and self.first_tight is None:
             # The policy compares like with like: a retried solve counts its last attempt only.
@@ -232,8 +236,8 @@ class ActiveSetSearch:
             return
         lat = self.lat
         opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
-        PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({'full' if self.tight else 'loose'} "
-                        f"tolerance): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
+        tolerance = "full tolerance" if self.tight else f"loose tolerance {self.loose * self.factor ** self.n_loose:.1e}"
+        PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({tolerance}): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
                         f"{opened} to open, {closed} to close", comm=lat.comm)
 
 
