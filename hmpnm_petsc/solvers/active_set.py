@@ -9,8 +9,9 @@ the signs of the driving forces matter, so those solves stop at a loose toleranc
 solve of the step: the first solve after the step's fills only has to find the coarse shape of the
 change, and the later ones settle the throats whose driving forces are the smallest, which the
 first one's error would flip (docs/model.md section 3).  Once a set reproduces itself it is
-re-solved (same matrix, warm start) at the full tolerance and checked again.  A set that the full-tolerance solve changes goes
-back to loose solves (the changes are then a few throats, cheap to settle), and a loose set that
+re-solved (same matrix, warm start) at the full tolerance and checked again.  A set that the
+full-tolerance solve changes goes back to loose solves, at the tolerance the step's loose solves
+had reached (the changes are then a few throats, cheap to settle), and a loose set that
 recurs is a cycle: its union is solved at the full tolerance at once (a throat at the kink of
 max(0, .) toggles for ever).  A cycle among full-tolerance sets is ended the same way.
 
@@ -159,7 +160,7 @@ class ActiveSetSearch:
                 self._ext, _ = lat.combined(sums=self._ext_share(open_))
             with EV_ASSEMBLY:
                 flow.system.assemble(self.th, open_, self.dirichlet, self.value0, self.p_guess, self._ext)
-        its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self.loose * self.factor ** self.n_loose)
+        its = flow.solver.solve(flow.system.b, flow.system.x, self.tight, self._loose_rtol())
         self.ksp_its += its
         if self.tight and self.first_tight is None:
             # The policy compares like with like: a retried solve counts its last attempt only.
@@ -169,6 +170,11 @@ class ActiveSetSearch:
         else:
             p_in = flow.system.p_in(self.dirichlet, self.value0)
         return lat.padded(lat.da_pore, flow.system.x), p_in, its
+
+    def _loose_rtol(self) -> float:
+        """The relative tolerance of the next loose solve: the first one's, tightened by the factor
+        once for every loose solve of the step before it."""
+        return self.loose * self.factor ** self.n_loose
 
     def _ext_share(self, open_):
         return self.system.ext_share(self.th, open_, self.dirichlet)
@@ -236,9 +242,9 @@ class ActiveSetSearch:
             return
         lat = self.lat
         opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
-        tolerance = "full tolerance" if self.tight else f"loose tolerance {self.loose * self.factor ** self.n_loose:.1e}"
-        PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({tolerance}): {its} CG its, P_in {p_in:.10g} Pa, {lat.isum(same.sum())} open, "
-                        f"{opened} to open, {closed} to close", comm=lat.comm)
+        tolerance = "full tolerance" if self.tight else f"loose tolerance {self._loose_rtol():.1e}"
+        PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({tolerance}): {its} CG its, P_in {p_in:.10g} "
+                        f"Pa, {lat.isum(same.sum())} open, {opened} to open, {closed} to close", comm=lat.comm)
 
 
 # ---------------------------------------------------------------- sets of open throats
