@@ -71,6 +71,23 @@ def test_batched_step_synchronises_only_with_its_solvers(np_):
     assert all(v == 0 for v in out["reductions"].values()), out
 
 
+@pytest.mark.parametrize("np_", [2, 3])
+def test_loose_tolerance_schedule_agrees_across_ranks(tmp_path, np_):
+    """The batched step with the tightening loose solves (docs/model.md section 3): every rank
+    solves at the same tolerance at the same point of the search, so a run on 2 and 3 ranks takes
+    the steps of the 1-rank run and ends in the same state (the coupled physics, with mechanics)."""
+    sets = ["lattice.n=32", "lattice.seed=3", "run.step_rule=batched", "solver.flow_inexact_rtol=5e-4",
+            "solver.flow_inexact_factor=0.4"]
+    s1, f1, a1 = small_case(tmp_path, "r1", sets, np_=1)
+    sk, fk, ak = small_case(tmp_path, "rk", sets, np_=np_)
+    assert bool(a1["percolated"]) and bool(ak["percolated"]) and ak["n_ranks"] == np_
+    for key in ("step", "n_full", "n_trapped"):
+        np.testing.assert_array_equal(sk[key], s1[key], err_msg=key)
+    for key in ("p_in", "time", "saturation", "max_displacement"):
+        np.testing.assert_allclose(sk[key], s1[key], rtol=1e-8, atol=0, err_msg=key)
+    np.testing.assert_array_equal(fk["final"]["saturation"] == 1.0, f1["final"]["saturation"] == 1.0)
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("par")
