@@ -261,7 +261,7 @@ def shear_section(runs: dict, n: int, figure: str, shared: bool = False) -> list
                      f"{s['p_in'][-1]:.1f}", f"{s['max_displacement'].max() * 1e3:.3f} mm = "
                      f"{s['max_displacement'].max() / (2 * A):.2f} l", f"{plus_index(u):.2f}",
                      f"{np.mean(s['mech_iterations']):.2f}", f"{np.mean(s['mech_ksp_iterations']):.1f}",
-                     int(np.max(s["n_open_contacts"])), int(np.max(s.get("n_unbonded", [0])))])
+                     int(np.max(s["n_open_contacts"])), int(np.max(s.get("n_unbonded", [0]))), loose_settings(r)])
     k1 = max(runs)
     lines = [f"## Tangential springs: kappa = {k1:g} beside kappa = 0 at N = {n}", "",
              f"The same {n} x {n} run (the reference physics, batched step, seed 1, 2 ranks) without tangential "
@@ -273,7 +273,7 @@ def shear_section(runs: dict, n: int, figure: str, shared: bool = False) -> list
              "radially symmetric field.", "",
              *markdown_table(["kappa", "steps", "wall time", "saturation at percolation", "P_in at percolation [Pa]",
                               "largest displacement", "\"+\" index", "Newton its per step", "mechanics KSP its per step",
-                              "max open contacts", "max unbonded contacts"], rows),
+                              "max open contacts", "max unbonded contacts", "loose rtol, factor"], rows),
              "", f"![kappa = 0 and 1]({figure})", ""]
     (_, r0), (_, r1) = sorted(runs.items())[:2]
     p0, p1 = plus_index(r0["final"]["displacement"].astype(float)), plus_index(r1["final"]["displacement"].astype(float))
@@ -283,6 +283,10 @@ def shear_section(runs: dict, n: int, figure: str, shared: bool = False) -> list
               f"{u0 * 1e3:.3f} to {u1 * 1e3:.3f} mm (x{u1 / u0:.2f}). P_in at percolation: "
               f"{r0['series']['p_in'][-1]:.1f} -> {r1['series']['p_in'][-1]:.1f} Pa; saturation "
               f"{r0['series']['saturation'][-1]:.4f} -> {r1['series']['saturation'][-1]:.4f}.", ""]
+    if len({loose_settings(r) for r in runs.values()}) > 1:
+        lines += ["The two runs' loose pressure solves differ (last column; docs/model.md section 3), so their "
+                  "wall times and CG iterations do not compare; their steps and fields differ by the tangential "
+                  "springs alone, since the accepted pressure of a step does not depend on the loose solves.", ""]
     if shared:
         lines += ["The machine was not reserved for these runs: other work shared its two cores, unevenly, so "
                   "their wall times are upper bounds and their ratio is not the cost of the tangential springs "
@@ -338,6 +342,13 @@ def part_table(series: dict, parts: list[tuple[str, str]]) -> list[str]:
 
 
 # ------------------------------------------------------------------------------------ document
+def loose_settings(r: dict) -> str:
+    """The loose pressure solves a run ran with: "rtol, factor" of its configuration (a record
+    written before solver.flow_inexact_factor existed ran with the fixed loose tolerance)."""
+    solver = r["config"].get("solver", {})
+    return f"{solver.get('flow_inexact_rtol', 1e-4):g}, {solver.get('flow_inexact_factor', 1.0):g}"
+
+
 def runs_table(runs: dict) -> list[str]:
     """One row per run: size, steps, its own wall time, the pressure solves and CG iterations per
     step with the loose solves' tolerances they ran with, peak memory, file sizes and parts."""
@@ -348,9 +359,7 @@ def runs_table(runs: dict) -> list[str]:
         mem = int(at.get("peak_memory", 0))
         parts = r["parts"]
         took = f"{wall / 60:.1f} min" if wall >= 120 else f"{wall:.1f} s"
-        solver = r["config"].get("solver", {})
-        # A record written before solver.flow_inexact_factor existed ran with the fixed loose tolerance.
-        loose = f"{solver.get('flow_inexact_rtol', 1e-4):g}, {solver.get('flow_inexact_factor', 1.0):g}"
+        loose = loose_settings(r)
         rows.append([n, n * n, len(s["step"]), took, f"{wall / len(s['step']):.3f}",
                      f"{np.mean(s['active_set_iterations']):.2f}", f"{np.mean(s['flow_iterations']):.1f}", loose,
                      f"{mem / 2**20:.0f} MiB", f"{mem / n / n:.0f}", f"{r['run_h5'] / 2**20:.1f} MiB",
@@ -451,9 +460,9 @@ def document(work: str, sizes: list[int], np_: int, doc: str, records: str, shar
               "(the `peak_memory` attribute).", ""]
     lines += part_table(runs[big]["series"], parts)
     if shared:
-        lines += ["The machine was not reserved for these runs: during parts of the largest one its two cores "
-                  "also ran other work (test suites, benchmarks, other runs), so the seconds per step of a part are "
-                  "an upper bound of the run's own cost, and its wall time an upper bound of the run's.", ""]
+        lines += ["The machine was not reserved for these runs: during parts of them its two cores also ran "
+                  "other work (test suites, benchmarks, other runs), so the seconds per step of a part are an upper "
+                  "bound of the run's own cost, and its wall time an upper bound of the run's.", ""]
     lines += ["## The largest run", "", f"![saturation]({rel(figs[0])})", "", f"![deformation]({rel(figs[1])})", "",
               f"![series]({rel(figs[2])})", ""]
     shear = {} if kappa_n is None else shear_runs(work, kappa_n, kappa, records)

@@ -49,6 +49,7 @@ BAD = [
     (["fluids.ift=\"x\""], "fluids.ift must be a number"),
     (["run.stop_at_percolation=1"], "run.stop_at_percolation must be true or false"),
     (["solver.flow_inexact_factor=0"], "solver.flow_inexact_factor must be in (0, 1]"),
+    (["solver.flow_inexact_factor=1.5"], "solver.flow_inexact_factor must be in (0, 1]"),
 ]
 
 

@@ -1,5 +1,6 @@
 """The solver machinery behind the speed: fixed-pattern fills, chain subdomains, preconditioner reuse."""
 import json
+import re
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ from hmpnm_petsc.solvers.fixed_pattern import FixedPattern
 from hmpnm_petsc.jobs.controller import Controller
 from hmpnm_petsc.solvers.simulation import Simulation
 
-from conftest import ENV, ROOT, run_mpi_script
+from conftest import ENV, ROOT, run_cli, run_mpi_script
 
 
 def test_fixed_pattern_fill_matches_dense():
@@ -165,10 +166,11 @@ def test_loose_tolerance_schedule_changes_the_path_not_the_answer(rule):
     at all give the same run, along different paths."""
     runs = {name: _run([f"run.step_rule={rule}"] + sets, 120) for name, sets in (
         ("schedule", ["solver.flow_inexact_rtol=5e-4", "solver.flow_inexact_factor=0.4"]),
+        ("tightening", ["solver.flow_inexact_factor=0.4"]),
         ("fixed", []),
         ("exact", ["solver.flow_inexact_rtol=0"]))}
     ref = runs["exact"][0].series
-    for name in ("schedule", "fixed"):
+    for name in ("schedule", "tightening", "fixed"):
         series = runs[name][0].series
         for key in ("n_full", "n_trapped"):
             np.testing.assert_array_equal(series[key], ref[key], err_msg=f"{name} {key}")
@@ -177,7 +179,25 @@ def test_loose_tolerance_schedule_changes_the_path_not_the_answer(rule):
         assert max(abs(np.asarray(series["flux_rescale"]) - 1)) < 1e-9
     # The three took different paths: the options reach the search.
     cg = {name: sum(c.series["flow_iterations"]) for name, (c, _) in runs.items()}
-    assert len(set(cg.values())) == 3, cg
+    assert len(set(cg.values())) == 4, cg
+
+
+@pytest.mark.parametrize("full", [1e-6, 1e-4])       # the second loose solve's 1e-5 above and below the floor
+def test_loose_tolerance_tightens_with_each_loose_solve(tmp_path, full):
+    """-flow_active_set_monitor names the tolerance each solve ran at: the n-th loose solve of a step
+    at flow_inexact_rtol x factor^n, from the first again at the next step, never below flow_rtol."""
+    proc = run_cli(["run", f"{ROOT}/runs/reference.toml", "--output", str(tmp_path / "o"), "--set", "lattice.n=16",
+                    "--set", "run.max_steps=4", "--set", "solver.flow_inexact_rtol=1e-3",
+                    "--set", "solver.flow_inexact_factor=0.01", "--set", f"solver.flow_rtol={full:g}",
+                    "-flow_active_set_monitor"])
+    loose = re.findall(r"step (\d+) solve (\d+) \(loose tolerance ([0-9.e+-]+)\)", proc.stdout)
+    assert loose, proc.stdout
+    by_step = {}
+    for step, solve, rtol in loose:
+        by_step.setdefault(int(step), []).append(rtol)
+    for rtols in by_step.values():
+        assert rtols == [f"{max(1e-3 * 0.01 ** k, full):.1e}" for k in range(len(rtols))], by_step
+    assert any(len(r) >= 2 for r in by_step.values()), by_step
 
 
 def test_flow_pc_choice(monkeypatch):

@@ -80,8 +80,8 @@ class SolverConfig:
     flow_atol: float = 1.0e-13      #: KSP absolute tolerance, as a fraction of q (flux units)
     flow_inexact_rtol: float = 1.0e-4  #: KSP rtol of a step's first loose solve, while the active set changes; 0 = always flow_rtol
     flow_inexact_factor: float = 1.0   #: each later loose solve of the step stops at this factor times the rtol of the one
-                                       #: before; 1 = all at flow_inexact_rtol (the batched step is faster with 5e-4 and 0.4:
-                                       #: runs/large_1024.toml, docs/model.md section 3)
+                                       #: before, never below flow_rtol; 1 = all at flow_inexact_rtol (the batched step on the
+                                       #: square lattice is faster with 5e-4 and 0.4: runs/large_1024.toml, docs/model.md section 3)
     flow_pc: str = "auto"           #: pressure preconditioner: "auto" (ml if PETSc has it, else gamg), "gamg", "ml", "hypre"
     flow_pc_rebuild: float = 1.2    #: rebuild the pressure preconditioner (at the next step's first full-tolerance solve)
                                     #: when a step's first full-tolerance solve needs this factor more CG iterations

@@ -242,7 +242,9 @@ class ActiveSetSearch:
             return
         lat = self.lat
         opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
-        tolerance = "full tolerance" if self.tight else f"loose tolerance {self._loose_rtol():.1e}"
+        # The rtol the KSP ran with: a loose one is never tighter than the full one (pressure_ksp.py).
+        loose = max(self._loose_rtol(), self.flow.solver.rtol)
+        tolerance = "full tolerance" if self.tight else f"loose tolerance {loose:.1e}"
         PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({tolerance}): {its} CG its, P_in {p_in:.10g} "
                         f"Pa, {lat.isum(same.sum())} open, {opened} to open, {closed} to close", comm=lat.comm)
 
