@@ -17,6 +17,9 @@ import time
 import tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: The loose pressure solves of the batched step (docs/model.md section 3, "Inexact active set"),
+#: as runs/large_1024.toml sets them: the scripts' batched runs use them.
+BATCHED_SOLVER = ("solver.flow_inexact_rtol=5e-4", "solver.flow_inexact_factor=0.4")
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 

@@ -45,7 +45,7 @@ import sys
 import tempfile
 import time
 
-from _common import (MPIRUN, PYTHON, ROOT, cli_cmd, load_json, log, markdown_table, mpirun_cmd, python_cmd, read_run,
+from _common import (BATCHED_SOLVER, MPIRUN, PYTHON, ROOT, cli_cmd, load_json, log, markdown_table, mpirun_cmd, python_cmd, read_run,
                      pyplot, run, save_json, write_doc)
 import bench_flow  # (reused: worker, PHASES, TAG; scripts/ is on sys.path)
 
@@ -60,7 +60,8 @@ def step_worker(n: int, steps: int, warmup: int, rule: str = "event", dim: int =
     petsc4py.init(sys.argv[:1])
     import resource
     from mpi4py import MPI
-    sim = bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}", f"lattice.dim={dim}"])
+    solver = list(BATCHED_SOLVER) if rule == "batched" else []
+    sim = bench_flow.worker(n, steps, warmup, False, [], extra=[f"run.step_rule={rule}", f"lattice.dim={dim}", *solver])
     comm = MPI.COMM_WORLD
     rss_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss = comm.allreduce(rss_kib * 1024, op=MPI.SUM)
@@ -180,8 +181,9 @@ def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
     """The reference case at N x N to percolation through the CLI: its steps, own wall time
     (``series/wall_time``) and the process's [s]; None if it failed."""
     out = tempfile.mkdtemp(prefix=f"hmpnm_perc_{n}_")
+    solver = [a for s in BATCHED_SOLVER for a in ("--set", s)] if step_rule == "batched" else []
     cmd = cli_cmd(ranks, "run", "runs/reference.toml", "--set", f"lattice.n={n}", "--set", "output.progress_seconds=0",
-                  "--set", f"run.step_rule={step_rule}", "--output", out)
+                  "--set", f"run.step_rule={step_rule}", *solver, "--output", out)
     t = time.perf_counter()
     proc = run(cmd, capture_output=True, text=True)
     wall_proc = time.perf_counter() - t
@@ -502,7 +504,8 @@ def split_lines(m: dict) -> list[str]:
              "speedup = total(1 rank) / total(this row).", ""]
     b = m.get("batched_step")
     if b:
-        lines += [f"Batched step (`run.step_rule = \"batched\"`, theta = 0.1) at N = {max(m['sizes'])} on 2 ranks, the "
+        lines += [f"Batched step (`run.step_rule = \"batched\"`, theta = 0.1, {', '.join(BATCHED_SOLVER)}) at "
+                  f"N = {max(m['sizes'])} on 2 ranks, the "
                   f"same warm-up and timing: {1e3 * b['total']:.0f} ms per step (assembly "
                   f"{1e3 * b['assembly']:.0f}, ksp {1e3 * b['ksp']:.0f}, mech {1e3 * b['mech']:.0f}), "
                   f"{b['as_it']:.2f} active-set solves and {b['filled']:.1f} pores filled per step.", ""]
@@ -604,7 +607,9 @@ def percolation_lines(m: dict, figdir: str | None) -> tuple[list[str], dict]:
                     [r["n"], r["rule"], r["steps"], f"{r['wall']:.1f}", f"{r['wall_process']:.1f}", r["percolated"]])
     lines = ["## 3. Steps to percolation and wall time against N (reference case, 2 ranks)", "",
              "Full runs `mpirun -n 2 /usr/bin/python3 -m hmpnm_petsc.cli run runs/reference.toml --set "
-             "lattice.n=N --set output.progress_seconds=0 --output DIR` (output every 100 steps on), "
+             "lattice.n=N --set output.progress_seconds=0 --output DIR` (output every 100 steps on; the batched "
+             "rows with `--set run.step_rule=batched` and the batched step's loose solves, "
+             f"{', '.join('`' + s + '`' for s in BATCHED_SOLVER)}: docs/model.md section 3), "
              "steps and wall time read from the last row of `DIR/run.h5` series (`step`, `wall_time`).", "",
              *markdown_table(["N", "step rule", "steps", "wall s (series)", "process s", "percolated"], rows), ""]
     ref1 = m["ref1"]

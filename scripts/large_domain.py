@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from _common import MPIRUN, ROOT, cli_cmd, log, markdown_table, pyplot, read_run, run as run_cmd, write_doc
+from _common import BATCHED_SOLVER, MPIRUN, ROOT, cli_cmd, log, markdown_table, pyplot, read_run, run as run_cmd, write_doc
 from _records import read_record, run_with_sizes, write_record
 
 
@@ -45,15 +45,12 @@ def name(n: int, kappa: float = 0.0) -> str:
     return f"n{n}" if kappa == 0 else f"n{n}_kappa{kappa:g}"
 
 
-#: The loose pressure solves of the batched step (docs/model.md section 3, "Inexact active set").
-BATCHED_SOLVER = ["--set", "solver.flow_inexact_rtol=5e-4", "--set", "solver.flow_inexact_factor=0.4"]
-
-
 def run(n: int, np_: int, work: str, first_part: str | None, kappa: float = 0.0) -> dict:
     """Run (or continue) the N x N case to percolation; returns the parts' exit codes and times."""
     directory = os.path.join(work, name(n, kappa))
     parts = []
-    case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched", *BATCHED_SOLVER, "--set", "output.progress_seconds=60",
+    case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched",
+            *[a for s in BATCHED_SOLVER for a in ("--set", s)], "--set", "output.progress_seconds=60",
             "--set", "checkpoint.every_seconds=600"] + (["--set", f"mechanics.shear_ratio={kappa:g}"] if kappa else [])
     while not percolated(directory):
         started = os.path.isdir(os.path.join(directory, "checkpoints"))
