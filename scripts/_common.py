@@ -18,8 +18,15 @@ import tomllib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: The loose pressure solves of the batched step (docs/model.md section 3, "Inexact active set"),
-#: as runs/large_1024.toml sets them: the scripts' batched runs use them.
-BATCHED_SOLVER = ("solver.flow_inexact_rtol=5e-4", "solver.flow_inexact_factor=0.4")
+#: read from runs/large_1024.toml so that the scripts' batched runs and the large batch job agree.
+with open(os.path.join(ROOT, "runs", "large_1024.toml"), "rb") as _fh:
+    BATCHED_SOLVER = tuple(f"solver.{key}={value:g}" for key, value in tomllib.load(_fh)["solver"].items()
+                           if key.startswith("flow_inexact_"))
+
+
+def set_args(overrides) -> list[str]:
+    """``--set KEY=VALUE`` for each override, as the CLI takes them."""
+    return [a for s in overrides for a in ("--set", s)]
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 

@@ -46,7 +46,7 @@ import tempfile
 import time
 
 from _common import (BATCHED_SOLVER, MPIRUN, PYTHON, ROOT, cli_cmd, load_json, log, markdown_table, mpirun_cmd, python_cmd, read_run,
-                     pyplot, run, save_json, write_doc)
+                     pyplot, run, save_json, set_args, write_doc)
 import bench_flow  # (reused: worker, PHASES, TAG; scripts/ is on sys.path)
 
 TAG2 = "BENCH2_JSON "
@@ -181,7 +181,7 @@ def percolation_run(n: int, ranks: int, step_rule: str) -> dict | None:
     """The reference case at N x N to percolation through the CLI: its steps, own wall time
     (``series/wall_time``) and the process's [s]; None if it failed."""
     out = tempfile.mkdtemp(prefix=f"hmpnm_perc_{n}_")
-    solver = [a for s in BATCHED_SOLVER for a in ("--set", s)] if step_rule == "batched" else []
+    solver = set_args(BATCHED_SOLVER) if step_rule == "batched" else []
     cmd = cli_cmd(ranks, "run", "runs/reference.toml", "--set", f"lattice.n={n}", "--set", "output.progress_seconds=0",
                   "--set", f"run.step_rule={step_rule}", *solver, "--output", out)
     t = time.perf_counter()

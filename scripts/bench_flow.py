@@ -65,7 +65,7 @@ import shlex
 import sys
 import time
 
-from _common import PYTHON, mpirun_cmd, run
+from _common import PYTHON, mpirun_cmd, run, set_args
 
 PHASES = {"assembly": "hmpnm.flow.assembly", "ksp": "hmpnm.flow.ksp",
           "invasion": "hmpnm.invasion", "trapping": "hmpnm.trapping"}
@@ -171,7 +171,7 @@ def result_row(sim, ser: dict, names: dict, phase, steps: int) -> dict:
 def run_case(n: int, k: int, args, petsc_args: list[str]) -> dict | None:
     """Launch one worker under mpirun and return its JSON row (None on failure)."""
     cmd = mpirun_cmd(k, os.path.abspath(__file__), "--worker", n, args.steps, "--warmup", args.warmup,
-                     *(["--rigid"] if args.rigid else []), *[a for s in args.set for a in ("--set", s)],
+                     *(["--rigid"] if args.rigid else []), *set_args(args.set),
                      "--", *petsc_args)
     proc = run(cmd, capture_output=True, text=True)
     rows = [json.loads(line[len(TAG):]) for line in proc.stdout.splitlines() if line.startswith(TAG)]

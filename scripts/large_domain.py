@@ -28,7 +28,8 @@ import time
 
 import numpy as np
 
-from _common import BATCHED_SOLVER, MPIRUN, ROOT, cli_cmd, log, markdown_table, pyplot, read_run, run as run_cmd, write_doc
+from _common import (BATCHED_SOLVER, MPIRUN, ROOT, cli_cmd, log, markdown_table, pyplot, read_run, run as run_cmd,
+                     set_args, write_doc)
 from _records import read_record, run_with_sizes, write_record
 
 
@@ -50,7 +51,7 @@ def run(n: int, np_: int, work: str, first_part: str | None, kappa: float = 0.0)
     directory = os.path.join(work, name(n, kappa))
     parts = []
     case = ["--set", f"lattice.n={n}", "--set", "run.step_rule=batched",
-            *[a for s in BATCHED_SOLVER for a in ("--set", s)], "--set", "output.progress_seconds=60",
+            *set_args(BATCHED_SOLVER), "--set", "output.progress_seconds=60",
             "--set", "checkpoint.every_seconds=600"] + (["--set", f"mechanics.shear_ratio={kappa:g}"] if kappa else [])
     while not percolated(directory):
         started = os.path.isdir(os.path.join(directory, "checkpoints"))
@@ -356,9 +357,9 @@ def runs_table(runs: dict) -> list[str]:
         mem = int(at.get("peak_memory", 0))
         parts = r["parts"]
         took = f"{wall / 60:.1f} min" if wall >= 120 else f"{wall:.1f} s"
-        loose = loose_settings(r)
         rows.append([n, n * n, len(s["step"]), took, f"{wall / len(s['step']):.3f}",
-                     f"{np.mean(s['active_set_iterations']):.2f}", f"{np.mean(s['flow_iterations']):.1f}", loose,
+                     f"{np.mean(s['active_set_iterations']):.2f}", f"{np.mean(s['flow_iterations']):.1f}",
+                     loose_settings(r),
                      f"{mem / 2**20:.0f} MiB", f"{mem / n / n:.0f}", f"{r['run_h5'] / 2**20:.1f} MiB",
                      f"{r['bytes'] / 2**20:.1f} MiB", len(parts)])
     return markdown_table(["N", "pores", "steps", "wall time", "s per step", "pressure solves per step",

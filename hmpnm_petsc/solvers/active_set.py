@@ -173,8 +173,8 @@ class ActiveSetSearch:
 
     def _loose_rtol(self) -> float:
         """The relative tolerance of the next loose solve: the first one's, tightened by the factor
-        once for every loose solve of the step before it."""
-        return self.loose * self.factor ** self.n_loose
+        once for every loose solve of the step before it, but never tighter than the full one."""
+        return max(self.loose * self.factor ** self.n_loose, self.flow.solver.rtol)
 
     def _ext_share(self, open_):
         return self.system.ext_share(self.th, open_, self.dirichlet)
@@ -242,9 +242,7 @@ class ActiveSetSearch:
             return
         lat = self.lat
         opened, closed = lat.isum((cur & ~same).sum()), lat.isum((~cur & same).sum())
-        # The rtol the KSP ran with: a loose one is never tighter than the full one (pressure_ksp.py).
-        loose = max(self._loose_rtol(), self.flow.solver.rtol)
-        tolerance = "full tolerance" if self.tight else f"loose tolerance {loose:.1e}"
+        tolerance = "full tolerance" if self.tight else f"loose tolerance {self._loose_rtol():.1e}"
         PETSc.Sys.Print(f"  flow active set step {self.step} solve {it} ({tolerance}): {its} CG its, P_in {p_in:.10g} "
                         f"Pa, {lat.isum(same.sum())} open, {opened} to open, {closed} to close", comm=lat.comm)
 
